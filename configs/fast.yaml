@@ -1,0 +1,30 @@
+# CPU scale for tests, CI and the README's main job: 64x64 detector, 32^3 loop and 48^3 final
+# reconstructions of a 100 mm cube, Nside 3 scout sphere and Nside 8 loop sphere.
+name: fast
+device: cpu
+scanner:
+  sod_mm: 300.0
+  sdd_mm: 1200.0
+  det_rows: 256
+  det_cols: 256
+  pixel_mm: 1.6875
+  binning: 4          # 64 x 64 images of 6.75 mm pixels; field of view about 108 mm
+recon:
+  extent_mm: 100.0
+  loop_shape: 32
+  loop_binning: 1
+  loop_iterations: 4
+  final_shape: 48
+  iterations: 30
+physics:
+  photons_per_pixel: 20000.0
+  supersample: 2       # measurements simulated on 96^3
+sphere:
+  scout_nside: 3
+  loop_nside: 8
+  r_deg: 10.0
+  s: 20.0
+acquisition:
+  budget: 120
+env:
+  max_episode_steps: 200

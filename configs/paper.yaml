@@ -1,0 +1,31 @@
+# The paper's scale (GPU): 720x720 images of 0.6 mm after 4x4 binning, 288^3 loop
+# reconstruction from images binned a further 2x2, 720^3 final reconstruction,
+# Nside 3 scout / Nside 19 loop sphere, r = 5 deg, s = 20, about 760 images.
+name: paper
+device: cuda
+scanner:
+  sod_mm: 300.0
+  sdd_mm: 1200.0
+  det_rows: 2880
+  det_cols: 2880
+  pixel_mm: 0.15
+  binning: 4
+recon:
+  extent_mm: 100.0
+  loop_shape: 288
+  loop_binning: 2
+  loop_iterations: 5
+  final_shape: 720
+  iterations: 30
+physics:
+  photons_per_pixel: 20000.0
+  supersample: 2
+sphere:
+  scout_nside: 3
+  loop_nside: 19
+  r_deg: 5.0
+  s: 20.0
+acquisition:
+  budget: 760
+env:
+  max_episode_steps: 1000

@@ -1,0 +1,272 @@
+"""Typed, validated configuration, parsed once from ``configs/*.yaml`` into frozen objects.
+
+``load_config("fast")`` reads the built-in ``configs/fast.yaml``; any other string is a path.
+Overrides are given as nested dicts or dotted keys: ``load_config("fast", {"sphere.s": 10})``.
+An unknown key, a wrong type or an out-of-range value raises ``ConfigError`` naming the key,
+the value and what is allowed. Angles are in degrees at this surface (``*_deg``) only.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any, Literal, Mapping
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from ctgym.errors import ConfigError
+from ctgym.geometry import ScannerSetup, VolumeGeometry
+
+__all__ = [
+    "ScannerConfig",
+    "ReconConfig",
+    "PhysicsConfig",
+    "RobotConfig",
+    "CalibrationConfig",
+    "SphereConfig",
+    "AcquisitionConfig",
+    "EnvConfig",
+    "Config",
+    "load_config",
+    "builtin_config_names",
+    "config_dir",
+    "config_hash",
+]
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=False, validate_default=True)
+
+
+class ScannerConfig(_Section):
+    """Source, detector and binning. Default distances give magnification 4 and a field of
+    view of about 108 mm, which holds either paper sample on its holder with margin."""
+
+    sod_mm: float = Field(300.0, gt=0, description="source to isocentre distance, mm")
+    sdd_mm: float = Field(1200.0, gt=0, description="source to detector distance, mm")
+    det_rows: int = Field(2880, ge=4, description="unbinned detector rows")
+    det_cols: int = Field(2880, ge=4, description="unbinned detector columns")
+    pixel_mm: float = Field(0.15, gt=0, description="unbinned pixel pitch, mm")
+    binning: int = Field(4, ge=1, description="binning of the acquired images")
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.sod_mm >= self.sdd_mm:
+            raise ValueError(f"sod_mm ({self.sod_mm}) must be smaller than sdd_mm ({self.sdd_mm})")
+        if self.det_rows % self.binning or self.det_cols % self.binning:
+            raise ValueError(
+                f"binning ({self.binning}) must divide det_rows ({self.det_rows}) and det_cols ({self.det_cols})"
+            )
+        return self
+
+    def setup(self) -> ScannerSetup:
+        return ScannerSetup(self.sod_mm, self.sdd_mm, self.det_rows, self.det_cols, self.pixel_mm, self.binning)
+
+
+class ReconConfig(_Section):
+    """Reconstruction grids and solver. Both grids are cubes spanning ``extent_mm``."""
+
+    extent_mm: float = Field(100.0, gt=0, description="edge of the reconstructed cube, mm")
+    loop_shape: int = Field(288, ge=8, le=2048, description="voxels per edge of the loop reconstruction")
+    loop_binning: int = Field(2, ge=1, description="extra binning of images used in the loop")
+    loop_iterations: int = Field(5, ge=1, le=500, description="CG iterations per loop update (warm start)")
+    final_shape: int = Field(720, ge=8, le=4096, description="voxels per edge of the final reconstruction")
+    iterations: int = Field(30, ge=1, le=1000, description="CG iterations of a full reconstruction")
+    method: Literal["cg", "sirt"] = "cg"
+    tikhonov: float = Field(1e-2, ge=0, description="Tikhonov weight, relative to the mean row sum of A^T A")
+    weighted: bool = Field(True, description="statistical weights from the counts")
+
+    def loop_geometry(self) -> VolumeGeometry:
+        return VolumeGeometry.cube(self.loop_shape, self.extent_mm)
+
+    def final_geometry(self) -> VolumeGeometry:
+        return VolumeGeometry.cube(self.final_shape, self.extent_mm)
+
+
+class PhysicsConfig(_Section):
+    """The measurement model: each effect on by default and switchable."""
+
+    polychromatic: bool = Field(True, description="tungsten spectrum and beam hardening; else monochromatic")
+    kvp: float = Field(90.0, ge=20, le=450, description="tube voltage, kV")
+    filter_al_mm: float = Field(1.0, ge=0, description="aluminium pre-filter, mm")
+    energy_bin_kev: float = Field(2.0, gt=0, le=20, description="spectrum sampling step, keV")
+    noise: bool = Field(True, description="Poisson photon noise and electronic noise")
+    photons_per_pixel: float = Field(2e4, gt=0, description="unattenuated photons per binned pixel")
+    electronic_noise: float = Field(2.0, ge=0, description="electronic noise std, photons")
+    supersample: int = Field(2, ge=1, le=4, description="simulation grid = final grid refined by this factor")
+    mono_energy_kev: float = Field(45.0, gt=0, description="energy of the monochromatic mode, keV")
+
+
+class RobotConfig(_Section):
+    """Arm, solver and motion settings."""
+
+    isocentre_m: tuple[float, float, float] = Field((0.5, 0.0, 0.45), description="isocentre in the robot base frame, m")
+    flange_to_sample_mm: float = Field(160.0, gt=0, description="flange to sample origin along the flange z axis")
+    n_rolls: int = Field(8, ge=1, le=72, description="rolls about the beam tried per direction")
+    n_seeds: int = Field(3, ge=1, le=32, description="IK seeds per roll")
+    pose_error_deg: float = Field(0.1, ge=0, description="std of the real pose's rotation error, deg")
+    pose_error_mm: float = Field(0.2, ge=0, description="std of the real pose's translation error, mm")
+    hardware_failure_prob: float = Field(0.0, ge=0, le=1, description="probability a move fails")
+    exposure_s: float = Field(1.0, ge=0, description="exposure time per image, s")
+    limits: Literal["hardware", "moveit"] = Field("moveit", description="Panda acceleration/jerk limits used")
+
+
+class CalibrationConfig(_Section):
+    enabled: bool = Field(True, description="calibrate each image; else use the commanded geometry")
+    max_reprojection_px: float = Field(0.5, gt=0, description="reject a calibration above this RMS error")
+    min_spheres: int = Field(4, ge=4, description="spheres needed for a pose")
+
+
+class SphereConfig(_Section):
+    scout_nside: int = Field(3, ge=1, le=64)
+    loop_nside: int = Field(19, ge=1, le=256)
+    r_deg: float = Field(5.0, ge=0, le=90, description="disc update radius, deg")
+    s: float = Field(20.0, ge=1, description="inverse-power penalty exponent")
+    unreachable: Literal["zero", "positive"] = Field(
+        "zero", description="dense pixels under an unreachable coarse pixel: weight 0 (paper) or a positive score"
+    )
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.loop_nside < self.scout_nside:
+            raise ValueError(f"loop_nside ({self.loop_nside}) must be >= scout_nside ({self.scout_nside})")
+        return self
+
+
+class AcquisitionConfig(_Section):
+    budget: int = Field(760, ge=1, description="images in the pool at which an episode ends, scout scan included")
+
+
+class EnvConfig(_Section):
+    reward: Literal["quality", "absorption", "final"] = "quality"
+    motion_cost_per_s: float = Field(0.0, ge=0, description="reward cost per second of robot motion")
+    invalid_action: Literal["penalty", "raise"] = "penalty"
+    invalid_penalty: float = Field(1.0, ge=0)
+    max_invalid_in_row: int = Field(10, ge=1)
+    max_episode_steps: int = Field(1000, ge=1)
+    coarse_recon_obs: bool = Field(False, description="add a coarse reconstruction summary to the observation")
+
+
+class Config(_Section):
+    """The whole configuration of one run."""
+
+    name: str = "custom"
+    device: str = Field("cpu", description="torch device of the CT core: 'cpu', 'cuda', 'cuda:N'")
+    scanner: ScannerConfig = ScannerConfig()
+    recon: ReconConfig = ReconConfig()
+    physics: PhysicsConfig = PhysicsConfig()
+    robot: RobotConfig = RobotConfig()
+    calibration: CalibrationConfig = CalibrationConfig()
+    sphere: SphereConfig = SphereConfig()
+    acquisition: AcquisitionConfig = AcquisitionConfig()
+    env: EnvConfig = EnvConfig()
+
+    def with_overrides(self, overrides: Mapping[str, Any]) -> "Config":
+        return _validate(_merge(self.model_dump(), _nest(overrides)), source="overrides")
+
+
+def _nest(overrides: Mapping[str, Any]) -> dict:
+    out: dict = {}
+    for key, value in overrides.items():
+        parts = str(key).split(".")
+        node = out
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"override {key!r} goes below a value that is not a section")
+        if isinstance(value, Mapping):
+            node[parts[-1]] = _merge(node.get(parts[-1], {}), _nest(value))
+        else:
+            node[parts[-1]] = value
+    return out
+
+
+def _merge(base: dict, extra: Mapping) -> dict:
+    out = dict(base)
+    for k, v in extra.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def _allowed(model: type[BaseModel], loc: tuple) -> str:
+    """The field names allowed at ``loc`` (for unknown-key messages)."""
+    for part in loc[:-1]:
+        field = model.model_fields.get(str(part))
+        if field is None or not (isinstance(field.annotation, type) and issubclass(field.annotation, BaseModel)):
+            return ""
+        model = field.annotation
+    return ", ".join(model.model_fields)
+
+
+def _validate(data: Any, source: str) -> Config:
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{source}: the configuration must be a mapping of sections, got {type(data).__name__}")
+    try:
+        return Config.model_validate(dict(data))
+    except ValidationError as exc:
+        lines = []
+        for err in exc.errors():
+            key = ".".join(str(p) for p in err["loc"]) or "<root>"
+            if err["type"] == "extra_forbidden":
+                lines.append(f"unknown key {key!r}; allowed: {_allowed(Config, err['loc'])}")
+            else:
+                lines.append(f"{key} = {err.get('input')!r}: {err['msg']}")
+        raise ConfigError(f"{source}: " + "; ".join(lines)) from None
+
+
+def config_dir() -> Path:
+    """The folder of the built-in configs: ``$CTGYM_CONFIG_DIR``, else the checkout's ``configs/``."""
+    return Path(os.environ.get("CTGYM_CONFIG_DIR", Path(__file__).resolve().parents[1] / "configs"))
+
+
+def builtin_config_names() -> list[str]:
+    folder = config_dir()
+    return sorted(p.stem for p in folder.glob("*.yaml")) if folder.is_dir() else []
+
+
+def load_config(config: "str | Path | Config | None" = "fast", overrides: Mapping[str, Any] | None = None) -> Config:
+    """Load a built-in config by name, a YAML file by path, or pass a ``Config`` through.
+
+    Args:
+        config: ``"fast"``, ``"paper"``, a path to a YAML file, or a ``Config``.
+        overrides: nested or dotted keys applied on top, validated like the file.
+    """
+    if config is None:
+        config = "fast"
+    if isinstance(config, Config):
+        cfg = config
+    else:
+        text_path = str(config)
+        names = builtin_config_names()
+        if text_path in names:
+            text = (config_dir() / f"{text_path}.yaml").read_text()
+            source = f"config {text_path!r}"
+        else:
+            path = Path(text_path)
+            if not path.is_file():
+                raise ConfigError(f"config {text_path!r} is neither a built-in ({', '.join(names)}) nor a file")
+            text = path.read_text()
+            source = str(path)
+        try:
+            data = yaml.safe_load(text) or {}
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{source}: not valid YAML ({exc})") from None
+        cfg = _validate(data, source)
+    if overrides:
+        cfg = cfg.with_overrides(overrides)
+    return cfg
+
+
+def config_hash(*parts: Any) -> str:
+    """A short stable hash of config sections and other JSON-able parts, for cache keys."""
+    def enc(p):
+        return p.model_dump(mode="json") if isinstance(p, BaseModel) else p
+
+    blob = json.dumps([enc(p) for p in parts], sort_keys=True, default=str).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]

@@ -1,0 +1,1 @@
+"""The CT core: projector pair, measurement physics, reconstruction, segmentation, scoring."""
