@@ -104,7 +104,9 @@ class RobotConfig(_Section):
     """Arm, solver and motion settings."""
 
     isocentre_m: tuple[float, float, float] = Field((0.5, 0.0, 0.45), description="isocentre in the robot base frame, m")
-    flange_to_sample_mm: float = Field(160.0, gt=0, description="flange to sample origin along the flange z axis")
+    flange_to_sample_mm: float = Field(
+        198.4, gt=0, description="flange to sample origin along the flange z axis (hand 103.4 mm + stem 95 mm)"
+    )
     n_rolls: int = Field(8, ge=1, le=72, description="rolls about the beam tried per direction")
     n_seeds: int = Field(3, ge=1, le=32, description="IK seeds per roll")
     pose_error_deg: float = Field(0.1, ge=0, description="std of the real pose's rotation error, deg")
