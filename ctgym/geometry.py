@@ -271,6 +271,14 @@ class ScannerSetup:
                 f" got {self.binning}"
             )
 
+    def _binning(self, binning: int | None) -> int:
+        b = self.binning if binning is None else int(binning)
+        if b < 1 or self.det_rows % b or self.det_cols % b:
+            raise GeometryError(
+                f"binning must be a positive divisor of det_rows={self.det_rows} and det_cols={self.det_cols}, got {b}"
+            )
+        return b
+
     @property
     def det_shape(self) -> tuple[int, int]:
         """Binned ``(rows, cols)``."""
@@ -299,22 +307,29 @@ class ScannerSetup:
         half = min(self.det_shape) * self.binned_pixel_mm / 2
         return self.sod_mm * np.sin(np.arctan(half / self.sdd_mm))
 
-    def lab_views(self, n_views: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Source, detector centre, u and v in the lab frame, each ``(n_views, 3)``."""
-        p = self.binned_pixel_mm
+    def lab_views(
+        self, n_views: int = 1, binning: int | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Source, detector centre, u and v in the lab frame, each ``(n_views, 3)``.
+
+        ``binning`` overrides the set-up's binning (1: the raw detector pixels).
+        """
+        p = self.pixel_mm * self._binning(binning)
         src = np.array([-self.sod_mm, 0.0, 0.0])
         det = np.array([self.sdd_mm - self.sod_mm, 0.0, 0.0])
         u = np.array([0.0, p, 0.0])
         v = np.array([0.0, 0.0, -p])
         return tuple(np.tile(a, (n_views, 1)) for a in (src, det, u, v))  # type: ignore[return-value]
 
-    def geometry(self, rotation, translation_mm) -> ConeBeamGeometry:
+    def geometry(self, rotation, translation_mm, binning: int | None = None) -> ConeBeamGeometry:
         """The ``ConeBeamGeometry`` in the sample frame for sample poses.
 
         Args:
             rotation: ``(3, 3)`` or ``(V, 3, 3)`` sample -> lab rotations.
             translation_mm: ``(3,)`` or ``(V, 3)`` sample origins in the lab.
+            binning: detector binning of the geometry; default the set-up's, 1 for raw pixels.
         """
+        b = self._binning(binning)
         rot = np.asarray(rotation, dtype=np.float64)
         if rot.ndim == 2:
             rot = rot[None]
@@ -322,7 +337,7 @@ class ScannerSetup:
         if rot.shape[1:] != (3, 3) or t.shape[0] not in (1, rot.shape[0]):
             raise GeometryError(f"rotation must be (V, 3, 3) and translation (V, 3), got {rot.shape}, {t.shape}")
         t = np.broadcast_to(t, (rot.shape[0], 3))
-        src, det, u, v = self.lab_views(rot.shape[0])
+        src, det, u, v = self.lab_views(rot.shape[0], b)
         rt = np.transpose(rot, (0, 2, 1))  # lab -> sample
         # (V, 3): p_sample = R^T (p_lab - t); directions only rotate.
         return ConeBeamGeometry(
@@ -330,7 +345,7 @@ class ScannerSetup:
             det=np.einsum("vij,vj->vi", rt, det - t),
             u=np.einsum("vij,vj->vi", rt, u),
             v=np.einsum("vij,vj->vi", rt, v),
-            det_shape=self.det_shape,
+            det_shape=(self.det_rows // b, self.det_cols // b),
         )
 
 
