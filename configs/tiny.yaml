@@ -1,0 +1,33 @@
+# The smallest configuration, for agent smoke tests: 32x32 images, 16^3 reconstructions,
+# Nside 1 scout (12 directions) and Nside 2 loop sphere (48 directions), 24 images.
+name: tiny
+device: cpu
+scanner:
+  sod_mm: 300.0
+  sdd_mm: 1200.0
+  det_rows: 128
+  det_cols: 128
+  pixel_mm: 3.375
+  binning: 4
+recon:
+  extent_mm: 100.0
+  loop_shape: 16
+  loop_binning: 1
+  loop_iterations: 3
+  final_shape: 16
+  iterations: 10
+physics:
+  photons_per_pixel: 20000.0
+  supersample: 2
+robot:
+  n_rolls: 6
+  n_seeds: 2
+sphere:
+  scout_nside: 1
+  loop_nside: 2
+  r_deg: 30.0
+  s: 20.0
+acquisition:
+  budget: 24
+env:
+  max_episode_steps: 60

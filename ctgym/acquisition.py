@@ -1,0 +1,303 @@
+"""The acquisition loop of DESIGN.md, owned by one object.
+
+An ``AcquisitionSession`` holds the sample, the robot cell, the image pool, the current coarse
+reconstruction and the score maps. ``scout()`` runs the scout scan over the coarse sphere and
+initialises the dense map (paper, steps I and II); ``step(pixel)`` acquires one dense pixel and
+updates reconstruction, segmentation, scores and the disc around it (step III);
+``final_reconstruction()`` reconstructs the whole pool at full quality. The Gymnasium
+environment, ``ctgym run`` and every baseline drive this same object.
+
+Each attempt goes: robot.solve -> robot.move (unreachable / hardware failure) -> the real pose
+the arm reaches (pose error) -> physics.simulate at raw detector resolution -> calibration on
+the raw image (calibration failure) -> binned image and calibrated geometry into the pool.
+
+Randomness: hardware faults are drawn from the episode's generator. The pose error and the
+photon noise of an image are drawn from a generator seeded by (sample, direction, roll), so an
+image is a fixed function of the sample and the pose -- like a recorded data set -- and a
+measurement cache shared across episodes changes speed, never results.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from ctgym.calibration import CalibrationError, calibrate
+from ctgym.config import Config
+from ctgym.ct.physics import Measurement, bin_measurement, ground_truth_volume, simulate
+from ctgym.ct.reconstruct import reconstruct
+from ctgym.ct.score import l0_scores
+from ctgym.ct.segment import segment
+from ctgym.geometry import ConeBeamGeometry, VolumeGeometry
+from ctgym.metrics import reconstruction_quality
+from ctgym.robot import RobotCell
+from ctgym.samples import Sample
+from ctgym.sphere import Outcome, ScoreMap
+
+__all__ = ["PoseRecord", "Acquired", "AcquisitionSession", "StepResult"]
+
+
+@dataclass
+class PoseRecord:
+    """One attempted pose: where, what happened, what it cost."""
+
+    phase: str  # "scout" or "loop"
+    pixel: int  # pixel on the sphere of its phase (coarse for scout, dense for loop)
+    dense_pixel: int  # the dense pixel holding the direction
+    direction: tuple[float, float, float]
+    outcome: Outcome
+    roll_rad: float | None = None
+    q: tuple[float, ...] | None = None
+    move_s: float = 0.0
+    exposure_s: float = 0.0
+    score: float | None = None
+    reprojection_px: float | None = None
+    pool_index: int | None = None
+
+
+class Acquired(NamedTuple):
+    """What the pool keeps of one acquired image."""
+
+    loop_image: torch.Tensor  # (rows_l, cols_l) -log, binned for the loop reconstruction
+    loop_weight: torch.Tensor  # (rows_l, cols_l) statistical weight (normalised counts)
+    final_image: torch.Tensor  # (rows, cols) -log at the scanner's binning
+    final_weight: torch.Tensor
+    loop_geom: ConeBeamGeometry  # one view, calibrated (or commanded if calibration is off)
+    final_geom: ConeBeamGeometry
+    true_geom: ConeBeamGeometry  # one view at the real pose, scanner binning (for diagnostics)
+
+
+class StepResult(NamedTuple):
+    outcome: Outcome
+    record: PoseRecord
+    quality: float | None  # loop-reconstruction quality after the step (None if not acquired)
+
+
+@dataclass
+class _Pool:
+    items: list[Acquired] = field(default_factory=list)
+
+    def stack(self, kind: str) -> tuple[torch.Tensor, torch.Tensor, ConeBeamGeometry]:
+        images = torch.stack([getattr(a, f"{kind}_image") for a in self.items])  # (N, rows, cols)
+        weights = torch.stack([getattr(a, f"{kind}_weight") for a in self.items])
+        geom = ConeBeamGeometry.concatenate([getattr(a, f"{kind}_geom") for a in self.items])
+        return images, weights, geom
+
+
+class AcquisitionSession:
+    """One episode of robotic CT acquisition on one sample.
+
+    Args:
+        config: the run's configuration.
+        sample: the sample on its holder.
+        rng: the episode's generator; every random draw (faults, pose errors, noise) comes
+            from it, so the same seed gives the same episode.
+        robot: a ``RobotCell`` to reuse across episodes (built from ``config`` if omitted).
+        measurement_cache: optional dict shared by sessions of the same config; maps (sample,
+            direction, roll) to the image an attempt produced, so training re-uses images.
+    """
+
+    def __init__(
+        self,
+        config: Config,
+        sample: Sample,
+        rng: np.random.Generator,
+        *,
+        robot: RobotCell | None = None,
+        measurement_cache: dict | None = None,
+    ):
+        self.config = config
+        self.sample = sample
+        self.rng = rng
+        self.device = torch.device(config.device)
+        self.scanner = config.scanner.setup()
+        self.robot = robot if robot is not None else RobotCell(config)
+        self.loop_vol: VolumeGeometry = config.recon.loop_geometry()
+        self.final_vol: VolumeGeometry = config.recon.final_geometry()
+        self.coarse = ScoreMap(config.sphere.scout_nside)
+        self.dense: ScoreMap | None = None
+        self.records: list[PoseRecord] = []
+        self.pool = _Pool()
+        self.volume: torch.Tensor | None = None  # (nz, ny, nx) loop reconstruction
+        self.q = np.asarray(self.robot.home_q, dtype=np.float64)
+        self.measurement_time_s = 0.0
+        self._cache = measurement_cache
+        self._sample_key = hashlib.sha256(repr(sample).encode()).hexdigest()[:16]
+        self._truth_loop: torch.Tensor | None = None
+        self.segmentation = None  # the latest Segmentation of the loop reconstruction
+
+    # ------------------------------------------------------------------ attempts
+    @property
+    def n_acquired(self) -> int:
+        return len(self.pool.items)
+
+    def _attempt(self, direction: np.ndarray, phase: str, pixel: int, dense_pixel: int) -> PoseRecord:
+        """Plan, move, image and calibrate one direction; append its record."""
+        cfg = self.config
+        record = PoseRecord(phase, int(pixel), int(dense_pixel), tuple(float(x) for x in direction),
+                            Outcome.UNREACHABLE)
+        self.records.append(record)
+        solution = self.robot.solve(direction, q_start=self.q)
+        if solution is None:
+            return record
+        move = self.robot.move(self.q, solution, self.rng)
+        if move is None:
+            return record
+        record.roll_rad = float(solution.roll_rad)
+        record.move_s = float(move.duration_s)
+        self.measurement_time_s += record.move_s
+        if move.failed:
+            record.outcome = Outcome.HARDWARE_FAILURE
+            return record
+        self.q = np.asarray(solution.q, dtype=np.float64)
+        record.q = tuple(float(x) for x in solution.q)
+        record.exposure_s = cfg.robot.exposure_s
+        self.measurement_time_s += record.exposure_s
+
+        key = (self._sample_key, tuple(np.round(direction, 9)), round(float(solution.roll_rad), 9))
+        hit = self._cache.get(key) if self._cache is not None else None
+        if hit is None:
+            hit = self._image(solution, key)
+            if self._cache is not None:
+                self._cache[key] = hit
+        acquired, reprojection_px = hit
+        record.reprojection_px = reprojection_px
+        if acquired is None:
+            record.outcome = Outcome.CALIBRATION_FAILURE
+            return record
+        self.pool.items.append(acquired)
+        record.outcome = Outcome.ACQUIRED
+        record.pool_index = self.n_acquired - 1
+        return record
+
+    def _image(self, solution, key) -> tuple[Acquired | None, float | None]:
+        """Simulate and calibrate the image of a pose; ``(None, _)`` on a calibration failure."""
+        cfg = self.config
+        seed = int.from_bytes(hashlib.sha256(repr(key).encode()).digest()[:8], "little")
+        rng = np.random.default_rng(seed)
+        rot_real, t_real = self.robot.real_pose(solution, rng)
+        raw_geom = self.scanner.geometry(rot_real, t_real, binning=1)
+        measurement = simulate(self.sample, raw_geom, cfg, rng)
+        reprojection_px = None
+        if cfg.calibration.enabled:
+            try:
+                cal = calibrate(measurement.projections[0].cpu().numpy(), self.sample, self.scanner,
+                                solution.rotation, solution.translation_mm, cfg.calibration)
+            except CalibrationError:
+                return None, None
+            rot_used, t_used = cal.rotation, cal.translation_mm
+            reprojection_px = float(cal.reprojection_px)
+        else:
+            rot_used, t_used = solution.rotation, solution.translation_mm
+
+        b_final = self.scanner.binning
+        b_loop = b_final * cfg.recon.loop_binning
+        final_m = bin_measurement(measurement, b_final)
+        loop_m = bin_measurement(measurement, b_loop) if b_loop != b_final else final_m
+        acquired = Acquired(
+            loop_image=loop_m.projections[0].to(self.device),
+            loop_weight=_weights(loop_m).to(self.device),
+            final_image=final_m.projections[0].to(self.device),
+            final_weight=_weights(final_m).to(self.device),
+            loop_geom=self.scanner.geometry(rot_used, t_used, binning=b_loop),
+            final_geom=self.scanner.geometry(rot_used, t_used, binning=b_final),
+            true_geom=self.scanner.geometry(rot_real, t_real, binning=b_final),
+        )
+        return acquired, reprojection_px
+
+    # ------------------------------------------------------------------ scout (I, II)
+    def scout(self, progress=None) -> None:
+        """Attempt every coarse direction, reconstruct, segment, score, initialise the dense map."""
+        if self.records:
+            raise RuntimeError("scout() runs once, at the start of a session")
+        dense_nside = self.config.sphere.loop_nside
+        for pix in range(self.coarse.npix):
+            direction = self.coarse.direction(pix)
+            dense_pix = ScoreMap.pixel_at(dense_nside, direction)
+            rec = self._attempt(direction, "scout", pix, dense_pix)
+            self.coarse.set_outcome(pix, rec.outcome)
+            if progress is not None:
+                progress(rec)
+        if self.n_acquired:
+            self._update_reconstruction(self.config.recon.iterations)
+            self._rescore()
+        self.dense = ScoreMap.from_coarse(self.coarse, dense_nside, unreachable=self.config.sphere.unreachable)
+        for rec in self.records:
+            self.dense.set_outcome(rec.dense_pixel, rec.outcome)
+            if rec.score is not None:
+                self.dense.set_score(rec.dense_pixel, rec.score)
+
+    # ------------------------------------------------------------------ loop (III)
+    def step(self, dense_pixel: int) -> StepResult:
+        """Attempt one dense pixel and run the update of step III if it was acquired."""
+        if self.dense is None:
+            raise RuntimeError("call scout() before step()")
+        pix = int(dense_pixel)
+        if not (0 <= pix < self.dense.npix):
+            raise ValueError(f"pixel {dense_pixel} is outside the dense sphere (0 <= pixel < {self.dense.npix})")
+        if self.dense.attempted[pix]:
+            raise ValueError(f"pixel {pix} was already attempted")
+        rec = self._attempt(self.dense.direction(pix), "loop", pix, pix)
+        self.dense.set_outcome(pix, rec.outcome)
+        quality = None
+        if rec.outcome == Outcome.ACQUIRED:
+            self._update_reconstruction(self.config.recon.loop_iterations)
+            self._rescore()
+            self.dense.disc_update(pix, rec.score, np.radians(self.config.sphere.r_deg))
+            quality = self.loop_quality()
+        return StepResult(rec.outcome, rec, quality)
+
+    def _update_reconstruction(self, iterations: int) -> None:
+        images, weights, geom = self.pool.stack("loop")
+        rc = self.config.recon
+        self.volume = reconstruct(
+            images, self.loop_vol, geom, iterations=iterations, method=rc.method, tikhonov=rc.tikhonov,
+            weights=weights if rc.weighted else None, x0=self.volume,
+        )
+
+    def _rescore(self) -> None:
+        """Segment the loop reconstruction and re-score every acquired pose in one projection."""
+        seg = segment(self.volume, self.sample, self.loop_vol)
+        _, _, geom = self.pool.stack("loop")
+        scores = l0_scores(seg.volume, self.loop_vol, geom)
+        for rec in self.records:
+            if rec.pool_index is not None:
+                rec.score = float(scores[rec.pool_index])
+                if rec.phase == "scout":
+                    self.coarse.set_score(rec.pixel, rec.score)
+                if self.dense is not None:
+                    self.dense.set_score(rec.dense_pixel, rec.score)
+        self.segmentation = seg
+
+    # ------------------------------------------------------------------ quality
+    def _truth(self) -> torch.Tensor:
+        if self._truth_loop is None:
+            self._truth_loop = torch.as_tensor(
+                ground_truth_volume(self.sample, self.loop_vol, self.config.physics), device=self.device
+            )
+        return self._truth_loop
+
+    def loop_quality(self) -> float:
+        """1 - RMSE / RMS(truth) of the loop reconstruction over the sample region (1 = perfect)."""
+        if self.volume is None:
+            return 0.0
+        q = reconstruction_quality(self.volume, self._truth(), self.sample, self.loop_vol)
+        return float(q["quality"])
+
+    def final_reconstruction(self, iterations: int | None = None) -> torch.Tensor:
+        """Reconstruct the whole pool on the final grid with the full CG iterations."""
+        images, weights, geom = self.pool.stack("final")
+        rc = self.config.recon
+        return reconstruct(
+            images, self.final_vol, geom, iterations=iterations or rc.iterations, method=rc.method,
+            tikhonov=rc.tikhonov, weights=weights if rc.weighted else None,
+        )
+
+
+def _weights(m: Measurement) -> torch.Tensor:
+    """Statistical weights of a -log image: counts / flat (the inverse variance, normalised)."""
+    return (m.counts[0] / m.flat).clamp_min(0).to(torch.float32)

@@ -1,0 +1,118 @@
+"""The ``ctgym`` command.
+
+Subcommands import what they need lazily, so ``ctgym --help`` stays fast. Every error ctgym
+raises on purpose (``CtGymError``) and every bad argument prints one line and exits with 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Callable, Sequence
+
+from ctgym.errors import CtGymError
+
+__all__ = ["main", "build_parser"]
+
+
+def _cmd_samples(args: argparse.Namespace) -> int:
+    from ctgym import samples
+
+    if args.materials:
+        rows = samples.material_table()
+        print(f"{'material':<14}{'density g/cm3':>14}{'mu @45 keV 1/mm':>18}")
+        for row in rows:
+            print(f"{row['name']:<14}{row['density']:>14.3f}{row['mu_45kev_per_mm']:>18.4f}")
+        return 0
+    print(f"{'sample':<10}{'size (x, y, z) mm':>24}  materials")
+    for name in samples.list_samples():
+        s = samples.get_sample(name)
+        size = " x ".join(f"{v:.1f}" for v in s.size_mm)
+        print(f"{name:<10}{size:>24}  {', '.join(m for m in s.materials if m != 'air')}")
+    return 0
+
+
+def _cmd_reachability(args: argparse.Namespace) -> int:
+    from ctgym.config import load_config
+    from ctgym.robot.reachability import write_reachability
+
+    cfg = load_config(args.config)
+    summary = write_reachability(cfg, args.nside, Path(args.out))
+    print(json.dumps(summary, indent=2, default=str))
+    return 0
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from ctgym.run import run_episode
+
+    report = run_episode(
+        config=args.config,
+        policy=args.policy,
+        sample=args.sample,
+        out_dir=Path(args.out),
+        seed=args.seed,
+        force=args.force,
+        budget=args.budget,
+        progress=not args.quiet,
+    )
+    totals = report["totals"]
+    print(
+        f"acquired {totals['acquired']} images ({totals['attempted']} poses attempted) in "
+        f"{totals['measurement_time_s'] / 60:.1f} min of measurement time; "
+        f"RMSE sample {report['quality']['rmse_sample']:.4g} 1/mm, "
+        f"absorber shell {report['quality']['rmse_absorber_shell']:.4g} 1/mm -> {args.out}"
+    )
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="ctgym",
+        description="Robotic X-ray CT pose selection: simulate acquisitions, run policies, benchmark.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("samples", help="list the built-in samples (or materials)")
+    p.add_argument("--materials", action="store_true", help="list the material table instead")
+    p.set_defaults(func=_cmd_samples)
+
+    p = sub.add_parser("run", help="run one acquisition episode and write its report")
+    p.add_argument("--config", default="fast", help="built-in config name or YAML path (default: fast)")
+    p.add_argument("--policy", default="inverse-power", help="policy name (default: inverse-power)")
+    p.add_argument("--sample", default="paper-1", help="built-in sample name or a sample file (default: paper-1)")
+    p.add_argument("--out", default="runs/episode", help="output folder (default: runs/episode)")
+    p.add_argument("--seed", type=int, default=0, help="episode seed (default: 0)")
+    p.add_argument("--budget", type=int, default=None, help="override the acquisition budget (images)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing output folder")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser("reachability", help="compute the arm's reachability map on a HEALPix sphere")
+    p.add_argument("--config", default="fast", help="built-in config name or YAML path (default: fast)")
+    p.add_argument("--nside", type=int, default=19, help="HEALPix Nside (default: 19)")
+    p.add_argument("--out", default="runs/reachability", help="output folder")
+    p.set_defaults(func=_cmd_reachability)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    func: Callable[[argparse.Namespace], int] | None = getattr(args, "func", None)
+    if func is None:
+        parser.print_help()
+        return 0
+    try:
+        return func(args)
+    except CtGymError as exc:
+        print(f"ctgym: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("ctgym: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,252 @@
+"""``ctgym/RoboticCT-v0``: choose the next viewing direction of a robotic CT scan."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from ctgym.acquisition import AcquisitionSession
+from ctgym.config import Config, load_config
+from ctgym.errors import CtGymError
+from ctgym.observation import action_mask, build_observation, observation_space
+from ctgym.robot import RobotCell
+from ctgym.samples import Sample, get_sample, random_sample
+from ctgym.sphere import Outcome
+
+__all__ = ["RoboticCTEnv"]
+
+_KEYWORD_OVERRIDES = {
+    "budget": "acquisition.budget",
+    "reward": "env.reward",
+    "motion_cost_per_s": "env.motion_cost_per_s",
+    "invalid_action": "env.invalid_action",
+    "invalid_penalty": "env.invalid_penalty",
+    "max_invalid_in_row": "env.max_invalid_in_row",
+    "coarse_recon_obs": "env.coarse_recon_obs",
+    "scout_nside": "sphere.scout_nside",
+    "loop_nside": "sphere.loop_nside",
+    "r_deg": "sphere.r_deg",
+    "s": "sphere.s",
+    "device": "device",
+}
+
+
+class RoboticCTEnv(gym.Env):
+    """Pick the next pose of a robotic X-ray CT acquisition.
+
+    A Franka Panda holds the sample between a fixed source and detector. ``reset`` mounts a
+    sample and runs the paper's scout scan over a coarse HEALPix sphere (every reachable
+    direction imaged, calibrated, reconstructed, segmented, scored); each ``step`` picks a
+    pixel of the dense sphere, and the environment moves the arm there, simulates and
+    calibrates the image, updates the coarse reconstruction and re-scores every acquired pose
+    (the acquisition loop of ``ctgym.acquisition``, which this class only drives).
+
+    ## Action space
+    ``Discrete(npix)``: a pixel of the dense sphere (HEALPix RING, ``npix = 12 loop_nside^2``),
+    the beam direction seen from the sample. ``action_masks()`` gives the valid pixels (not
+    attempted, not known unreachable); it is never all False, the episode ends first.
+
+    | invalid action (masked pixel) | ``invalid_action="penalty"`` (default) | ``"raise"`` |
+    | --- | --- | --- |
+    | effect | no acquisition, reward ``-invalid_penalty``, ``info["invalid_action"] = True``; truncation after ``max_invalid_in_row`` in a row | ``ValueError`` naming the pixel |
+
+    ## Observation space
+    A ``Dict`` of float32 ``Box``es, see ``ctgym.observation``: ``score``, ``score_known``,
+    ``attempted``, ``acquired``, ``failed``, ``unreachable``, ``action_mask`` over the dense
+    pixels, ``budget_used`` and ``time_used`` scalars, and ``recon`` (8^3) when
+    ``coarse_recon_obs`` is set. No NaN or sentinel ever appears.
+
+    ## Rewards (``reward=``), terms in ``info["reward_terms"]``
+    | name | per step | notes |
+    | --- | --- | --- |
+    | ``"quality"`` (default) | ``q_t - q_{t-1}`` with ``q = 1 - RMSE/RMS(truth)`` of the loop reconstruction over the sample region, ``q_{-1} = 0`` | sums to the quality after the last step; scout included in the first step |
+    | ``"absorption"`` | ``-score / detector pixels`` of the new pose | the paper's objective |
+    | ``"final"`` | 0, then the final reconstruction's quality at episode end | sparse |
+    Every reward subtracts ``motion_cost_per_s`` times the seconds of robot motion of the step.
+    A failed pose (unreachable, hardware or calibration failure) earns no quality term.
+
+    ## Episode end
+    Terminated when the image pool reaches ``budget`` (scout included; the paper acquired
+    about 760) or no valid pixel remains. Truncated by the registered ``TimeLimit``
+    (``max_episode_steps``, default 1000) or after ``max_invalid_in_row`` invalid actions.
+
+    ## Arguments
+    | argument | default | meaning |
+    | --- | --- | --- |
+    | ``config`` | ``"fast"`` | built-in name, YAML path or ``Config`` |
+    | ``sample`` | ``"random"`` | ``"paper-1"``, ``"paper-2"``, ``"random"`` (new procedural sample each episode), a path, or a ``Sample``; ``reset(options={"sample": ...})`` overrides per episode |
+    | ``render_mode`` | ``None`` | ``"rgb_array"``: score map with acquired poses beside a slice of the reconstruction |
+    | ``overrides`` | ``None`` | dotted config overrides, e.g. ``{"physics.noise": False}`` |
+    | ``budget``, ``reward``, ``motion_cost_per_s``, ``invalid_action``, ``invalid_penalty``, ``max_invalid_in_row``, ``coarse_recon_obs``, ``scout_nside``, ``loop_nside``, ``r_deg``, ``s``, ``device`` | config | shorthands for those config keys |
+
+    ## Info
+    ``outcome`` (name), ``pixel``, ``n_acquired``, ``measurement_time_s``, ``invalid_action``,
+    ``reward_terms``, ``quality`` (after an acquisition), ``action_mask``.
+
+    Pickling keeps the configuration and measurement caches; an unpickled environment must be
+    ``reset`` before ``step``.
+
+    ## Version history
+    * v0: initial release.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
+
+    def __init__(
+        self,
+        config: str | Config = "fast",
+        sample: str | Sample = "random",
+        render_mode: str | None = None,
+        overrides: dict[str, Any] | None = None,
+        **keywords: Any,
+    ):
+        unknown = sorted(set(keywords) - set(_KEYWORD_OVERRIDES))
+        if unknown:
+            raise TypeError(
+                f"RoboticCTEnv got unknown keyword(s) {unknown}; allowed: config, sample, render_mode, overrides, "
+                + ", ".join(_KEYWORD_OVERRIDES)
+            )
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+        merged = dict(overrides or {})
+        merged.update({_KEYWORD_OVERRIDES[k]: v for k, v in keywords.items()})
+        self.config: Config = load_config(config, merged)
+        self.render_mode = render_mode
+        self._sample_spec = sample
+        self._fixed_sample = None if (isinstance(sample, str) and sample == "random") else _resolve_sample(sample)
+        npix = 12 * self.config.sphere.loop_nside**2
+        self.action_space = spaces.Discrete(npix)
+        self.observation_space = observation_space(npix, self.config.env.coarse_recon_obs)
+        self._robot: RobotCell | None = None
+        self._caches: dict[str, dict] = {}
+        self.session: AcquisitionSession | None = None
+        self._quality = 0.0
+        self._invalid_in_row = 0
+
+    # ------------------------------------------------------------------ gym API
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        options = dict(options or {})
+        spec = options.pop("sample", None)
+        if options:
+            raise ValueError(f"unknown reset option(s) {sorted(options)}; allowed: sample")
+        if spec is None:
+            sample = self._fixed_sample
+        else:
+            sample = None if (isinstance(spec, str) and spec == "random") else _resolve_sample(spec)
+        if sample is None:
+            sample = random_sample(self.np_random)
+        if self._robot is None:
+            self._robot = RobotCell(self.config)
+        cache = self._caches.setdefault(repr(sample), {}) if sample is self._fixed_sample else None
+        self.session = AcquisitionSession(self.config, sample, self.np_random, robot=self._robot,
+                                          measurement_cache=cache)
+        self.session.scout()
+        if not self.action_masks().any():
+            raise CtGymError(
+                f"no valid pose remains after the scout scan of sample {sample.name!r}: the arm reached none of "
+                f"the {self.session.coarse.npix} scout directions"
+            )
+        self._quality = 0.0
+        self._invalid_in_row = 0
+        return self._obs(), self._info(None, invalid=False, terms={})
+
+    def step(self, action):
+        if self.session is None:
+            raise RuntimeError("call reset() before step()")
+        pixel = _as_pixel(action, self.action_space.n)
+        cfg = self.config.env
+        mask = self.action_masks()
+        if not mask[pixel]:
+            if cfg.invalid_action == "raise":
+                reason = "already attempted" if self.session.dense.attempted[pixel] else "known unreachable"
+                raise ValueError(f"action {pixel} is masked ({reason}); valid actions are where action_masks() is True")
+            self._invalid_in_row += 1
+            terms = {"invalid": -cfg.invalid_penalty}
+            truncated = self._invalid_in_row >= cfg.max_invalid_in_row
+            return self._obs(), -cfg.invalid_penalty, False, truncated, self._info(None, invalid=True, terms=terms)
+        self._invalid_in_row = 0
+        result = self.session.step(pixel)
+        terms: dict[str, float] = {"motion": -cfg.motion_cost_per_s * result.record.move_s}
+        if cfg.reward == "quality" and result.quality is not None:
+            terms["quality"] = result.quality - self._quality
+            self._quality = result.quality
+        elif cfg.reward == "absorption" and result.record.score is not None:
+            rows, cols = self.session.pool.items[-1].loop_image.shape
+            terms["absorption"] = -result.record.score / (rows * cols)
+        terminated = (
+            self.session.n_acquired >= self.config.acquisition.budget or not self.action_masks().any()
+        )
+        if cfg.reward == "final" and terminated:
+            terms["final"] = self.final_quality()
+        reward = float(sum(terms.values()))
+        info = self._info(result, invalid=False, terms=terms)
+        return self._obs(), reward, terminated, False, info
+
+    def action_masks(self) -> np.ndarray:
+        """``(npix,)`` bool, True where the pixel is a valid action (sb3-contrib's MaskablePPO reads this)."""
+        if self.session is None or self.session.dense is None:
+            return np.ones(self.action_space.n, dtype=bool)
+        return action_mask(self.session.dense)
+
+    def render(self):
+        if self.render_mode != "rgb_array" or self.session is None:
+            return None
+        from ctgym.plots import episode_frame
+
+        return episode_frame(self.session)
+
+    # ------------------------------------------------------------------ helpers
+    def final_quality(self) -> float:
+        """Quality of the full reconstruction of the pool on the final grid (30 CG iterations)."""
+        from ctgym.ct.physics import ground_truth_volume
+        from ctgym.metrics import reconstruction_quality
+
+        s = self.session
+        volume = s.final_reconstruction()
+        truth = ground_truth_volume(s.sample, s.final_vol, self.config.physics)
+        return float(reconstruction_quality(volume, truth, s.sample, s.final_vol)["quality"])
+
+    def _obs(self) -> dict[str, np.ndarray]:
+        return build_observation(self.session, self.config.acquisition.budget, self.config.env.coarse_recon_obs)
+
+    def _info(self, result, *, invalid: bool, terms: dict) -> dict:
+        s = self.session
+        info = {
+            "n_acquired": s.n_acquired,
+            "measurement_time_s": s.measurement_time_s,
+            "invalid_action": invalid,
+            "reward_terms": dict(terms),
+            "action_mask": self.action_masks(),
+        }
+        if result is not None:
+            info["outcome"] = Outcome(result.outcome).name.lower()
+            info["pixel"] = result.record.pixel
+            if result.quality is not None:
+                info["quality"] = result.quality
+        return info
+
+    def __getstate__(self):
+        # The MuJoCo model and the episode in progress are not pickled: an unpickled env is
+        # rebuilt lazily and must be reset before stepping. Measurement caches travel.
+        state = self.__dict__.copy()
+        state["_robot"] = None
+        state["session"] = None
+        return state
+
+
+def _resolve_sample(spec) -> Sample:
+    return spec if isinstance(spec, Sample) else get_sample(spec)
+
+
+def _as_pixel(action, n: int) -> int:
+    arr = np.asarray(action)
+    if arr.size != 1 or not np.issubdtype(arr.dtype, np.integer):
+        raise ValueError(f"action must be one integer pixel in [0, {n}), got {action!r}")
+    pixel = int(arr.reshape(()))
+    if not 0 <= pixel < n:
+        raise ValueError(f"action {pixel} is outside the action space Discrete({n})")
+    return pixel

@@ -1,0 +1,81 @@
+"""The observation every policy sees: float32 maps over the dense HEALPix sphere (RING order).
+
+| key | shape | meaning |
+| --- | --- | --- |
+| ``score`` | (npix,) | absorption score / the largest known score, in [0, 1]; 0 where unknown |
+| ``score_known`` | (npix,) | 1 where a score is defined |
+| ``attempted`` | (npix,) | 1 where a pose was tried (any outcome) |
+| ``acquired`` | (npix,) | 1 where an image was acquired and calibrated |
+| ``failed`` | (npix,) | 1 after a hardware or calibration failure |
+| ``unreachable`` | (npix,) | 1 where the arm could not reach, or under an unreachable scout pixel |
+| ``action_mask`` | (npix,) | 1 where an action is valid (not attempted, not unreachable) |
+| ``budget_used`` | (1,) | images in the pool / budget, in [0, 1] |
+| ``time_used`` | (1,) | measurement time so far, hours |
+| ``recon`` (optional) | (8, 8, 8) | the loop reconstruction average-pooled, / its maximum, clipped to [0, 1] |
+
+Nothing undefined reaches an observation: unknown scores are 0 with ``score_known`` 0.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from gymnasium import spaces
+
+from ctgym.sphere import Outcome
+
+__all__ = ["PIXEL_KEYS", "RECON_SUMMARY_SHAPE", "observation_space", "action_mask", "build_observation"]
+
+PIXEL_KEYS = ("score", "score_known", "attempted", "acquired", "failed", "unreachable", "action_mask")
+RECON_SUMMARY_SHAPE = (8, 8, 8)
+
+
+def observation_space(npix: int, with_recon: bool = False) -> spaces.Dict:
+    """The ``Dict`` space of ``build_observation`` for a dense sphere of ``npix`` pixels."""
+    items = {k: spaces.Box(0.0, 1.0, (npix,), np.float32) for k in PIXEL_KEYS}
+    items["budget_used"] = spaces.Box(0.0, 1.0, (1,), np.float32)
+    items["time_used"] = spaces.Box(0.0, np.inf, (1,), np.float32)
+    if with_recon:
+        items["recon"] = spaces.Box(0.0, 1.0, RECON_SUMMARY_SHAPE, np.float32)
+    return spaces.Dict(items)
+
+
+def action_mask(dense) -> np.ndarray:
+    """``(npix,)`` bool: pixels not attempted and not known unreachable."""
+    return ~dense.attempted & ~dense.prior_unreachable & (dense.outcome != Outcome.UNREACHABLE)
+
+
+def build_observation(session, budget: int, with_recon: bool = False) -> dict[str, np.ndarray]:
+    """The observation of an ``AcquisitionSession`` after its scout scan."""
+    dense = session.dense
+    known = np.isfinite(dense.score)
+    top = float(dense.score[known].max()) if known.any() else 0.0
+    score = np.zeros(dense.npix, np.float32)
+    if top > 0:
+        score[known] = (dense.score[known] / top).astype(np.float32)
+    outcome = dense.outcome
+    obs = {
+        "score": np.clip(score, 0.0, 1.0),
+        "score_known": known.astype(np.float32),
+        "attempted": dense.attempted.astype(np.float32),
+        "acquired": (outcome == Outcome.ACQUIRED).astype(np.float32),
+        "failed": ((outcome == Outcome.HARDWARE_FAILURE) | (outcome == Outcome.CALIBRATION_FAILURE)).astype(
+            np.float32
+        ),
+        "unreachable": ((outcome == Outcome.UNREACHABLE) | dense.prior_unreachable).astype(np.float32),
+        "action_mask": action_mask(dense).astype(np.float32),
+        "budget_used": np.array([min(1.0, session.n_acquired / budget)], np.float32),
+        "time_used": np.array([session.measurement_time_s / 3600.0], np.float32),
+    }
+    if with_recon:
+        obs["recon"] = _recon_summary(session.volume)
+    return obs
+
+
+def _recon_summary(volume) -> np.ndarray:
+    if volume is None:
+        return np.zeros(RECON_SUMMARY_SHAPE, np.float32)
+    pooled = torch.nn.functional.adaptive_avg_pool3d(volume[None, None].float(), RECON_SUMMARY_SHAPE)[0, 0]
+    top = float(pooled.max())
+    out = (pooled / top).clamp(0, 1) if top > 0 else torch.zeros_like(pooled)
+    return out.cpu().numpy().astype(np.float32)

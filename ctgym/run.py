@@ -1,0 +1,164 @@
+"""``ctgym run``: one acquisition episode with a policy, and everything it produced on disk.
+
+Outputs in ``out_dir`` (written into a temporary sibling folder and renamed at the end, so a
+crash leaves no half-written result; an existing folder is replaced only with ``force``):
+
+| file | content |
+| --- | --- |
+| ``report.json`` | every pose (phase, pixel, direction, outcome, score, move and exposure s), totals, quality of the final reconstruction |
+| ``trajectory.png`` | Mollweide map of the dense sphere coloured by score, acquired poses marked |
+| ``slices.png`` | three orthogonal slices of the final reconstruction |
+| ``recon.npy`` | the final reconstruction, float32 ``(nz, ny, nx)``, 1/mm |
+| ``geometry.npy`` | ASTRA ``cone_vec`` rows ``(V, 12)`` of the acquired views (calibrated, mm, sample frame) |
+| ``joints.csv`` | the joint configuration of every acquired pose, for replay on a real arm |
+| ``scores.fits`` | the dense score map (healpy; ``UNSEEN`` where no score is known) |
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import healpy as hp
+import numpy as np
+
+from ctgym.errors import ConfigError
+from ctgym.sphere import Outcome
+
+__all__ = ["run_episode"]
+
+
+def _progress_bar(enabled: bool, total: int):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="img", desc="acquiring", leave=False)
+
+
+def run_episode(
+    *,
+    config="fast",
+    policy: str = "inverse-power",
+    sample: str = "paper-1",
+    out_dir: Path = Path("runs/episode"),
+    seed: int = 0,
+    force: bool = False,
+    budget: int | None = None,
+    progress: bool = True,
+) -> dict:
+    """Run one episode through the environment with a baseline policy; write its outputs.
+
+    Returns the report written to ``report.json``.
+    """
+    from baselines import make_policy
+    from ctgym.ct.physics import ground_truth_volume
+    from ctgym.envs.robotic_ct_v0 import RoboticCTEnv
+    from ctgym.metrics import reconstruction_quality
+    from ctgym.plots import slices_figure, trajectory_figure
+
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not force:
+        raise ConfigError(f"output folder {str(out_dir)!r} exists; pass --force to replace it")
+    overrides = {"acquisition.budget": budget} if budget is not None else {}
+    try:
+        agent = make_policy(policy, rng=np.random.default_rng([seed, 1]))
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    t0 = time.perf_counter()
+    env = RoboticCTEnv(config=config, sample=sample, overrides=overrides, reward="quality")
+    obs, info = env.reset(seed=seed)
+    session = env.session
+    cfg = env.config
+    bar = _progress_bar(progress, cfg.acquisition.budget)
+    if bar is not None:
+        bar.update(session.n_acquired)
+    terminated = truncated = False
+    while not (terminated or truncated):
+        action, _ = agent.predict(obs, deterministic=False)
+        before = session.n_acquired
+        obs, _, terminated, truncated, info = env.step(int(action))
+        if bar is not None:
+            bar.update(session.n_acquired - before)
+    if bar is not None:
+        bar.close()
+    loop_s = time.perf_counter() - t0
+
+    volume = session.final_reconstruction()
+    truth = ground_truth_volume(session.sample, session.final_vol, cfg.physics)
+    quality = reconstruction_quality(volume, truth, session.sample, session.final_vol, with_ssim=True)
+    report = _report(session, cfg, policy, seed, quality, loop_s, time.perf_counter() - t0)
+
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    try:
+        (tmp / "report.json").write_text(json.dumps(report, indent=2))
+        np.save(tmp / "recon.npy", volume.detach().cpu().numpy().astype(np.float32))
+        acquired = [a.final_geom for a in session.pool.items]
+        np.save(tmp / "geometry.npy", np.concatenate([g.to_astra_vec() for g in acquired]))
+        _write_joints(session, tmp / "joints.csv")
+        hp.write_map(str(tmp / "scores.fits"), np.where(np.isfinite(session.dense.score), session.dense.score,
+                                                        hp.UNSEEN), nest=False, overwrite=True, dtype=np.float64)
+        trajectory_figure(session, tmp / "trajectory.png")
+        slices_figure(volume, tmp / "slices.png", title=f"{session.sample.name}, {policy}, {session.n_acquired} images")
+        if out_dir.exists():
+            old = out_dir.with_name(f".{out_dir.name}.old")
+            shutil.rmtree(old, ignore_errors=True)
+            out_dir.rename(old)
+            tmp.rename(out_dir)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            tmp.rename(out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return report
+
+
+def _report(session, cfg, policy: str, seed: int, quality: dict, loop_s: float, total_s: float) -> dict:
+    poses = []
+    for r in session.records:
+        poses.append({
+            "phase": r.phase,
+            "pixel": r.pixel,
+            "dense_pixel": r.dense_pixel,
+            "direction": list(r.direction),
+            "outcome": Outcome(r.outcome).name.lower(),
+            "roll_deg": None if r.roll_rad is None else float(np.degrees(r.roll_rad)),
+            "score": r.score,
+            "move_s": r.move_s,
+            "exposure_s": r.exposure_s,
+            "reprojection_px": r.reprojection_px,
+        })
+    counts = {o.name.lower(): sum(1 for r in session.records if r.outcome == o) for o in Outcome if o}
+    return {
+        "config": cfg.name,
+        "policy": policy,
+        "sample": session.sample.name,
+        "seed": seed,
+        "totals": {
+            "attempted": len(session.records),
+            "acquired": session.n_acquired,
+            "outcomes": counts,
+            "measurement_time_s": session.measurement_time_s,
+            "move_time_s": float(sum(r.move_s for r in session.records)),
+            "wall_time_s": total_s,
+            "loop_wall_time_s": loop_s,
+        },
+        "quality": quality,
+        "poses": poses,
+    }
+
+
+def _write_joints(session, path: Path) -> None:
+    with open(path, "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["pool_index", "phase", "pixel", "roll_deg"] + [f"q{i}" for i in range(1, 8)])
+        for r in session.records:
+            if r.pool_index is not None:
+                writer.writerow([r.pool_index, r.phase, r.pixel, f"{np.degrees(r.roll_rad):.6f}"]
+                                + [f"{q:.8f}" for q in r.q])
