@@ -1,0 +1,153 @@
+"""What the baseline policies share: observation handling, the SB3 ``predict`` loop, random
+generators, nearest-pixel mapping and fixed-order (tour) policies.
+
+The observation is the environment's Dict of float32 arrays over the dense sphere's pixels
+(RING ordering): ``score`` (score / max known, 0 where unknown), ``score_known``,
+``attempted``, ``acquired``, ``failed``, ``unreachable``, ``action_mask`` (1 = valid action), and
+scalars ``budget_used``, ``time_used``. A single observation has ``(npix,)`` arrays, a batch
+from an SB3 vec env ``(n_envs, npix)``. The dense Nside is derived from ``npix = 12 Nside^2``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import healpy as hp
+import numpy as np
+
+from ctgym.sphere import nside_from_npix
+
+__all__ = ["Policy", "TourPolicy", "as_generator", "nearest_pixels", "pixel_directions", "split_observation"]
+
+
+def as_generator(rng: np.random.Generator | int | None) -> np.random.Generator:
+    """A ``numpy.random.Generator``: the one given, one seeded with an int, or (``None``) one
+    seeded from fresh OS entropy (not reproducible). Never the global RNG."""
+    if isinstance(rng, np.random.Generator):
+        return rng
+    if rng is None or (isinstance(rng, (int, np.integer)) and not isinstance(rng, bool)):
+        return np.random.default_rng(rng)
+    raise TypeError(f"rng must be a numpy.random.Generator, an int seed or None, got {type(rng).__name__}")
+
+
+def split_observation(observation: Mapping[str, Any], keys: tuple[str, ...]) -> tuple[list[dict], bool]:
+    """Split an observation into per-environment dicts of ``(npix,)`` float arrays.
+
+    Args:
+        observation: the env's Dict observation, single or batched.
+        keys: the per-pixel keys the policy reads (``action_mask`` is always read).
+
+    Returns:
+        ``(rows, batched)``: one dict per environment, and whether the input was a batch.
+    """
+    if not isinstance(observation, Mapping):
+        raise TypeError(f"observation must be the environment's Dict observation, got {type(observation).__name__}")
+    keys = tuple(dict.fromkeys(("action_mask", *keys)))
+    missing = [k for k in keys if k not in observation]
+    if missing:
+        raise KeyError(f"observation lacks {missing}; it has {sorted(observation)}")
+    arrays = {k: np.asarray(observation[k], dtype=np.float64) for k in keys}
+    shape = arrays["action_mask"].shape
+    if len(shape) not in (1, 2):
+        raise ValueError(f"action_mask must be (npix,) or (n_envs, npix), got shape {shape}")
+    for k, a in arrays.items():
+        if a.shape != shape:
+            raise ValueError(f"observation[{k!r}] has shape {a.shape}, action_mask has {shape}")
+    nside_from_npix(shape[-1])  # raises unless npix = 12 nside^2
+    batched = len(shape) == 2
+    if not batched:
+        arrays = {k: a[None] for k, a in arrays.items()}
+    rows = [{k: a[i] for k, a in arrays.items()} for i in range(arrays["action_mask"].shape[0])]
+    return rows, batched
+
+
+def pixel_directions(nside: int) -> np.ndarray:
+    """``(12 nside^2, 3)`` unit directions of the pixel centres (RING)."""
+    return np.stack(hp.pix2vec(nside, np.arange(hp.nside2npix(nside)), nest=False), axis=1)
+
+
+def nearest_pixels(directions, nside: int) -> np.ndarray:
+    """The pixel whose centre is nearest to each direction (largest dot product; ties: lowest index).
+
+    Unlike ``vec2pix`` (the pixel *containing* a direction) this is the nearest centre.
+
+    Args:
+        directions: ``(N, 3)`` directions (normalised here).
+        nside: Nside of the target sphere.
+
+    Returns:
+        ``(N,)`` int64 RING pixel indices.
+    """
+    d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    return np.argmax(d @ pixel_directions(nside).T, axis=1).astype(np.int64)  # (N, npix) -> (N,)
+
+
+class Policy:
+    """A policy answering Stable-Baselines3's ``predict``; subclasses implement :meth:`_act`.
+
+    ``_act`` gets one environment's observation (a dict of ``(npix,)`` float64 arrays) and the
+    boolean mask of valid actions, and returns a valid pixel index.
+    """
+
+    keys: tuple[str, ...] = ()
+    """Per-pixel observation keys the policy reads besides ``action_mask``."""
+
+    def _act(self, obs: dict[str, np.ndarray], valid: np.ndarray, deterministic: bool) -> int:
+        raise NotImplementedError
+
+    def predict(self, observation, state=None, episode_start=None, deterministic: bool = False):
+        """The next dense pixel(s): an ``int`` for a single observation, an ``(n_envs,)`` int64
+        array for a batch; ``state`` is passed through unchanged. Never a masked pixel.
+
+        Raises:
+            ValueError: an environment has no valid action left.
+        """
+        rows, batched = split_observation(observation, self.keys)
+        actions = []
+        for i, obs in enumerate(rows):
+            valid = obs["action_mask"] > 0.5
+            if not valid.any():
+                raise ValueError(f"environment {i}: every action is masked; nothing to choose")
+            a = int(self._act(obs, valid, deterministic))
+            assert valid[a], f"{type(self).__name__} chose masked pixel {a}"
+            actions.append(a)
+        return (np.asarray(actions, dtype=np.int64) if batched else actions[0]), state
+
+
+class TourPolicy(Policy):
+    """A fixed visiting order: the first valid pixel of :meth:`tour` is played.
+
+    Stateless: the observation's ``attempted``/``action_mask`` says how far the tour has got, so
+    a batch of environments, a retry after a failure or a reset needs no bookkeeping. Once every
+    tour pixel is attempted or masked the policy goes on with :meth:`fallback`, the remaining
+    pixels in a fixed order, so it never returns a masked action while a valid one exists.
+    """
+
+    def __init__(self):
+        self._orders: dict[int, np.ndarray] = {}
+
+    def tour(self, nside: int) -> np.ndarray:
+        """The policy's own pixels on the dense sphere of ``nside``, in visiting order, no repeats."""
+        raise NotImplementedError
+
+    def fallback(self, nside: int) -> np.ndarray:
+        """All dense pixels in the order the remaining ones are played after the tour."""
+        raise NotImplementedError
+
+    def order(self, nside: int) -> np.ndarray:
+        """The tour followed by the fallback pixels not on it: a permutation of all pixels."""
+        if nside not in self._orders:
+            tour = np.asarray(self.tour(nside), dtype=np.int64)
+            assert np.unique(tour).size == tour.size, "a tour visits each pixel once"
+            rest = np.asarray(self.fallback(nside), dtype=np.int64)
+            rest = rest[~np.isin(rest, tour)]
+            order = np.concatenate([tour, rest])
+            assert np.array_equal(np.sort(order), np.arange(hp.nside2npix(nside)))
+            self._orders[nside] = order
+        return self._orders[nside]
+
+    def _act(self, obs, valid, deterministic):
+        order = self.order(nside_from_npix(valid.size))
+        return int(order[np.argmax(valid[order])])

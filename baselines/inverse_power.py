@@ -1,0 +1,60 @@
+"""The paper's reference policy: inverse-power sampling of absorption scores."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from baselines.base import Policy, as_generator
+from ctgym.sphere import inverse_power_probabilities
+
+__all__ = ["InversePowerSampler"]
+
+
+class InversePowerSampler(Policy):
+    """Draw the next pose from ``p_i = w_i / sum w``, ``w_i = 1 / x_i^s`` (paper, "Pose sampling").
+
+    Only valid (masked-in) pixels with a known score have weight; a zero score is the
+    ``s -> inf`` top (uniform among the valid zero-score pixels); with no valid known score the
+    draw is uniform among the valid pixels (:func:`ctgym.sphere.inverse_power_probabilities`,
+    computed in log space). The observation's normalised scores give the same distribution as
+    the raw scores. ``deterministic=True`` plays the mode: the lowest valid known score
+    (ties: lowest index).
+
+    Args:
+        r_deg: disc radius of the score update the acquisition loop uses with this policy, deg
+            (kept as an attribute; the policy itself does not use it).
+        s: penalty exponent, ``>= 0`` (paper: 20).
+        rng: ``numpy.random.Generator``, int seed, or ``None`` (fresh entropy).
+    """
+
+    keys = ("score", "score_known")
+
+    def __init__(self, r_deg: float = 5.0, s: float = 20.0, rng: np.random.Generator | int | None = None):
+        if not np.isfinite(r_deg) or not 0 <= r_deg <= 180:
+            raise ValueError(f"r_deg must be in [0, 180] degrees, got {r_deg!r}")
+        if not np.isfinite(s) or s < 0:
+            raise ValueError(f"s must be a finite number >= 0, got {s!r}")
+        self.r_deg = float(r_deg)
+        self.s = float(s)
+        self.rng = as_generator(rng)
+
+    def __repr__(self) -> str:
+        return f"InversePowerSampler(r_deg={self.r_deg!r}, s={self.s!r})"
+
+    def reset(self, rng: np.random.Generator | int | None = None) -> None:
+        """Restart the random stream (e.g. at an episode's reset with its seed)."""
+        self.rng = as_generator(rng)
+
+    def weights(self, scores, valid) -> np.ndarray:
+        """``(npix,)`` probabilities for ``(npix,)`` scores (``NaN`` = unknown) and a valid mask."""
+        return inverse_power_probabilities(scores, valid, self.s)
+
+    def _act(self, obs, valid, deterministic):
+        scores = np.where(obs["score_known"] > 0.5, obs["score"], np.nan)
+        p = self.weights(scores, valid)
+        if deterministic:
+            return int(np.argmax(p))
+        cdf = np.cumsum(p)
+        # cdf[i-1] <= u < cdf[i] picks i, so p[i] > 0: never a weight-0 pixel
+        i = int(np.searchsorted(cdf, self.rng.random() * cdf[-1], side="right"))
+        return min(i, int(np.flatnonzero(p)[-1]))  # u rounded up to cdf[-1]: the last weighted pixel
