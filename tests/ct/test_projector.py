@@ -1,0 +1,226 @@
+"""The cone-beam projector pair: adjointness, analytic line integrals, conventions, devices."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from ctgym.ct.projector import Projector, back_project, forward_project
+from ctgym.errors import GeometryError
+from ctgym.geometry import ConeBeamGeometry, ScannerSetup, VolumeGeometry, rotation_from_direction
+
+# Directions that make x, y and z dominant, plus oblique ones near the 45 deg seams.
+DIRECTIONS = [(1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 1), (1, -0.3, 0.5), (-0.2, 0.1, -1), (0.7, -0.7, 0.1)]
+
+
+def _views(directions, *, sod=150.0, sdd=450.0, rows=24, cols=30, pixel=4.0, roll=0.3, offset=(0.0, 0.0, 0.0)):
+    scanner = ScannerSetup(sod, sdd, rows, cols, pixel)
+    rots = np.stack([rotation_from_direction(d, roll * (i + 1)) for i, d in enumerate(directions)])
+    return scanner.geometry(rots, np.asarray(offset, dtype=float))
+
+
+def _ray(src, target, n_ray_px=1):
+    """A one-pixel 'detector' whose centre lies on the line src -> target, far beyond it."""
+    src = np.asarray(src, dtype=float)
+    d = np.asarray(target, dtype=float) - src
+    d /= np.linalg.norm(d)
+    a = np.cross(d, [0.3, 0.5, 0.8])
+    a /= np.linalg.norm(a)
+    b = np.cross(d, a)
+    return ConeBeamGeometry(src, src + 1000.0 * d, a, b, (n_ray_px, n_ray_px))
+
+
+def _adjoint_mismatch(vol_geom, geom, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(vol_geom.shape, generator=g)
+    y = torch.randn((geom.n_views, *geom.det_shape), generator=g)
+    lhs = (forward_project(x, vol_geom, geom).double() * y.double()).sum()
+    rhs = (x.double() * back_project(y, vol_geom, geom).double()).sum()
+    return abs(lhs - rhs).item() / max(abs(lhs).item(), abs(rhs).item())
+
+
+@pytest.mark.parametrize(
+    "vol_geom",
+    [VolumeGeometry((20, 24, 28), (1.1, 0.9, 1.0)), VolumeGeometry((17, 16, 9), (1.0, 1.25, 2.5))],
+    ids=["non-cubic", "anisotropic"],
+)
+def test_adjoint_matches_inner_products(vol_geom):
+    geom = _views(DIRECTIONS)
+    axes = {g.axis for g in Projector(vol_geom, geom).groups}
+    assert axes == {0, 1, 2}, "the test must exercise all three dominant axes"
+    assert _adjoint_mismatch(vol_geom, geom) <= 1e-4
+
+
+def test_adjoint_with_truncated_rays():
+    """A source inside the volume's slab: the slice cut-off must be transposed as well."""
+    vol_geom = VolumeGeometry((16, 16, 16), 2.0)
+    geom = _views(DIRECTIONS[:4], sod=20.0, sdd=60.0, pixel=3.0)
+    assert any(g.k_range is not None for g in Projector(vol_geom, geom).groups)
+    assert _adjoint_mismatch(vol_geom, geom, seed=1) <= 1e-4
+
+
+def test_ones_volume_gives_axis_chord_exactly():
+    """A ray along x through the centre of a 40 mm cube crosses 20 slices of 2 mm."""
+    vol_geom = VolumeGeometry((20, 20, 20), 2.0)
+    p = forward_project(torch.ones(vol_geom.shape), vol_geom, _ray((-300.0, 0, 0), (0, 0, 0)))
+    assert p.shape == (1, 1, 1)
+    assert p.item() == pytest.approx(40.0, rel=1e-6)
+
+
+def test_line_integral_stops_at_the_source():
+    """A source at the centre of the cube: only the half from the source onward counts."""
+    vol_geom = VolumeGeometry((20, 20, 20), 2.0)
+    p = forward_project(torch.ones(vol_geom.shape), vol_geom, _ray((0.0, 0.0, 0.0), (1.0, 0.0, 0.0)))
+    assert p.item() == pytest.approx(20.0, rel=1e-6)
+
+
+def _smooth_ball(vol_geom, radius):
+    """f(r) = (1 - r^2/R^2)^2 inside R: line integral at distance b is (16/15) L^5 / R^4, L^2 = R^2 - b^2."""
+    c = vol_geom.centres_mm()
+    r2 = (c**2).sum(-1) / radius**2
+    return torch.as_tensor(np.where(r2 < 1, (1 - r2) ** 2, 0.0), dtype=torch.float32)
+
+
+def _smooth_ball_integral(radius, b):
+    half = np.sqrt(max(radius**2 - b**2, 0.0))
+    return 16.0 / 15.0 * half**5 / radius**4
+
+
+OBLIQUE = [(1.0, 0.4, 0.2), (0.3, -1.0, 0.6), (0.5, 0.5, -1.0), (1.0, 1.0, 1.0)]
+
+
+@pytest.mark.parametrize("direction", OBLIQUE)
+def test_ball_chords_match_analytic_lengths(direction):
+    """A voxelised ball of ones: the central chord is 2R and an off-centre chord 2 sqrt(R^2 - b^2)."""
+    vol_geom = VolumeGeometry((64, 64, 64), 0.5)
+    radius = 12.0
+    ball = torch.as_tensor((vol_geom.centres_mm() ** 2).sum(-1) <= radius**2, dtype=torch.float32)
+    d = np.asarray(direction) / np.linalg.norm(direction)
+    src = -200.0 * d
+    perp = np.cross(d, [0.0, 0.0, 1.0]) if abs(d[2]) < 0.9 else np.cross(d, [1.0, 0.0, 0.0])
+    perp /= np.linalg.norm(perp)
+    b = 8.0
+    central = forward_project(ball, vol_geom, _ray(src, (0, 0, 0))).item()
+    off = forward_project(ball, vol_geom, _ray(src, b * perp)).item()
+    # The off-centre ray's distance from the centre is b * |cos| of its small tilt.
+    b_ray = np.linalg.norm(np.cross(b * perp - src, src)) / np.linalg.norm(b * perp - src)
+    assert central == pytest.approx(2 * radius, rel=0.03)
+    assert off == pytest.approx(2 * np.sqrt(radius**2 - b_ray**2), rel=0.03)
+
+
+@pytest.mark.parametrize("direction", OBLIQUE)
+def test_smooth_ball_integrals_are_accurate(direction):
+    """A smooth ball has no voxelisation error to hide behind: 1 % on every ray of a cone view."""
+    vol_geom = VolumeGeometry((40, 44, 48), (1.0, 0.9, 0.8))
+    radius = 15.0
+    geom = _views([direction], sod=120.0, sdd=360.0, rows=21, cols=21, pixel=4.5, roll=0.2, offset=(0, 0, 0))
+    proj = forward_project(_smooth_ball(vol_geom, radius), vol_geom, geom)[0].double().numpy()
+    rows, cols = geom.det_shape
+    cc, rr = np.meshgrid(np.arange(cols) - (cols - 1) / 2, np.arange(rows) - (rows - 1) / 2)
+    pix = geom.det[0] + cc[..., None] * geom.u[0] + rr[..., None] * geom.v[0]  # (rows, cols, 3)
+    s = geom.src[0]
+    dirs = pix - s
+    b = np.linalg.norm(np.cross(dirs, -s), axis=-1) / np.linalg.norm(dirs, axis=-1)  # ray distance from origin
+    expected = np.vectorize(lambda bb: _smooth_ball_integral(radius, bb))(b)
+    peak = _smooth_ball_integral(radius, 0.0)
+    assert expected.max() > 0.9 * peak and (expected == 0).any(), "the view must cover centre and outside"
+    np.testing.assert_allclose(proj, expected, atol=0.01 * peak)
+
+
+def test_voxel_centres_sit_at_index_positions():
+    """An impulse at voxel (k, j, i) projects to the image of its centre (no half-voxel shift)."""
+    vol_geom = VolumeGeometry((12, 14, 16), (2.0, 1.5, 1.0))
+    idx = (3, 9, 11)
+    vol = torch.zeros(vol_geom.shape)
+    vol[idx] = 1.0
+    centre = np.array([vol_geom.axis_mm("x")[idx[2]], vol_geom.axis_mm("y")[idx[1]], vol_geom.axis_mm("z")[idx[0]]])
+    geom = _views(DIRECTIONS, sod=150.0, sdd=600.0, rows=80, cols=80, pixel=1.0)
+    proj = forward_project(vol, vol_geom, geom).double().numpy()
+    rows, cols = geom.det_shape
+    for view in range(geom.n_views):
+        img = proj[view]
+        assert img.sum() > 0
+        r_c = (img.sum(1) @ np.arange(rows)) / img.sum(), (img.sum(0) @ np.arange(cols)) / img.sum()
+        # Pinhole projection of the centre onto the detector plane.
+        s, det, u, v = geom.src[view], geom.det[view], geom.u[view], geom.v[view]
+        n = np.cross(u, v)
+        hit = s + (centre - s) * np.dot(det - s, n) / np.dot(centre - s, n)
+        c = np.dot(hit - det, u) / np.dot(u, u) + (cols - 1) / 2
+        r = np.dot(hit - det, v) / np.dot(v, v) + (rows - 1) / 2
+        assert abs(r_c[0] - r) < 0.1 and abs(r_c[1] - c) < 0.1, (view, r_c, (r, c))
+
+
+def test_chunking_does_not_change_the_result():
+    vol_geom = VolumeGeometry((18, 20, 22), 1.0)
+    geom = _views(DIRECTIONS[:5])
+    g = torch.Generator().manual_seed(3)
+    x = torch.rand(vol_geom.shape, generator=g)
+    y = torch.rand((geom.n_views, *geom.det_shape), generator=g)
+    whole, tiny = Projector(vol_geom, geom), Projector(vol_geom, geom, max_samples=500)
+    torch.testing.assert_close(tiny.forward(x), whole.forward(x))
+    torch.testing.assert_close(tiny.adjoint(y), whole.adjoint(y), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(forward_project(x, vol_geom, geom), whole.forward(x))
+
+
+def test_views_are_independent():
+    """Projecting a subset of views gives those views of the full projection."""
+    vol_geom = VolumeGeometry((18, 20, 22), 1.0)
+    geom = _views(DIRECTIONS)
+    x = torch.rand(vol_geom.shape, generator=torch.Generator().manual_seed(4))
+    full = forward_project(x, vol_geom, geom)
+    torch.testing.assert_close(forward_project(x, vol_geom, geom[[1, 4]]), full[[1, 4]])
+
+
+def test_shapes_dtypes_and_empty_geometry():
+    vol_geom = VolumeGeometry((8, 9, 10), 1.0)
+    geom = _views(DIRECTIONS[:2], rows=5, cols=7)
+    p = forward_project(torch.ones(vol_geom.shape), vol_geom, geom)
+    assert p.shape == (2, 5, 7) and p.dtype == torch.float32
+    b = back_project(p, vol_geom, geom)
+    assert b.shape == (8, 9, 10) and b.dtype == torch.float32
+    empty = geom[np.zeros(2, dtype=bool)]
+    assert forward_project(torch.ones(vol_geom.shape), vol_geom, empty).shape == (0, 5, 7)
+    assert torch.count_nonzero(back_project(torch.zeros(0, 5, 7), vol_geom, empty)) == 0
+
+
+@pytest.mark.parametrize(
+    "volume, match",
+    [
+        (torch.ones(8, 9, 11), "shape"),
+        (torch.ones(8, 9, 10, dtype=torch.float64), "float32"),
+        (np.ones((8, 9, 10), dtype=np.float32), "torch.Tensor"),
+    ],
+)
+def test_bad_input_raises_geometry_error(volume, match):
+    vol_geom = VolumeGeometry((8, 9, 10), 1.0)
+    geom = _views(DIRECTIONS[:2], rows=5, cols=7)
+    with pytest.raises(GeometryError, match=match):
+        forward_project(volume, vol_geom, geom)
+    with pytest.raises(GeometryError, match="shape"):
+        back_project(torch.ones(2, 5, 8), vol_geom, geom)
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cpu_and_cuda_agree():
+    vol_geom = VolumeGeometry((20, 24, 28), (1.1, 0.9, 1.0))
+    geom = _views(DIRECTIONS)
+    g = torch.Generator().manual_seed(5)
+    x = torch.rand(vol_geom.shape, generator=g)
+    y = torch.rand((geom.n_views, *geom.det_shape), generator=g)
+    fx = forward_project(x.cuda(), vol_geom, geom)
+    by = back_project(y.cuda(), vol_geom, geom)
+    assert fx.device.type == "cuda" and by.device.type == "cuda"
+    torch.testing.assert_close(fx.cpu(), forward_project(x, vol_geom, geom), rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(by.cpu(), back_project(y, vol_geom, geom), rtol=1e-4, atol=1e-4)
+    assert _adjoint_mismatch_cuda(vol_geom, geom) <= 1e-4
+
+
+def _adjoint_mismatch_cuda(vol_geom, geom):
+    g = torch.Generator(device="cuda").manual_seed(6)
+    x = torch.randn(vol_geom.shape, generator=g, device="cuda")
+    y = torch.randn((geom.n_views, *geom.det_shape), generator=g, device="cuda")
+    lhs = (forward_project(x, vol_geom, geom).double() * y.double()).sum()
+    rhs = (x.double() * back_project(y, vol_geom, geom).double()).sum()
+    return abs(lhs - rhs).item() / abs(lhs).item()
