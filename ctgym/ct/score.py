@@ -4,6 +4,12 @@ A pose's score is the number of detector pixels its view of the segmented volume
 absorbing parts only) touches: the L0 norm of the forward projection of the segmentation with
 the pose's calibrated geometry. It grows with the projected area of the absorbers, so a plate
 seen head-on scores higher than seen edge-on. All poses are projected in one batched call.
+
+Segmentations are sparse, so the volume is first cropped to the smallest box, symmetric about
+the grid centre (so voxel centres stay where they were), that keeps every non-zero voxel and a
+margin of one zero voxel. Joseph's method takes the volume as zero outside its grid with the
+same linear fall-off a zero voxel gives, so the projection is unchanged (up to float32
+summation order) and far fewer slices are sampled.
 """
 
 from __future__ import annotations
@@ -24,7 +30,18 @@ segmented voxel give exact zeros (bilinear weights times zeros); float32 round-o
 weights at a voxel footprint's edge stays around 1e-7 of a voxel, real crossings far above."""
 
 
-def l0_scores(segmented, vol_geom: VolumeGeometry, geom: ConeBeamGeometry) -> np.ndarray:
+def _crop_symmetric(volume: torch.Tensor, vol_geom: VolumeGeometry) -> tuple[torch.Tensor, VolumeGeometry]:
+    """Drop the same number of all-zero slices from both ends of each axis, keeping one zero
+    slice beyond the outermost non-zero voxel (``volume`` has a non-zero voxel)."""
+    nz = torch.nonzero(volume)  # (N, 3) (k, j, i)
+    lo = nz.min(dim=0).values.tolist()
+    hi = nz.max(dim=0).values.tolist()
+    cut = [max(0, min(a, n - 1 - b) - 1) for a, b, n in zip(lo, hi, volume.shape)]
+    cropped = volume[tuple(slice(c, n - c) for c, n in zip(cut, volume.shape))]
+    return cropped.contiguous(), VolumeGeometry(tuple(cropped.shape), vol_geom.voxel_size)
+
+
+def l0_scores(segmented, vol_geom: VolumeGeometry, geom: ConeBeamGeometry, *, crop: bool = True) -> np.ndarray:
     """L0 scores of ``V`` poses: non-zero pixels of the segmentation's projection, per view.
 
     Args:
@@ -32,6 +49,7 @@ def l0_scores(segmented, vol_geom: VolumeGeometry, geom: ConeBeamGeometry) -> np
             is accepted too), zero outside the absorbing parts, on any device.
         vol_geom: its grid.
         geom: the poses' (calibrated) geometries, ``V`` views.
+        crop: project only the symmetric box around the non-zero voxels (same result, faster).
 
     Returns:
         ``(V,)`` int64 pixel counts (0 for every view of an empty segmentation).
@@ -41,9 +59,14 @@ def l0_scores(segmented, vol_geom: VolumeGeometry, geom: ConeBeamGeometry) -> np
         raise GeometryError(f"segmented must be a torch.Tensor or a Segmentation, got {type(segmented).__name__}")
     if not isinstance(geom, ConeBeamGeometry):
         raise GeometryError(f"geom must be a ConeBeamGeometry, got {type(geom).__name__}")
+    if tuple(volume.shape) != vol_geom.shape:
+        raise GeometryError(f"segmented has shape {tuple(volume.shape)}, vol_geom {vol_geom.shape}")
     top = float(volume.detach().abs().max()) if volume.numel() else 0.0
     if top == 0.0:
         return np.zeros(geom.n_views, dtype=np.int64)
     tol = L0_RELATIVE_TOLERANCE * top * min(vol_geom.voxel_size)
-    proj = forward_project(volume.detach(), vol_geom, geom)  # (V, rows, cols)
+    volume = volume.detach()
+    if crop:
+        volume, vol_geom = _crop_symmetric(volume, vol_geom)
+    proj = forward_project(volume, vol_geom, geom)  # (V, rows, cols)
     return (proj.abs() > tol).sum(dim=(1, 2)).cpu().numpy().astype(np.int64)

@@ -74,6 +74,20 @@ def test_batched_equals_per_view_and_empty_is_zero():
     np.testing.assert_array_equal(l0_scores(torch.zeros(vg.shape), vg, geom), np.zeros(5, np.int64))
 
 
+def test_crop_gives_the_same_projection_counts():
+    vg = VolumeGeometry((40, 36, 33), (2.5, 2.0, 3.0))  # odd and even axes, anisotropic voxels
+    vol = torch.zeros(vg.shape)
+    vol[30:33, 20:22, 5:12] = 0.7  # off-centre: the symmetric crop keeps the far side
+    vol[12, 30, 20] = 0.2
+    geom = _geometry(np.random.default_rng(1).normal(size=(6, 3)))
+    a = l0_scores(vol, vg, geom, crop=True)
+    b = l0_scores(vol, vg, geom, crop=False)
+    np.testing.assert_array_equal(a, b)
+    assert a.min() > 0
+    with pytest.raises(ValueError, match="shape"):
+        l0_scores(vol[1:], vg, geom)
+
+
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_matches_cpu():
