@@ -1,0 +1,38 @@
+"""Samples: analytic primitives, the material table, the holder, the paper's samples.
+
+``get_sample("paper-1")`` returns a frozen ``Sample``; ``Sample.labels(vol_geom)`` voxelises
+it at any grid. See ``sample.py`` for the type, ``holder.py`` for the holder and its
+calibration spheres, ``paper.py`` for the paper's samples 1 and 2.
+"""
+
+from ctgym.samples.catalog import get_sample, list_samples
+from ctgym.samples.holder import GRIP_Z_MM, HOLDER_TOP_Z_MM, Holder, standard_holder
+from ctgym.samples.materials import MATERIALS, Material, get_material, list_materials, mu_per_mm
+from ctgym.samples.paper import paper_sample_1, paper_sample_2
+from ctgym.samples.sample import MAX_RADIUS_MM, Part, Sample
+from ctgym.samples.shapes import Box, Cylinder, MeshShape, Shape, Sphere, VoxelShape
+
+__all__ = [
+    "GRIP_Z_MM",
+    "HOLDER_TOP_Z_MM",
+    "MATERIALS",
+    "MAX_RADIUS_MM",
+    "Box",
+    "Cylinder",
+    "Holder",
+    "Material",
+    "MeshShape",
+    "Part",
+    "Sample",
+    "Shape",
+    "Sphere",
+    "VoxelShape",
+    "get_material",
+    "get_sample",
+    "list_materials",
+    "list_samples",
+    "mu_per_mm",
+    "paper_sample_1",
+    "paper_sample_2",
+    "standard_holder",
+]
