@@ -130,6 +130,10 @@ class SphereConfig(_Section):
     unreachable: Literal["zero", "positive"] = Field(
         "zero", description="dense pixels under an unreachable coarse pixel: weight 0 (paper) or a positive score"
     )
+    segment_min_fraction: float = Field(
+        5e-6, gt=0, le=1, description="fraction of voxels a segmentation threshold must reach (paper: 0.0005 %)"
+    )
+    segment_thresholds: int = Field(64, ge=2, le=4096, description="thresholds tried from upper to lower limit")
 
     @model_validator(mode="after")
     def _check(self):
