@@ -59,6 +59,19 @@ def test_plate_scores_higher_head_on_than_edge_on():
     assert 450 < head_on < 900
 
 
+def test_paper_sample_1_segmented_plate_head_on_scores_highest():
+    from ctgym.ct.segment import segment
+    from ctgym.samples import get_sample, mu_per_mm
+
+    sample = get_sample("paper-1")
+    vg = VolumeGeometry.cube(32, 100.0)
+    table = np.array([0.0 if m == "air" else float(mu_per_mm(m, 45.0)) for m in sample.materials], np.float32)
+    seg = segment(torch.from_numpy(table[sample.labels(vg)]), sample, vg)
+    # the plate's normal is x: head-on along x, edge-on along y (4 x 50 mm) and z (4 x 30 mm)
+    head_on, edge_y, edge_z = l0_scores(seg, vg, _geometry([[1, 0, 0], [0, 1, 0], [0, 0, 1]]))
+    assert head_on > 3 * max(edge_y, edge_z) and min(edge_y, edge_z) > 0
+
+
 def test_batched_equals_per_view_and_empty_is_zero():
     vg = VolumeGeometry.cube(24, 100.0)
     rng = np.random.default_rng(0)

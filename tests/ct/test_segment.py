@@ -129,3 +129,59 @@ def test_cuda_matches_cpu():
     gpu = segment(torch.from_numpy(vol).cuda(), PH, VG)
     assert gpu.volume.is_cuda and gpu.threshold == pytest.approx(cpu.threshold)
     assert torch.equal(gpu.volume.cpu(), cpu.volume)
+
+
+# ---- the paper's sample 1 ---------------------------------------------------------------------
+def _mu_volume(sample, vg: VolumeGeometry, energy_kev: float = 45.0) -> np.ndarray:
+    """``(nz, ny, nx)`` float32 attenuation of each voxel's material at one energy, 1/mm."""
+    from ctgym.samples import mu_per_mm
+
+    table = np.array([0.0 if m == "air" else float(mu_per_mm(m, energy_kev)) for m in sample.materials])
+    return table[sample.labels(vg)].astype(np.float32)
+
+
+def _blur(vol: np.ndarray, passes: int = 2) -> np.ndarray:
+    """Separable [1, 2, 1] / 4 smoothing along each axis: the partial volume of a coarse recon."""
+    out = vol.astype(np.float64)
+    for _ in range(passes):
+        for ax in range(3):
+            out = 0.5 * out + 0.25 * (np.roll(out, 1, ax) + np.roll(out, -1, ax))
+    return out.astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def paper1():
+    from ctgym.samples import get_sample
+
+    return get_sample("paper-1")
+
+
+def test_paper_sample_1_ground_truth_segments_the_plate_not_the_holder(paper1):
+    vol = _mu_volume(paper1, VG)
+    seg = segment(torch.from_numpy(vol), paper1, VG)
+    got = seg.volume.numpy() != 0
+    plate = paper1.absorber_mask(VG)
+    holder = paper1.holder_mask(VG)
+    assert seg.n_voxels == got.sum() > 0
+    assert not (got & holder).any()
+    assert not (got & ~plate).any()  # nothing but the plate: the PMMA objects stay below
+    # the plate stands on the holder: only its bottom layer touches the one-voxel blackout
+    assert got.sum() >= 0.8 * plate.sum()
+    assert seg.holder_value < seg.threshold < seg.upper
+
+
+def test_paper_sample_1_blurred_reconstruction_segments_the_plate_not_the_holder(paper1):
+    # a coarse reconstruction's partial volume and noise: the one-voxel plate drops to about half
+    rng = np.random.default_rng(0)
+    vol = torch.from_numpy(_blur(_mu_volume(paper1, VG)) + rng.normal(0, 0.002, VG.shape).astype(np.float32))
+    plate = paper1.absorber_mask(VG)
+    holder = paper1.holder_mask(VG)
+    # the paper's 0.0005 % is a single voxel of 32^3: the brightest plate voxels
+    seg = segment(vol, paper1, VG)
+    got = seg.volume.numpy() != 0
+    assert 1 <= seg.n_voxels and not (got & ~plate).any()
+    # asking for 0.2 % (66 voxels) lowers the threshold into the plate, still not into the holder
+    seg = segment(vol, paper1, VG, min_fraction=2e-3)
+    got = seg.volume.numpy() != 0
+    assert seg.n_voxels >= 66 and (got & plate).sum() >= 0.95 * seg.n_voxels
+    assert not (got & holder).any()
