@@ -87,3 +87,43 @@ def test_constructor_checks():
         InversePowerSampler(r_deg=float("nan"))
     with pytest.raises(TypeError, match="rng"):
         InversePowerSampler(rng="seed")
+
+
+def test_paper_sample_1_scout_scores_steer_the_sampler_off_the_plate_normal():
+    """Scout scores of paper sample 1 (ground-truth segmentation, L0 per coarse direction),
+    transferred to the dense sphere: with s = 20 the draws avoid looking at the plate head-on."""
+    import torch
+
+    from ctgym.config import load_config
+    from ctgym.ct.score import l0_scores
+    from ctgym.ct.segment import segment
+    from ctgym.geometry import VolumeGeometry, rotation_from_direction
+    from ctgym.samples import get_sample, mu_per_mm
+
+    sample = get_sample("paper-1")
+    vg = VolumeGeometry.cube(32, 100.0)
+    table = np.array([0.0 if m == "air" else float(mu_per_mm(m, 45.0)) for m in sample.materials], np.float32)
+    seg = segment(torch.from_numpy(table[sample.labels(vg)]), sample, vg)
+    coarse = ScoreMap(3)
+    dirs = coarse.directions()
+    scanner = load_config("fast").scanner.setup()
+    geom = scanner.geometry(np.stack([rotation_from_direction(d) for d in dirs]), np.zeros((coarse.npix, 3)))
+    scores = l0_scores(seg, vg, geom)
+    for p in range(coarse.npix):
+        coarse.set_outcome(p, Outcome.ACQUIRED)
+    coarse.set_scores(np.arange(coarse.npix), scores)
+    # the plate's normal is x: the coarse scores fall with |d_x|
+    assert np.corrcoef(np.abs(dirs[:, 0]), scores)[0, 1] > 0.8
+
+    dense = ScoreMap.from_coarse(coarse, 8)
+    sampler = InversePowerSampler(r_deg=10, s=20, rng=3)
+    picked = []
+    for _ in range(40):
+        a, _ = sampler.predict(_observation(dense))
+        x = float(scores[coarse.pixel_of(dense.direction(a))])  # a stand-in for the new measurement
+        dense.set_outcome(a, Outcome.ACQUIRED)
+        dense.set_scores([a], [x])
+        dense.disc_update(a, x, np.radians(sampler.r_deg))
+        picked.append(a)
+    # uniform directions have mean |d_x| = 0.5; the sampler keeps well away from head-on
+    assert np.abs(dense.direction(picked)[:, 0]).mean() < 0.3
