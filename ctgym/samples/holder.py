@@ -13,15 +13,16 @@ mm, ``z`` up, origin at the isocentre):
   leaves the 100 mm reconstruction cube at ``z = -50``; like the rod of a real holder, it is
   truncated by the field of view and is excluded from ``bounding_radius_mm``.
 * **Calibration spheres**: 8 aluminium balls of radius 2.5 mm embedded in the disc, on two
-  rings at different heights and radii with irregular azimuths, so that they are not coplanar
-  and no two views look alike: 4 at ``z = -21.5`` on radius 26 mm (azimuths 8, 97, 183,
-  262 deg) and 4 at ``z = -30.5`` on radius 20 mm (azimuths 47, 151, 229, 318 deg).
+  rings at different heights and radii with irregular azimuths and every sphere at its own
+  height, so that no four of them are coplanar and no two views look alike: on radius 26 mm
+  at azimuths 8, 97, 183, 262 deg and ``z`` -20.8, -22.6, -21.6, -23.4; on radius 20 mm at
+  azimuths 47, 151, 229, 318 deg and ``z`` -29.2, -31.4, -30.2, -28.6.
 
   Size: a 5 mm ball casts a shadow of about 20 mm on the detector at the 4x magnification
   (sdd 1200 / sod 300), i.e. about 12 raw pixels of 1.69 mm (where calibration works) and 3
   binned pixels of 6.75 mm of the ``fast`` scale, so it stays visible after binning. Through
   its centre it attenuates like 5 mm of aluminium (about 45 % at 45 keV). All spheres lie
-  within 37 mm of the isocentre, well inside the 53 mm field of view, and below the top face,
+  within 40 mm of the isocentre, well inside the 53 mm field of view, and below the top face,
   so they never touch a sample.
 """
 
@@ -47,9 +48,9 @@ _DISC_RADIUS_MM = 30.0
 _DISC_BOTTOM_Z_MM = -34.0
 _STEM_RADIUS_MM = 5.0
 _SPHERE_RADIUS_MM = 2.5
-_RINGS = (  # (z mm, ring radius mm, azimuths deg)
-    (-21.5, 26.0, (8.0, 97.0, 183.0, 262.0)),
-    (-30.5, 20.0, (47.0, 151.0, 229.0, 318.0)),
+_RINGS = (  # (ring radius mm, ((azimuth deg, z mm), ...))
+    (26.0, ((8.0, -20.8), (97.0, -22.6), (183.0, -21.6), (262.0, -23.4))),
+    (20.0, ((47.0, -29.2), (151.0, -31.4), (229.0, -30.2), (318.0, -28.6))),
 )
 
 
@@ -98,8 +99,9 @@ def standard_holder() -> Holder:
     disc_len = HOLDER_TOP_Z_MM - _DISC_BOTTOM_Z_MM
     stem_len = _DISC_BOTTOM_Z_MM - GRIP_Z_MM
     centres = []
-    for z, radius, azimuths in _RINGS:
-        for az in np.radians(azimuths):
+    for radius, spheres in _RINGS:
+        for az_deg, z in spheres:
+            az = np.radians(az_deg)
             centres.append((float(radius * np.cos(az)), float(radius * np.sin(az)), float(z)))
     parts = (
         Part(Cylinder((0.0, 0.0, _DISC_BOTTOM_Z_MM + disc_len / 2), _DISC_RADIUS_MM, disc_len), "pom", "holder"),

@@ -293,6 +293,17 @@ class Sample:
         _GRID_CACHE.put(cache_key, (labels, roles))
         return labels, roles
 
+    def labels_at(self, points) -> np.ndarray:
+        """``uint8 (N,)``: the material label at each of ``(N, 3)`` points ``(x, y, z)`` mm."""
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        out = np.zeros(len(pts), dtype=np.uint8)
+        for part in self.all_parts:
+            lo, hi = part.shape.bounds()
+            near = np.nonzero(np.all((pts >= lo) & (pts <= hi), axis=1))[0]
+            if near.size:
+                out[near[part.shape.contains(pts[near])]] = self._label_of[part.material]
+        return out
+
     def labels(self, vol_geom: VolumeGeometry) -> np.ndarray:
         """``uint8 (nz, ny, nx)``: the material label of each voxel centre (read-only, cached)."""
         return self._rasterise(vol_geom)[0]
