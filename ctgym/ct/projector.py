@@ -56,42 +56,64 @@ _OUTSIDE = 4.0
 
 
 def default_max_samples(device: torch.device | str) -> int:
-    """Default bound on (slice, ray) sample points per chunk: 2^22 on CPU, 2^26 on CUDA.
+    """Default bound on (slice, ray) sample points per ``grid_sample`` call: 2^22 on CPU, 2^26 on CUDA.
 
-    A chunk holds its sampling grid (8 bytes a point) and the samples (4 bytes a point), so
+    A call holds its sampling grid (8 bytes a point) and the samples (4 bytes a point), so
     the bounds are about 50 MB and 800 MB of working memory.
     """
     return 1 << 26 if torch.device(device).type == "cuda" else 1 << 22
 
 
+# Rays planned together (one block of whole views), and the plan sizes kept for reuse.
+_BLOCK_RAYS = {"cpu": 1 << 20, "cuda": 1 << 23}
+_PLAN_CACHE_BYTES = {"cpu": 512 << 20, "cuda": 4 << 30}
+# Per-ray plan storage: flat index (8), base (8), slope (8), step (4) bytes.
+_PLAN_BYTES_PER_RAY = 28
+# Rays are bucketed by their first and last slice in the volume, each in this many bins.
+_N_BINS = 4
+_EPS = 1e-3  # slices; ranges are widened by this much (samples beyond them are zero anyway)
+
+
 @dataclass(frozen=True)
-class _AxisGroup:
-    """The rays of one dominant axis: indices into the flat ``V*rows*cols`` rays, and the
-    in-slice grid ``g(k) = base + k * slope`` (normalised ``grid_sample`` coordinates,
-    ``(R, 2)`` as (W, H)), the ray length per slice ``step`` (mm, ``(R,)``), and, only where
-    some ray ends inside the slab, its first and last slice ``k_range`` (``(R, 2)``)."""
+class _Chunk:
+    """Rays of one dominant axis that meet the same run of slices ``k0 .. k0 + n_k - 1``.
+
+    The in-slice point of ray ``r`` in slice ``k0 + j`` is ``base[r] + j * slope[r]``
+    (normalised ``grid_sample`` coordinates, (W, H)); ``step`` is the ray's length between
+    two slice planes (mm). ``t_range`` is set only where some ray's source or pixel lies inside
+    the slab: the slices (relative to ``k0``) between source and pixel, others are masked.
+    """
 
     axis: int
-    n_slices: int
-    rays: torch.Tensor  # (R,) int64
+    k0: int
+    n_k: int
+    rays: torch.Tensor  # (R,) int64 flat indices into (V * rows * cols)
     base: torch.Tensor  # (R, 2) float32
     slope: torch.Tensor  # (R, 2) float32
     step: torch.Tensor  # (R,) float32
-    k_range: torch.Tensor | None  # (R, 2) float32 or None
+    t_range: torch.Tensor | None  # (R, 2) float32
 
 
 class Projector:
     """The operator ``A`` of one volume geometry and one cone-beam geometry on one device.
 
-    Build it once and call :meth:`forward` / :meth:`adjoint` many times; the per-ray set-up
-    (dominant axes and sampling lines) is computed here, the sampling grids chunk by chunk.
+    Build it once and call :meth:`forward` / :meth:`adjoint` many times. The per-ray set-up
+    (dominant axis, sampling line, the run of slices the ray meets inside the volume) is
+    computed for blocks of whole views and kept when it fits ``_PLAN_CACHE_BYTES``;
+    ``cache_grids=True`` keeps the sampling grids as well (8 bytes per sample point; about
+    20 % faster on CPU when the memory is there).
+
+    Rays are bucketed by the first and last slice they meet inside the volume, so that each
+    ``grid_sample`` call only visits the slices its rays cross (about three quarters of all
+    slice-ray pairs for a cube seen from oblique directions). Rays that miss the volume give 0.
 
     Args:
         vol_geom: the voxel grid, volumes ``(nz, ny, nx)``.
         geom: ``V`` cone-beam views, projections ``(V, rows, cols)``.
         device: torch device of the operator; inputs must be on it.
-        max_samples: bound on (slice, ray) points per chunk; default
+        max_samples: bound on (slice, ray) points per ``grid_sample`` call; default
             :func:`default_max_samples`.
+        cache_grids: keep the sampling grids between calls.
     """
 
     def __init__(
@@ -100,6 +122,7 @@ class Projector:
         geom: ConeBeamGeometry,
         device: torch.device | str = "cpu",
         max_samples: int | None = None,
+        cache_grids: bool = False,
     ):
         if not isinstance(vol_geom, VolumeGeometry):
             raise GeometryError(f"vol_geom must be a VolumeGeometry, got {type(vol_geom).__name__}")
@@ -108,85 +131,132 @@ class Projector:
         self.vol_geom = vol_geom
         self.geom = geom
         self.device = torch.device(device)
+        kind = "cuda" if self.device.type == "cuda" else "cpu"
         self.max_samples = int(max_samples) if max_samples is not None else default_max_samples(self.device)
         if self.max_samples < 1:
             raise GeometryError(f"max_samples must be >= 1, got {max_samples!r}")
         self.proj_shape = (geom.n_views, *geom.det_shape)
-        self.groups = self._plan()
+        rows, cols = geom.det_shape
+        self._views_per_block = max(1, _BLOCK_RAYS[kind] // (rows * cols))
+        self._blocks = [(lo, min(geom.n_views, lo + self._views_per_block))
+                        for lo in range(0, geom.n_views, self._views_per_block)]
+        n_rays = geom.n_views * rows * cols
+        self._plans: list[list[_Chunk]] | None = None
+        self._grids: list[list[torch.Tensor]] | None = None
+        if cache_grids or n_rays * _PLAN_BYTES_PER_RAY <= _PLAN_CACHE_BYTES[kind]:
+            self._plans = [self._plan_block(lo, hi) for lo, hi in self._blocks]
+        if cache_grids:
+            self._grids = [[self._grid(c) for c in plan] for plan in self._plans]
 
     # ------------------------------------------------------------------ set-up
 
-    def _plan(self) -> list[_AxisGroup]:
-        g, vg = self.geom, self.vol_geom
-        rows, cols = g.det_shape
-        cc = np.arange(cols) - (cols - 1) / 2.0
-        rr = np.arange(rows) - (rows - 1) / 2.0
-        # (V, rows, cols, 3) pixel centres, float64.
-        pix = (
-            g.det[:, None, None, :]
-            + cc[None, None, :, None] * g.u[:, None, None, :]
-            + rr[None, :, None, None] * g.v[:, None, None, :]
-        )
-        src = np.broadcast_to(g.src[:, None, None, :], pix.shape).reshape(-1, 3)  # (N, 3)
-        d = pix.reshape(-1, 3) - src  # (N, 3)
-        if np.any(np.all(d == 0, axis=1)):
-            raise GeometryError("a detector pixel centre coincides with its source")
-        delta = np.array([vg.voxel_size[_ZYX[i]] for i in range(3)])  # (dx, dy, dz) mm
-        n_vox = np.array([vg.shape[_ZYX[i]] for i in range(3)])  # (nx, ny, nz)
-        half = n_vox * delta / 2.0  # half extents, mm
-        dominant = np.argmax(np.abs(d) / delta, axis=1)  # (N,)
-        length = np.linalg.norm(d, axis=1)  # (N,)
+    @property
+    def chunks(self) -> list[_Chunk]:
+        """All chunks of the plan (computed now if not kept)."""
+        plans = self._plans if self._plans is not None else [self._plan_block(lo, hi) for lo, hi in self._blocks]
+        return [c for plan in plans for c in plan]
 
-        groups = []
+    def _plan_block(self, v_lo: int, v_hi: int) -> list[_Chunk]:
+        """Plan the rays of views ``v_lo .. v_hi - 1`` (float64 on the device, stored float32)."""
+        g, vg, dev = self.geom, self.vol_geom, self.device
+        f64 = {"dtype": torch.float64, "device": dev}
+        rows, cols = g.det_shape
+        src, det, u, v = (torch.tensor(getattr(g, n)[v_lo:v_hi], **f64)
+                          for n in ("src", "det", "u", "v"))
+        cc = torch.arange(cols, **f64) - (cols - 1) / 2.0
+        rr = torch.arange(rows, **f64) - (rows - 1) / 2.0
+        # (B, rows, cols, 3) pixel centres minus the source: the ray directions.
+        d = (det - src)[:, None, None, :] + cc[None, None, :, None] * u[:, None, None, :] \
+            + rr[None, :, None, None] * v[:, None, None, :]
+        d = d.reshape(-1, 3)  # (N, 3)
+        n_pix = rows * cols
+        view = torch.arange(v_hi - v_lo, device=dev).repeat_interleave(n_pix)  # (N,)
+        if bool((d == 0).all(dim=1).any()):
+            raise GeometryError("a detector pixel centre coincides with its source")
+        delta = torch.tensor([vg.voxel_size[_ZYX[i]] for i in range(3)], **f64)  # (dx, dy, dz) mm
+        n_vox = [vg.shape[_ZYX[i]] for i in range(3)]  # (nx, ny, nz)
+        half = torch.tensor(n_vox, **f64) * delta / 2.0  # half extents, mm
+        dominant = torch.argmax(d.abs() / delta, dim=1)  # (N,)
+        first_ray = v_lo * n_pix
+
+        chunks: list[_Chunk] = []
         for a in (2, 1, 0):
-            idx = np.flatnonzero(dominant == a)
-            if idx.size == 0:
+            idx = torch.nonzero(dominant == a).view(-1)
+            if idx.numel() == 0:
                 continue
             _, ih, iw = _AXIS_LAYOUT[a]
-            s, da = src[idx], d[idx]
-            n_a, delta_a = n_vox[a], delta[a]
+            s, da = src[view[idx]], d[idx]  # (R, 3)
+            n_a, delta_a = n_vox[a], float(delta[a])
             c0 = -(n_a - 1) / 2.0 * delta_a  # position of slice 0 along a, mm
             inv = 1.0 / da[:, a]
-            # Slice k: t_k = (c0 + k delta_a - s_a) / d_a; point = s + t_k d.
+            # Slice k: t_k = (c0 + k delta_a - s_a) / d_a, point = s + t_k d (t = 0 source, 1 pixel).
             t0 = (c0 - s[:, a]) * inv
             dt = delta_a * inv
-            base = np.stack([(s[:, iw] + t0 * da[:, iw]) / half[iw], (s[:, ih] + t0 * da[:, ih]) / half[ih]], 1)
-            slope = np.stack([dt * da[:, iw] / half[iw], dt * da[:, ih] / half[ih]], 1)
-            step = delta_a * length[idx] * np.abs(inv)
-            # Slices with 0 <= t_k <= 1 lie between source and pixel.
-            k_a = (0.0 - t0) / dt
-            k_b = (1.0 - t0) / dt
-            k_lo, k_hi = np.minimum(k_a, k_b), np.maximum(k_a, k_b)
-            k_range = None
-            if np.any(k_lo > 0) or np.any(k_hi < n_a - 1):
-                k_range = torch.as_tensor(np.stack([k_lo, k_hi], 1), dtype=torch.float32, device=self.device)
-            groups.append(
-                _AxisGroup(
-                    axis=int(a),
-                    n_slices=int(n_a),
-                    rays=torch.as_tensor(idx, dtype=torch.int64, device=self.device),
-                    base=torch.as_tensor(base, dtype=torch.float32, device=self.device),
-                    slope=torch.as_tensor(slope, dtype=torch.float32, device=self.device),
-                    step=torch.as_tensor(step, dtype=torch.float32, device=self.device),
-                    k_range=k_range,
-                )
-            )
-        return groups
+            wh = [iw, ih]
+            base = torch.stack([(s[:, i] + t0 * da[:, i]) / half[i] for i in wh], 1)  # (R, 2)
+            slope = torch.stack([dt * da[:, i] / half[i] for i in wh], 1)  # (R, 2)
+            step = delta_a * torch.linalg.vector_norm(da, dim=1) * inv.abs()  # (R,)
+            # Slices where the point is inside the support (-1 - 1/n, 1 + 1/n) of both in-slice axes.
+            lo = torch.zeros_like(t0)
+            hi = torch.full_like(t0, n_a - 1.0)
+            for col, i in enumerate(wh):
+                lim = 1.0 + 1.0 / n_vox[i]
+                b, sl = base[:, col], slope[:, col]
+                flat = sl == 0
+                safe = torch.where(flat, torch.ones_like(sl), sl)
+                k1, k2 = (-lim - b) / safe, (lim - b) / safe
+                inside = b.abs() < lim
+                big = torch.full_like(b, float(n_a) + 1.0)
+                lo = torch.maximum(lo, torch.where(flat, torch.where(inside, -big, big), torch.minimum(k1, k2)))
+                hi = torch.minimum(hi, torch.where(flat, torch.where(inside, big, -big), torch.maximum(k1, k2)))
+            # Slices between source (t = 0) and pixel (t = 1).
+            ka, kb = -t0 / dt, (1.0 - t0) / dt
+            t_lo, t_hi = torch.minimum(ka, kb), torch.maximum(ka, kb)
+            needs_mask = (t_lo > lo - _EPS) | (t_hi < hi + _EPS)
+            k_in = torch.ceil(torch.maximum(lo, t_lo) - _EPS).clamp_min(0)
+            k_out = torch.floor(torch.minimum(hi, t_hi) + _EPS).clamp_max(n_a - 1)
+            keep = torch.nonzero(k_in <= k_out).view(-1)
+            if keep.numel() == 0:
+                continue
+            width = n_a / _N_BINS
+            bucket = torch.floor(k_in[keep] / width) * _N_BINS + torch.floor(k_out[keep] / width)
+            bucket, order = torch.sort(bucket, stable=True)
+            keep = keep[order]
+            _, counts = torch.unique_consecutive(bucket, return_counts=True)
+            for sel in torch.split(keep, counts.tolist()):
+                k0 = int(k_in[sel].min())
+                n_k = int(k_out[sel].max()) - k0 + 1
+                per = max(1, self.max_samples // n_k)
+                for part in torch.split(sel, per):
+                    mask = bool(needs_mask[part].any())
+                    chunks.append(_Chunk(
+                        axis=int(a),
+                        k0=k0,
+                        n_k=n_k,
+                        rays=idx[part] + first_ray,
+                        base=(base[part] + k0 * slope[part]).float(),
+                        slope=slope[part].float(),
+                        step=step[part].float(),
+                        t_range=torch.stack([t_lo[part], t_hi[part]], 1).sub(k0).float() if mask else None,
+                    ))
+        return chunks
 
-    def _chunks(self, group: _AxisGroup):
-        """Yield ``(ray slice, grid (n_a, R, 1, 2))`` for the chunks of one group."""
-        n = group.rays.numel()
-        per = max(1, self.max_samples // group.n_slices)
-        k = torch.arange(group.n_slices, dtype=torch.float32, device=self.device)  # (n_a,)
-        for lo in range(0, n, per):
-            sl = slice(lo, min(n, lo + per))
-            # (n_a, R, 2) in-slice points of every ray in every slice.
-            grid = torch.addcmul(group.base[sl].unsqueeze(0), k[:, None, None], group.slope[sl].unsqueeze(0))
-            if group.k_range is not None:
-                kr = group.k_range[sl]
-                outside = (k[:, None] < kr[None, :, 0] - 1e-4) | (k[:, None] > kr[None, :, 1] + 1e-4)  # (n_a, R)
-                grid = grid.masked_fill(outside.unsqueeze(-1), _OUTSIDE)
-            yield sl, grid.unsqueeze(2)  # (n_a, R, 1, 2)
+    def _grid(self, chunk: _Chunk) -> torch.Tensor:
+        """The sampling grid of a chunk, ``(n_k, R, 1, 2)`` float32."""
+        j = torch.arange(chunk.n_k, dtype=torch.float32, device=self.device)  # (n_k,)
+        grid = torch.addcmul(chunk.base.unsqueeze(0), j[:, None, None], chunk.slope.unsqueeze(0))  # (n_k, R, 2)
+        if chunk.t_range is not None:
+            tr = chunk.t_range
+            outside = (j[:, None] < tr[None, :, 0] - 1e-4) | (j[:, None] > tr[None, :, 1] + 1e-4)  # (n_k, R)
+            grid = grid.masked_fill(outside.unsqueeze(-1), _OUTSIDE)
+        return grid.unsqueeze(2)
+
+    def _iter_chunks(self):
+        """Yield ``(chunk, grid)`` over the whole plan, from the caches where kept."""
+        for b, (lo, hi) in enumerate(self._blocks):
+            plan = self._plans[b] if self._plans is not None else self._plan_block(lo, hi)
+            for c, chunk in enumerate(plan):
+                yield chunk, (self._grids[b][c] if self._grids is not None else self._grid(chunk))
 
     # ------------------------------------------------------------------ operators
 
@@ -205,36 +275,38 @@ class Projector:
         self._check(volume, self.vol_geom.shape, "volume")
         out = torch.zeros(int(np.prod(self.proj_shape)), dtype=torch.float32, device=volume.device)  # (V*rows*cols,)
         with torch.no_grad():
-            for group in self.groups:
-                perm, _, _ = _AXIS_LAYOUT[group.axis]
-                slices = volume.permute(perm).contiguous().unsqueeze(1)  # (n_a, 1, H, W)
-                for sl, grid in self._chunks(group):
-                    samples = F.grid_sample(slices, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-                    # (n_a, 1, R, 1) -> (R,)
-                    out[group.rays[sl]] = samples.sum(dim=0).view(-1) * group.step[sl]
+            slices: dict[int, torch.Tensor] = {}
+            for chunk, grid in self._iter_chunks():
+                if chunk.axis not in slices:  # (n_a, 1, H, W), the slices along the dominant axis
+                    slices[chunk.axis] = volume.permute(_AXIS_LAYOUT[chunk.axis][0]).contiguous().unsqueeze(1)
+                vol_k = slices[chunk.axis][chunk.k0:chunk.k0 + chunk.n_k]  # (n_k, 1, H, W)
+                samples = F.grid_sample(vol_k, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+                # (n_k, 1, R, 1) -> (R,)
+                out[chunk.rays] = samples.sum(dim=0).view(-1) * chunk.step
         return out.view(self.proj_shape)
 
     def adjoint(self, projections: torch.Tensor) -> torch.Tensor:
         """The exact transpose ``A^T y``: ``(V, rows, cols)`` float32 -> ``(nz, ny, nx)`` float32."""
         self._check(projections, self.proj_shape, "projections")
         flat = projections.reshape(-1)
-        out = torch.zeros(self.vol_geom.shape, dtype=torch.float32, device=projections.device)  # (nz, ny, nx)
+        acc: dict[int, torch.Tensor] = {}
+        zero = torch.zeros((), dtype=torch.float32, device=projections.device)
         with torch.no_grad():
-            for group in self.groups:
-                perm, _, _ = _AXIS_LAYOUT[group.axis]
+            for chunk, grid in self._iter_chunks():
+                perm, _, _ = _AXIS_LAYOUT[chunk.axis]
                 shape_a = tuple(self.vol_geom.shape[i] for i in perm)  # (n_a, H, W)
-                dummy = torch.zeros((), dtype=torch.float32, device=out.device).expand(shape_a[0], 1, *shape_a[1:])
-                acc = None
-                for sl, grid in self._chunks(group):
-                    weights = flat[group.rays[sl]] * group.step[sl]  # (R,)
-                    grad_out = weights.view(1, 1, -1, 1).expand(group.n_slices, 1, weights.numel(), 1)
-                    # Transpose of grid_sample w.r.t. its input (bilinear=0, zeros=0, align_corners=False).
-                    grad_in, _ = torch.ops.aten.grid_sampler_2d_backward(
-                        grad_out, dummy, grid, 0, 0, False, [True, False]
-                    )
-                    acc = grad_in if acc is None else acc.add_(grad_in)
-                if acc is not None:
-                    out += acc.squeeze(1).permute(_AXIS_UNPERMUTE[group.axis])
+                if chunk.axis not in acc:
+                    acc[chunk.axis] = torch.zeros((shape_a[0], 1, *shape_a[1:]), dtype=torch.float32,
+                                                  device=projections.device)
+                weights = flat[chunk.rays] * chunk.step  # (R,)
+                grad_out = weights.view(1, 1, -1, 1).expand(chunk.n_k, 1, weights.numel(), 1)
+                dummy = zero.expand(chunk.n_k, 1, *shape_a[1:])
+                # Transpose of grid_sample w.r.t. its input (bilinear=0, zeros=0, align_corners=False).
+                grad_in, _ = torch.ops.aten.grid_sampler_2d_backward(grad_out, dummy, grid, 0, 0, False, [True, False])
+                acc[chunk.axis][chunk.k0:chunk.k0 + chunk.n_k] += grad_in
+            out = torch.zeros(self.vol_geom.shape, dtype=torch.float32, device=projections.device)  # (nz, ny, nx)
+            for a, vol_a in acc.items():
+                out += vol_a.squeeze(1).permute(_AXIS_UNPERMUTE[a])
         return out
 
     __call__ = forward

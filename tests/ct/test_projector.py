@@ -47,7 +47,7 @@ def _adjoint_mismatch(vol_geom, geom, seed=0):
 )
 def test_adjoint_matches_inner_products(vol_geom):
     geom = _views(DIRECTIONS)
-    axes = {g.axis for g in Projector(vol_geom, geom).groups}
+    axes = {c.axis for c in Projector(vol_geom, geom).chunks}
     assert axes == {0, 1, 2}, "the test must exercise all three dominant axes"
     assert _adjoint_mismatch(vol_geom, geom) <= 1e-4
 
@@ -56,7 +56,7 @@ def test_adjoint_with_truncated_rays():
     """A source inside the volume's slab: the slice cut-off must be transposed as well."""
     vol_geom = VolumeGeometry((16, 16, 16), 2.0)
     geom = _views(DIRECTIONS[:4], sod=20.0, sdd=60.0, pixel=3.0)
-    assert any(g.k_range is not None for g in Projector(vol_geom, geom).groups)
+    assert any(c.t_range is not None for c in Projector(vol_geom, geom).chunks)
     assert _adjoint_mismatch(vol_geom, geom, seed=1) <= 1e-4
 
 
@@ -161,6 +161,33 @@ def test_chunking_does_not_change_the_result():
     torch.testing.assert_close(tiny.forward(x), whole.forward(x))
     torch.testing.assert_close(tiny.adjoint(y), whole.adjoint(y), rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(forward_project(x, vol_geom, geom), whole.forward(x))
+
+
+def test_uncached_multi_block_plan_gives_the_same_operator(monkeypatch):
+    """Views planned in several blocks, re-planned on every call, or with kept grids: one operator."""
+    from ctgym.ct import projector
+
+    vol_geom = VolumeGeometry((18, 20, 22), 1.0)
+    geom = _views(DIRECTIONS)
+    g = torch.Generator().manual_seed(7)
+    x = torch.rand(vol_geom.shape, generator=g)
+    y = torch.rand((geom.n_views, *geom.det_shape), generator=g)
+    whole, kept = Projector(vol_geom, geom), Projector(vol_geom, geom, cache_grids=True)
+    monkeypatch.setitem(projector._BLOCK_RAYS, "cpu", 2 * 24 * 30)
+    monkeypatch.setitem(projector._PLAN_CACHE_BYTES, "cpu", 0)
+    blocks = Projector(vol_geom, geom)
+    assert blocks._plans is None and len(blocks._blocks) == 4
+    for op in (blocks, kept):
+        torch.testing.assert_close(op.forward(x), whole.forward(x))
+        torch.testing.assert_close(op.adjoint(y), whole.adjoint(y), rtol=1e-5, atol=1e-5)
+
+
+def test_rays_missing_the_volume_give_zero():
+    vol_geom = VolumeGeometry((10, 10, 10), 1.0)
+    geom = _ray((-100.0, 30.0, 0.0), (0.0, 30.0, 0.0), n_ray_px=3)
+    assert Projector(vol_geom, geom).chunks == []
+    assert torch.count_nonzero(forward_project(torch.ones(vol_geom.shape), vol_geom, geom)) == 0
+    assert torch.count_nonzero(back_project(torch.ones(1, 3, 3), vol_geom, geom)) == 0
 
 
 def test_views_are_independent():
