@@ -84,13 +84,19 @@ def _dilate(mask: torch.Tensor) -> torch.Tensor:
 
 
 def _ball_mask(vol_geom: VolumeGeometry, centres_mm: np.ndarray, radius_mm: float) -> np.ndarray:
-    """``(nz, ny, nx)`` bool: voxel centres within ``radius_mm`` of any centre ``(S, 3)`` (x, y, z)."""
-    z, y, x = (vol_geom.axis_mm(a) for a in ("z", "y", "x"))
+    """``(nz, ny, nx)`` bool: voxel centres within ``radius_mm`` of any centre ``(S, 3)`` (x, y, z).
+
+    Only each ball's bounding box is visited, so paper-scale grids stay cheap."""
+    axes = [vol_geom.axis_mm(a) for a in ("z", "y", "x")]
     out = np.zeros(vol_geom.shape, dtype=bool)
-    for cx, cy, cz in centres_mm:
-        out |= ((z[:, None, None] - cz) ** 2 + (y[None, :, None] - cy) ** 2 + (x[None, None, :] - cx) ** 2) <= (
-            radius_mm**2
-        )
+    for centre in centres_mm:
+        box, coords = [], []
+        for ax, c in zip(axes, centre[::-1]):  # z, y, x
+            lo, hi = np.searchsorted(ax, c - radius_mm, "left"), np.searchsorted(ax, c + radius_mm, "right")
+            box.append(slice(lo, hi))
+            coords.append(ax[lo:hi] - c)
+        dz, dy, dx = coords
+        out[tuple(box)] |= dz[:, None, None] ** 2 + dy[None, :, None] ** 2 + dx[None, None, :] ** 2 <= radius_mm**2
     return out
 
 
@@ -115,17 +121,11 @@ def segmentation_regions(sample, vol_geom: VolumeGeometry, device: torch.device 
     spheres_t = torch.as_tensor(spheres, device=dev)
     holder_t = torch.as_tensor(holder, device=dev)
     body = holder_t & ~_dilate(spheres_t)
-    # nearest voxel (k, j, i) of each centre, from voxel-centre coordinates
-    idx = []
-    for cx, cy, cz in centres:
-        kji = []
-        for axis, c in (("z", cz), ("y", cy), ("x", cx)):
-            ax = vol_geom.axis_mm(axis)
-            d = ax[1] - ax[0] if ax.size > 1 else vol_geom.voxel_size["zyx".index(axis)]
-            kji.append(int(np.floor((c - ax[0]) / d + 0.5)))
-        if all(0 <= k < n for k, n in zip(kji, shape)):
-            idx.append(kji)
-    sphere_voxels = torch.as_tensor(np.asarray(idx, dtype=np.int64).reshape(-1, 3), device=dev)
+    # nearest voxel (k, j, i) of each centre: centre = (k - (n - 1) / 2) * delta along each axis
+    zyx = centres[:, ::-1]  # (S, 3) z, y, x
+    kji = np.floor(zyx / np.array(vol_geom.voxel_size) + (np.array(shape) - 1) / 2 + 0.5).astype(np.int64)
+    idx = kji[np.all((kji >= 0) & (kji < np.array(shape)), axis=1)]  # spheres inside the grid
+    sphere_voxels = torch.as_tensor(np.ascontiguousarray(idx).reshape(-1, 3), device=dev)
     blackout = _dilate(holder_t | spheres_t)
     return SegmentationRegions(body, sphere_voxels, torch.as_tensor(region, device=dev), blackout)
 

@@ -109,6 +109,18 @@ def test_holder_region_is_dilated_by_one_voxel():
     assert not holder[k - 1, j, i] and seg.volume[k - 1, j, i] == 0
 
 
+def test_sphere_masks_and_nearest_voxels():
+    vg = VolumeGeometry((31, 27, 33), (3.0, 3.5, 2.5))  # no centre halfway between voxels
+    regions = segmentation_regions(PH, vg)
+    c = vg.centres_mm()
+    dist = np.linalg.norm(c[..., None, :] - PH.sphere_centres_mm, axis=-1)  # (nz, ny, nx, S)
+    spheres = np.any(dist <= PH.sphere_radius_mm, -1)
+    near = torch.nn.functional.max_pool3d(torch.from_numpy(spheres.astype(np.float32))[None, None], 3, 1, 1)[0, 0]
+    np.testing.assert_array_equal(regions.holder_body.numpy(), PH.holder_mask(vg) & ~(near.numpy() > 0))
+    nearest = np.array([np.unravel_index(np.argmin(dist[..., i]), vg.shape) for i in range(4)])
+    np.testing.assert_array_equal(regions.sphere_voxels.numpy(), nearest)
+
+
 def test_precomputed_regions_give_the_same_result_and_shape_checks():
     vol = PH.volume(VG)
     vol[PH.plate(VG)] = 0.05
