@@ -143,10 +143,28 @@ class Projector:
         n_rays = geom.n_views * rows * cols
         self._plans: list[list[_Chunk]] | None = None
         self._grids: list[list[torch.Tensor]] | None = None
-        if cache_grids or n_rays * _PLAN_BYTES_PER_RAY <= _PLAN_CACHE_BYTES[kind]:
+        if n_rays * _PLAN_BYTES_PER_RAY <= _PLAN_CACHE_BYTES[kind]:
             self._plans = [self._plan_block(lo, hi) for lo, hi in self._blocks]
         if cache_grids:
-            self._grids = [[self._grid(c) for c in plan] for plan in self._plans]
+            self.keep_grids()
+
+    def grid_bytes(self) -> int:
+        """Memory the kept sampling grids take (or would take), bytes."""
+        return sum(8 * c.n_k * c.rays.numel() for c in self.chunks)
+
+    def keep_grids(self, max_bytes: int | None = None) -> bool:
+        """Keep the sampling grids from now on if they fit ``max_bytes`` (default: always).
+
+        Returns whether they are kept.
+        """
+        if self._grids is not None:
+            return True
+        if max_bytes is not None and self.grid_bytes() > max_bytes:
+            return False
+        if self._plans is None:
+            self._plans = [self._plan_block(lo, hi) for lo, hi in self._blocks]
+        self._grids = [[self._grid(c) for c in plan] for plan in self._plans]
+        return True
 
     # ------------------------------------------------------------------ set-up
 
