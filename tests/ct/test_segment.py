@@ -197,3 +197,27 @@ def test_paper_sample_1_blurred_reconstruction_segments_the_plate_not_the_holder
     got = seg.volume.numpy() != 0
     assert seg.n_voxels >= 66 and (got & plate).sum() >= 0.95 * seg.n_voxels
     assert not (got & holder).any()
+
+
+def test_paper_sample_1_reconstruction_segments_the_plate_not_the_holder(paper1):
+    """A real coarse reconstruction (48 noisy views, simulated on a finer grid, a few CG steps)."""
+    from ctgym.config import load_config
+    from ctgym.ct.projector import forward_project
+    from ctgym.ct.reconstruct import reconstruct
+    from ctgym.geometry import rotation_from_direction
+    from ctgym.sphere import ScoreMap
+
+    fine = VolumeGeometry.cube(64, 100.0)
+    dirs = ScoreMap(2).directions()  # 48 directions over the whole sphere
+    rots = np.stack([rotation_from_direction(d) for d in dirs])
+    geom = load_config("fast").scanner.setup().geometry(rots, np.zeros((len(dirs), 3)))
+    proj = forward_project(torch.from_numpy(_mu_volume(paper1, fine)), fine, geom)  # (48, 64, 64)
+    proj += torch.from_numpy(np.random.default_rng(1).normal(0, 0.01, proj.shape).astype(np.float32))
+    rec = reconstruct(proj, VG, geom, iterations=6)
+    plate, holder = paper1.absorber_mask(VG), paper1.holder_mask(VG)
+    for min_fraction in (5e-6, 2e-3):
+        seg = segment(rec, paper1, VG, min_fraction=min_fraction)
+        got = seg.volume.numpy() != 0
+        assert seg.n_voxels >= max(1, min_fraction * VG.n_voxels)
+        assert (got & plate).sum() >= 0.95 * seg.n_voxels and not (got & holder).any()
+        assert seg.holder_value < seg.lower < seg.threshold < seg.upper
