@@ -27,6 +27,9 @@ sphere:
   loop_nside: 2
   r_deg: 30.0
   s: 20.0
+  # The paper stops segmenting at 0.0005 % of a 288^3 volume (about 119 voxels); on a coarse
+  # CPU grid that is below one voxel, so stop at 0.2 % (about 65 voxels of 32^3).
+  segment_min_fraction: 0.002
 acquisition:
   budget: 24
 env:

@@ -31,7 +31,7 @@ from ctgym.config import Config
 from ctgym.ct.physics import Measurement, bin_measurement, ground_truth_volume, simulate
 from ctgym.ct.reconstruct import reconstruct
 from ctgym.ct.score import l0_scores
-from ctgym.ct.segment import segment
+from ctgym.ct.segment import segment, segmentation_regions
 from ctgym.geometry import ConeBeamGeometry, VolumeGeometry
 from ctgym.metrics import reconstruction_quality
 from ctgym.robot import RobotCell
@@ -126,9 +126,10 @@ class AcquisitionSession:
         self.q = np.asarray(self.robot.home_q, dtype=np.float64)
         self.measurement_time_s = 0.0
         self._cache = measurement_cache
-        self._sample_key = hashlib.sha256(repr(sample).encode()).hexdigest()[:16]
+        self._sample_key = sample.key
         self._truth_loop: torch.Tensor | None = None
         self.segmentation = None  # the latest Segmentation of the loop reconstruction
+        self._segment_regions = None
 
     # ------------------------------------------------------------------ attempts
     @property
@@ -214,22 +215,21 @@ class AcquisitionSession:
         """Attempt every coarse direction, reconstruct, segment, score, initialise the dense map."""
         if self.records:
             raise RuntimeError("scout() runs once, at the start of a session")
-        dense_nside = self.config.sphere.loop_nside
-        for pix in range(self.coarse.npix):
-            direction = self.coarse.direction(pix)
-            dense_pix = ScoreMap.pixel_at(dense_nside, direction)
-            rec = self._attempt(direction, "scout", pix, dense_pix)
+        sph = self.config.sphere
+        directions = self.coarse.directions()  # (npix_coarse, 3)
+        dense_pixels = ScoreMap(sph.loop_nside).pixel_of(directions)
+        for pix, (direction, dense_pix) in enumerate(zip(directions, dense_pixels)):
+            rec = self._attempt(direction, "scout", pix, int(dense_pix))
             self.coarse.set_outcome(pix, rec.outcome)
             if progress is not None:
                 progress(rec)
         if self.n_acquired:
             self._update_reconstruction(self.config.recon.iterations)
             self._rescore()
-        self.dense = ScoreMap.from_coarse(self.coarse, dense_nside, unreachable=self.config.sphere.unreachable)
+        self.dense = ScoreMap.from_coarse(self.coarse, sph.loop_nside, unreachable=sph.unreachable)
         for rec in self.records:
             self.dense.set_outcome(rec.dense_pixel, rec.outcome)
-            if rec.score is not None:
-                self.dense.set_score(rec.dense_pixel, rec.score)
+        self._write_scores()
 
     # ------------------------------------------------------------------ loop (III)
     def step(self, dense_pixel: int) -> StepResult:
@@ -261,17 +261,30 @@ class AcquisitionSession:
 
     def _rescore(self) -> None:
         """Segment the loop reconstruction and re-score every acquired pose in one projection."""
-        seg = segment(self.volume, self.sample, self.loop_vol)
+        sph = self.config.sphere
+        seg = segment(self.volume, self.sample, self.loop_vol, min_fraction=sph.segment_min_fraction,
+                      n_thresholds=sph.segment_thresholds, regions=self._regions())
         _, _, geom = self.pool.stack("loop")
         scores = l0_scores(seg.volume, self.loop_vol, geom)
         for rec in self.records:
             if rec.pool_index is not None:
                 rec.score = float(scores[rec.pool_index])
-                if rec.phase == "scout":
-                    self.coarse.set_score(rec.pixel, rec.score)
-                if self.dense is not None:
-                    self.dense.set_score(rec.dense_pixel, rec.score)
         self.segmentation = seg
+        self._write_scores()
+
+    def _write_scores(self) -> None:
+        """Put the acquired poses' current scores into the coarse and dense maps."""
+        acquired = [r for r in self.records if r.score is not None]
+        scout = [r for r in acquired if r.phase == "scout"]
+        if scout:
+            self.coarse.set_scores([r.pixel for r in scout], [r.score for r in scout])
+        if self.dense is not None and acquired:
+            self.dense.set_scores([r.dense_pixel for r in acquired], [r.score for r in acquired])
+
+    def _regions(self):
+        if self._segment_regions is None:
+            self._segment_regions = segmentation_regions(self.sample, self.loop_vol, device=self.device)
+        return self._segment_regions
 
     # ------------------------------------------------------------------ quality
     def _truth(self) -> torch.Tensor:

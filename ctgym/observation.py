@@ -22,11 +22,10 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from ctgym.sphere import Outcome
+from ctgym.sphere import OBSERVATION_MAP_KEYS as PIXEL_KEYS
 
-__all__ = ["PIXEL_KEYS", "RECON_SUMMARY_SHAPE", "observation_space", "action_mask", "build_observation"]
+__all__ = ["PIXEL_KEYS", "RECON_SUMMARY_SHAPE", "observation_space", "build_observation"]
 
-PIXEL_KEYS = ("score", "score_known", "attempted", "acquired", "failed", "unreachable", "action_mask")
 RECON_SUMMARY_SHAPE = (8, 8, 8)
 
 
@@ -40,33 +39,13 @@ def observation_space(npix: int, with_recon: bool = False) -> spaces.Dict:
     return spaces.Dict(items)
 
 
-def action_mask(dense) -> np.ndarray:
-    """``(npix,)`` bool: pixels not attempted and not known unreachable."""
-    return ~dense.attempted & ~dense.prior_unreachable & (dense.outcome != Outcome.UNREACHABLE)
-
-
 def build_observation(session, budget: int, with_recon: bool = False) -> dict[str, np.ndarray]:
     """The observation of an ``AcquisitionSession`` after its scout scan."""
-    dense = session.dense
-    known = np.isfinite(dense.score)
-    top = float(dense.score[known].max()) if known.any() else 0.0
-    score = np.zeros(dense.npix, np.float32)
-    if top > 0:
-        score[known] = (dense.score[known] / top).astype(np.float32)
-    outcome = dense.outcome
-    obs = {
-        "score": np.clip(score, 0.0, 1.0),
-        "score_known": known.astype(np.float32),
-        "attempted": dense.attempted.astype(np.float32),
-        "acquired": (outcome == Outcome.ACQUIRED).astype(np.float32),
-        "failed": ((outcome == Outcome.HARDWARE_FAILURE) | (outcome == Outcome.CALIBRATION_FAILURE)).astype(
-            np.float32
-        ),
-        "unreachable": ((outcome == Outcome.UNREACHABLE) | dense.prior_unreachable).astype(np.float32),
-        "action_mask": action_mask(dense).astype(np.float32),
+    obs = session.dense.observation()  # the per-pixel maps, float32 (npix,)
+    obs.update({
         "budget_used": np.array([min(1.0, session.n_acquired / budget)], np.float32),
         "time_used": np.array([session.measurement_time_s / 3600.0], np.float32),
-    }
+    })
     if with_recon:
         obs["recon"] = _recon_summary(session.volume)
     return obs

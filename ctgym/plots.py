@@ -35,7 +35,7 @@ def _directions_lonlat(dense, outcome: Outcome) -> tuple[np.ndarray, np.ndarray]
 
 def _draw_map(ax, session, title: str) -> None:
     dense = session.dense
-    img = mollweide_image(dense.score)
+    img = mollweide_image(dense.scores)
     im = ax.imshow(img, origin="lower", cmap="viridis", interpolation="nearest")
     ax.set_title(title, fontsize=9)
     ax.axis("off")

@@ -101,7 +101,7 @@ def run_episode(
         acquired = [a.final_geom for a in session.pool.items]
         np.save(tmp / "geometry.npy", np.concatenate([g.to_astra_vec() for g in acquired]))
         _write_joints(session, tmp / "joints.csv")
-        hp.write_map(str(tmp / "scores.fits"), np.where(np.isfinite(session.dense.score), session.dense.score,
+        hp.write_map(str(tmp / "scores.fits"), np.where(np.isfinite(session.dense.scores), session.dense.scores,
                                                         hp.UNSEEN), nest=False, overwrite=True, dtype=np.float64)
         trajectory_figure(session, tmp / "trajectory.png")
         slices_figure(volume, tmp / "slices.png", title=f"{session.sample.name}, {policy}, {session.n_acquired} images")

@@ -11,7 +11,7 @@ from gymnasium import spaces
 from ctgym.acquisition import AcquisitionSession
 from ctgym.config import Config, load_config
 from ctgym.errors import CtGymError
-from ctgym.observation import action_mask, build_observation, observation_space
+from ctgym.observation import build_observation, observation_space
 from ctgym.robot import RobotCell
 from ctgym.samples import Sample, get_sample, random_sample
 from ctgym.sphere import Outcome
@@ -190,7 +190,7 @@ class RoboticCTEnv(gym.Env):
         """``(npix,)`` bool, True where the pixel is a valid action (sb3-contrib's MaskablePPO reads this)."""
         if self.session is None or self.session.dense is None:
             return np.ones(self.action_space.n, dtype=bool)
-        return action_mask(self.session.dense)
+        return self.session.dense.valid
 
     def render(self):
         if self.render_mode != "rgb_array" or self.session is None:

@@ -1,0 +1,83 @@
+"""The acquisition session: scout scan, loop step, time accounting, seeding, cache."""
+
+import numpy as np
+import pytest
+import torch
+
+from ctgym.acquisition import AcquisitionSession
+from ctgym.config import load_config
+from ctgym.robot import RobotCell
+from ctgym.samples import get_sample
+from ctgym.sphere import Outcome
+
+CFG = load_config("tiny")
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return RobotCell(CFG)
+
+
+@pytest.fixture(scope="module")
+def sample():
+    return get_sample("paper-1")
+
+
+def _session(robot, sample, seed=0, cache=None, cfg=CFG):
+    s = AcquisitionSession(cfg, sample, np.random.default_rng(seed), robot=robot, measurement_cache=cache)
+    s.scout()
+    return s
+
+
+def test_scout_attempts_every_coarse_pixel_and_initialises_the_dense_map(robot, sample):
+    s = _session(robot, sample)
+    assert len(s.records) == s.coarse.npix == 12
+    assert all(r.phase == "scout" for r in s.records)
+    acquired = [r for r in s.records if r.outcome == Outcome.ACQUIRED]
+    assert len(acquired) == s.n_acquired > 0
+    assert all(r.score is not None and r.score >= 0 for r in acquired)
+    assert s.volume is not None and s.volume.shape == CFG.recon.loop_geometry().shape
+    assert s.dense.npix == 48
+    for r in s.records:
+        assert s.dense.attempted[r.dense_pixel]
+
+
+def test_step_rescores_and_updates_the_disc(robot, sample):
+    s = _session(robot, sample, seed=1)
+    valid = np.flatnonzero(~s.dense.attempted & ~s.dense.prior_unreachable)
+    for pix in valid:
+        result = s.step(int(pix))
+        if result.outcome == Outcome.ACQUIRED:
+            break
+    assert result.outcome == Outcome.ACQUIRED and result.quality is not None
+    rec = result.record
+    assert s.dense.score[pix] == rec.score
+    with pytest.raises(ValueError, match="already attempted"):
+        s.step(int(pix))
+    with pytest.raises(ValueError, match="outside the dense sphere"):
+        s.step(48)
+
+
+def test_measurement_time_is_moves_plus_exposures(robot, sample):
+    s = _session(robot, sample, seed=2)
+    expect = sum(r.move_s + r.exposure_s for r in s.records)
+    assert s.measurement_time_s == pytest.approx(expect)
+    assert all(r.exposure_s == CFG.robot.exposure_s for r in s.records if r.outcome == Outcome.ACQUIRED)
+
+
+def test_same_seed_same_episode_and_cache_changes_nothing(robot, sample):
+    cache: dict = {}
+    a = _session(robot, sample, seed=3, cache=cache)
+    b = _session(robot, sample, seed=3, cache=cache)  # served from the cache
+    c = _session(robot, sample, seed=3)  # no cache
+    assert len(cache) > 0
+    for other in (b, c):
+        assert [(r.pixel, r.outcome, r.score) for r in a.records] == [(r.pixel, r.outcome, r.score) for r in other.records]
+        assert torch.equal(a.volume, other.volume)
+
+
+def test_calibration_switch_uses_commanded_geometry(robot, sample):
+    cfg = load_config("tiny", {"calibration.enabled": False})
+    s = _session(robot, sample, seed=0, cfg=cfg)
+    assert s.n_acquired > 0
+    assert all(r.reprojection_px is None for r in s.records)

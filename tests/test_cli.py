@@ -1,0 +1,64 @@
+"""The ctgym command: help, samples, errors as one line with exit code 2, and ``run``."""
+
+import json
+
+import numpy as np
+import pytest
+
+from ctgym.cli import main
+
+
+def test_help_lists_subcommands(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    for cmd in ("samples", "run", "reachability"):
+        assert cmd in out
+
+
+def test_samples_and_materials(capsys):
+    assert main(["samples"]) == 0
+    out = capsys.readouterr().out
+    assert "paper-1" in out and "paper-2" in out
+    assert main(["samples", "--materials"]) == 0
+    out = capsys.readouterr().out
+    for name in ("air", "pom", "aluminium", "pmma", "steel"):
+        assert name in out
+
+
+def test_bad_config_is_one_line_exit_2(capsys):
+    assert main(["run", "--config", "no-such-config", "--out", "x"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("ctgym: error:") and "no-such-config" in err[0]
+
+
+def test_bad_sample_and_policy_are_one_line_exit_2(tmp_path, capsys):
+    assert main(["run", "--config", "tiny", "--sample", "paper-9", "--out", str(tmp_path / "a")]) == 2
+    assert "paper-9" in capsys.readouterr().err
+    assert main(["run", "--config", "tiny", "--policy", "clever", "--out", str(tmp_path / "b")]) == 2
+    assert "clever" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_run_writes_every_output_and_refuses_to_overwrite(tmp_path, capsys):
+    out = tmp_path / "ep"
+    assert main(["run", "--config", "tiny", "--sample", "paper-1", "--out", str(out), "--seed", "3", "--quiet"]) == 0
+    names = {p.name for p in out.iterdir()}
+    assert {"report.json", "trajectory.png", "slices.png", "recon.npy", "geometry.npy", "joints.csv",
+            "scores.fits"} <= names
+    report = json.loads((out / "report.json").read_text())
+    n = report["totals"]["acquired"]
+    assert n == np.load(out / "geometry.npy").shape[0] and np.load(out / "geometry.npy").shape[1] == 12
+    assert len((out / "joints.csv").read_text().strip().splitlines()) == n + 1
+    assert np.load(out / "recon.npy").shape == (16, 16, 16)
+    assert np.isfinite(report["quality"]["rmse_sample"])
+    import healpy as hp
+
+    assert hp.read_map(str(out / "scores.fits")).size == 48
+    assert main(["run", "--config", "tiny", "--out", str(out), "--quiet"]) == 2
+    assert "--force" in capsys.readouterr().err
+    assert main(["run", "--config", "tiny", "--out", str(out), "--seed", "3", "--quiet", "--force"]) == 0
+    again = json.loads((out / "report.json").read_text())
+    assert [p["pixel"] for p in again["poses"]] == [p["pixel"] for p in report["poses"]]
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary left behind
