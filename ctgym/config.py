@@ -98,6 +98,10 @@ class PhysicsConfig(_Section):
     electronic_noise: float = Field(2.0, ge=0, description="electronic noise std, photons")
     supersample: int = Field(2, ge=1, le=4, description="simulation grid = final grid refined by this factor")
     mono_energy_kev: float = Field(45.0, gt=0, description="energy of the monochromatic mode, keV")
+    window_be_mm: float = Field(0.5, ge=0, description="beryllium exit window of the tube, mm")
+    antialias_mm: float = Field(
+        0.35, ge=0, description="sub-sample spacing for material fractions of the simulation grid, mm; 0: voxel centres only"
+    )
 
 
 class RobotConfig(_Section):
