@@ -100,7 +100,7 @@ class PhysicsConfig(_Section):
     mono_energy_kev: float = Field(45.0, gt=0, description="energy of the monochromatic mode, keV")
     window_be_mm: float = Field(0.5, ge=0, description="beryllium exit window of the tube, mm")
     antialias_mm: float = Field(
-        0.35, ge=0, description="sub-sample spacing for material fractions of the simulation grid, mm; 0: voxel centres only"
+        0.25, ge=0, description="sub-sample spacing for material fractions of the simulation grid, mm; 0: voxel centres only"
     )
 
 

@@ -13,7 +13,8 @@ Rasterising visits only the voxels inside each part's bounding box, in slabs of 
 so the fine simulation grids (1440^3 at the paper's scale) stay affordable: labels are
 ``uint8`` and the per-part work is proportional to the part's size. The last few grids of
 each sample are kept in memory (an LRU), since every acquisition re-simulates the same sample;
-the arrays returned are read-only and shared, copy them before writing.
+the arrays returned are read-only and shared, copy them before writing. Roles are only
+computed for grids whose masks are asked for (labels alone for the simulation grids).
 """
 
 from __future__ import annotations
@@ -101,7 +102,7 @@ class _LRU:
             self._data.clear()
 
 
-_GRID_CACHE = _LRU(maxsize=4)
+_GRID_CACHE = _LRU(maxsize=6)
 
 
 def clear_grid_cache() -> None:
@@ -265,13 +266,15 @@ class Sample:
 
     # --- voxelisation ---------------------------------------------------------------------
 
-    def _rasterise(self, vol_geom: VolumeGeometry) -> tuple[np.ndarray, np.ndarray]:
-        cache_key = (self._key, vol_geom)
-        hit = _GRID_CACHE.get(cache_key)
+    def _rasterise(self, vol_geom: VolumeGeometry, with_roles: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+        """``(labels, roles)`` of ``vol_geom`` (``roles`` ``None`` unless asked for), cached."""
+        hit = _GRID_CACHE.get((self._key, vol_geom, True))
+        if hit is None and not with_roles:
+            hit = _GRID_CACHE.get((self._key, vol_geom, False))
         if hit is not None:
             return hit
         labels = np.zeros(vol_geom.shape, dtype=np.uint8)  # (nz, ny, nx)
-        roles = np.zeros(vol_geom.shape, dtype=np.uint8)  # (nz, ny, nx)
+        roles = np.zeros(vol_geom.shape, dtype=np.uint8) if with_roles else None  # (nz, ny, nx)
         xs, ys, zs = (vol_geom.axis_mm(a) for a in ("x", "y", "z"))
         for part in self.all_parts:
             lo, hi = part.shape.bounds()
@@ -287,10 +290,12 @@ class Sample:
                 kk = min(k + step, k1)
                 inside = part.shape.mask(xs[i0:i1], ys[j0:j1], zs[k:kk])  # (nz', ny', nx')
                 labels[k:kk, j0:j1, i0:i1][inside] = label
-                roles[k:kk, j0:j1, i0:i1][inside] = role
+                if roles is not None:
+                    roles[k:kk, j0:j1, i0:i1][inside] = role
         labels.setflags(write=False)
-        roles.setflags(write=False)
-        _GRID_CACHE.put(cache_key, (labels, roles))
+        if roles is not None:
+            roles.setflags(write=False)
+        _GRID_CACHE.put((self._key, vol_geom, with_roles), (labels, roles))
         return labels, roles
 
     def labels_at(self, points) -> np.ndarray:
@@ -306,7 +311,7 @@ class Sample:
 
     def labels(self, vol_geom: VolumeGeometry) -> np.ndarray:
         """``uint8 (nz, ny, nx)``: the material label of each voxel centre (read-only, cached)."""
-        return self._rasterise(vol_geom)[0]
+        return self._rasterise(vol_geom, with_roles=False)[0]
 
     def holder_mask(self, vol_geom: VolumeGeometry) -> np.ndarray:
         """``bool (nz, ny, nx)``: the holder body and its calibration spheres."""

@@ -1,0 +1,539 @@
+"""The measurement model: tube spectrum, per-material path lengths, detector and noise.
+
+**Per-material path lengths.** ``simulate`` voxelises the sample on the simulation grid, the
+config's final reconstruction grid refined by ``physics.supersample`` (no inverse crime), and
+forward-projects one volume per material: the fraction of each simulation voxel occupied by
+that material, estimated from sub-samples no more than ``physics.antialias_mm`` apart (so
+the 1 mm plate of paper sample 2 is not lost between the voxel centres of a 1 mm grid; with
+``antialias_mm = 0`` the fraction is 0 or 1 from the voxel centre). Each material volume is
+cropped to the box it occupies and cut into slabs of bounded size before projection: the
+projector is linear and zero outside its grid, so the sum over crops is the projection of the
+whole grid. The result ``L`` is ``(M, V, rows, cols)`` mm.
+
+**Spectrum** (``tube_spectrum``). No spectrum package is available offline, so a documented
+model is used, sampled in bins of ``energy_bin_kev`` from 1 keV to ``kvp``:
+
+* bremsstrahlung continuum by Kramers' law, photons per unit energy
+  ``N(E) ~ Z (kVp - E) / E`` (H. A. Kramers, Phil. Mag. 46, 836 (1923)), integrated over
+  each bin exactly: ``kVp ln(b / a) - (b - a)``;
+* tungsten K lines when ``kvp`` exceeds the K edge (69.525 keV): K-alpha at 59.3 keV and
+  K-beta at 67.2 keV, in the ratio 0.8 : 0.2, with a total photon number of
+  ``0.07 ((U - 1) / (U_100 - 1))^1.63`` times the continuum photons above 10 keV, where
+  ``U = kVp / 69.525`` and ``U_100`` is ``U`` at 100 kVp (the ``(U - 1)^1.63`` growth of
+  characteristic emission of Green and Cosslett, Brit. J. Appl. Phys. 1, 425 (1968); the 7 %
+  at 100 kVp is this model's normalisation, of the order tabulated for tungsten anodes);
+* filtered by the tube's beryllium window (``window_be_mm``) and the aluminium pre-filter
+  (``filter_al_mm``), ``exp(-mu_Be(E) t_Be - mu_Al(E) t_Al)`` with xraydb attenuation.
+
+Anode self-absorption, the heel effect and air are not modelled.
+
+**Detector.** Energy-integrating: the signal of a pixel is proportional to the absorbed
+energy, so each energy is weighted by ``E``:
+
+    I / I0 = sum_E S(E) E exp(-sum_m mu_m(E) L_m) / sum_E S(E) E
+
+with ``S`` the filtered spectrum and ``mu_m(E)`` from the material table (1/mm). The count is
+this transmission times ``N0`` photon-equivalents, ``N0`` being ``photons_per_pixel`` per
+*binned* pixel (a raw pixel of ``b x b`` binning gets ``photons_per_pixel / b^2``), and noise
+is Poisson in those photon-equivalents (the Swank factor of energy weighting is neglected, so
+the variance of a count equals its mean), plus Gaussian electronic noise of
+``electronic_noise`` photons per simulated (raw) pixel. Counts are then clamped to at least
+``COUNT_FLOOR`` = 0.5 photon and ``projections = -log(counts / flat)``, so photon starvation
+behind an absorber gives large finite values, never NaN or inf. ``flat`` is the noise-free
+unattenuated count ``N0``.
+
+**Monochromatic mode** (``polychromatic: false``): one energy, ``mono_energy_kev``, and each
+material's table value ``mu(E_mono)`` -- at the default 45 keV aluminium / PMMA is 4.67,
+the paper's 7.0 / 1.5. Noise-free (``noise: false``) data are exact: monochromatic
+projections equal the line integral ``sum_m mu_m L_m`` to float rounding; polychromatic ones
+are ``-log`` of the transmission computed in the log domain (finite at any thickness). In
+noise-free mode counts are ``N0 exp(-projections)`` and are not floored.
+
+**Binning.** Acquisitions are simulated at the raw detector resolution (calibration needs
+fine pixels) and binned for reconstruction by ``bin_measurement``, which sums counts and flat
+over ``b x b`` blocks and recomputes ``-log``.
+
+Randomness: the numpy ``Generator`` passed in seeds a torch ``Generator`` on the target
+device (one draw), so the same seed gives the same data bit for bit on one device.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections import OrderedDict
+from dataclasses import dataclass
+from functools import lru_cache
+from threading import Lock
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ctgym.config import Config, PhysicsConfig
+from ctgym.ct.projector import forward_project
+from ctgym.errors import ConfigError, GeometryError
+from ctgym.geometry import ConeBeamGeometry, VolumeGeometry
+from ctgym.samples.materials import get_material, mu_per_mm
+
+if TYPE_CHECKING:  # pragma: no cover
+    from ctgym.samples.sample import Sample
+
+__all__ = [
+    "COUNT_FLOOR",
+    "Measurement",
+    "Spectrum",
+    "antialias_factor",
+    "attenuation_table",
+    "bin_measurement",
+    "detector_spectrum",
+    "effective_mu",
+    "ground_truth_volume",
+    "material_fractions",
+    "material_paths",
+    "measure_from_paths",
+    "simulate",
+    "simulation_geometry",
+    "tube_spectrum",
+]
+
+COUNT_FLOOR = 0.5
+"""Counts are clamped to at least this many photons before the log (noisy data only)."""
+
+W_K_EDGE_KEV = 69.525
+W_K_LINES_KEV = (59.3, 67.2)
+W_K_LINE_SHARES = (0.8, 0.2)
+_K_FRACTION_AT_100KVP = 0.07
+_E_MIN_KEV = 1.0
+_SLAB_VOXELS = 1 << 27  # voxels of one projected crop (512 MB as float32)
+_FRACTION_CACHE_BYTES = 1 << 29
+
+
+@dataclass(frozen=True, eq=False)
+class Measurement:
+    """One simulated acquisition.
+
+    Attributes:
+        projections: ``(V, rows, cols)`` float32, ``-log(counts / flat)``.
+        counts: ``(V, rows, cols)`` float32 detected photon(-equivalent)s, on the same device.
+        flat: the noise-free unattenuated count of one pixel (the flat field ``I0``).
+    """
+
+    projections: torch.Tensor
+    counts: torch.Tensor
+    flat: float
+
+    def __post_init__(self):
+        if self.projections.shape != self.counts.shape or self.projections.ndim != 3:
+            raise GeometryError(
+                f"projections and counts must both be (V, rows, cols), got {tuple(self.projections.shape)} "
+                f"and {tuple(self.counts.shape)}"
+            )
+
+    def __repr__(self) -> str:
+        return f"Measurement(shape={tuple(self.projections.shape)}, flat={self.flat:g}, device={self.projections.device})"
+
+
+@dataclass(frozen=True, eq=False)
+class Spectrum:
+    """A sampled spectrum as seen by the detector.
+
+    Attributes:
+        energies_kev: ``(E,)`` bin energies.
+        photons: ``(E,)`` relative photon numbers after filtration, summing to 1.
+        weights: ``(E,)`` detector weights ``photons * E``, normalised to sum to 1.
+    """
+
+    energies_kev: np.ndarray
+    photons: np.ndarray
+    weights: np.ndarray
+
+    @property
+    def mean_energy_kev(self) -> float:
+        """Photon-number mean energy."""
+        return float(self.photons @ self.energies_kev)
+
+
+@lru_cache(maxsize=32)
+def _tube_spectrum(kvp: float, filter_al_mm: float, energy_bin_kev: float, window_be_mm: float) -> Spectrum:
+    n = math.ceil(kvp / energy_bin_kev - 1e-9)
+    lo = np.arange(n) * energy_bin_kev
+    hi = np.minimum(lo + energy_bin_kev, kvp)
+    keep = hi > _E_MIN_KEV
+    lo, hi = np.maximum(lo[keep], _E_MIN_KEV), hi[keep]
+    energies = (lo + hi) / 2  # (E,)
+    photons = kvp * np.log(hi / lo) - (hi - lo)  # Kramers, integrated over each bin
+    if kvp > W_K_EDGE_KEV:
+        u, u100 = kvp / W_K_EDGE_KEV, 100.0 / W_K_EDGE_KEV
+        above = energies >= 10.0
+        total_k = _K_FRACTION_AT_100KVP * ((u - 1) / (u100 - 1)) ** 1.63 * photons[above].sum()
+        for line, share in zip(W_K_LINES_KEV, W_K_LINE_SHARES):
+            i = int(np.argmin(np.abs(energies - line)))
+            photons[i] += share * total_k
+    filt = np.exp(-mu_per_mm("aluminium", energies) * filter_al_mm - mu_per_mm("beryllium", energies) * window_be_mm)
+    photons = photons * filt
+    if photons.sum() <= 0 or not np.all(np.isfinite(photons)):
+        raise ConfigError(
+            f"the filtered spectrum is empty (kvp={kvp}, filter_al_mm={filter_al_mm}, window_be_mm={window_be_mm})"
+        )
+    photons = photons / photons.sum()
+    weights = photons * energies
+    weights = weights / weights.sum()
+    for a in (energies, photons, weights):
+        a.setflags(write=False)
+    return Spectrum(energies, photons, weights)
+
+
+def tube_spectrum(physics_cfg: PhysicsConfig) -> Spectrum:
+    """The filtered tungsten spectrum of ``physics_cfg`` (see the module docstring), cached."""
+    return _tube_spectrum(
+        float(physics_cfg.kvp), float(physics_cfg.filter_al_mm), float(physics_cfg.energy_bin_kev),
+        float(physics_cfg.window_be_mm),
+    )
+
+
+def detector_spectrum(physics_cfg: PhysicsConfig) -> Spectrum:
+    """The spectrum the model integrates over: the tube's, or one line at ``mono_energy_kev``."""
+    if physics_cfg.polychromatic:
+        return tube_spectrum(physics_cfg)
+    one = np.ones(1)
+    one.setflags(write=False)
+    e = np.array([float(physics_cfg.mono_energy_kev)])
+    e.setflags(write=False)
+    return Spectrum(e, one, one)
+
+
+def attenuation_table(materials, physics_cfg: PhysicsConfig) -> np.ndarray:
+    """``(M, E)`` float64 attenuation (1/mm) of ``materials`` at the detector spectrum's energies."""
+    e = detector_spectrum(physics_cfg).energies_kev
+    return np.stack([mu_per_mm(m, e) for m in materials]) if len(materials) else np.zeros((0, e.size))
+
+
+def effective_mu(material: str, physics_cfg: PhysicsConfig) -> float:
+    """Spectrum-weighted attenuation of ``material``, 1/mm: ``sum_E w(E) mu(E)``.
+
+    ``w`` are the detector weights (photons times energy, after filtration), so this is the
+    thin-object limit of ``-log(I / I0) / L``; in monochromatic mode it is ``mu(E_mono)``.
+    """
+    get_material(material)
+    spec = detector_spectrum(physics_cfg)
+    return float(spec.weights @ mu_per_mm(material, spec.energies_kev))
+
+
+def _torch_generator(rng: np.random.Generator, device: torch.device) -> torch.Generator:
+    if not isinstance(rng, np.random.Generator):
+        raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+    gen = torch.Generator(device=device)
+    gen.manual_seed(int(rng.integers(0, 2**63 - 1)))
+    return gen
+
+
+def measure_from_paths(
+    paths,
+    materials,
+    physics_cfg: PhysicsConfig,
+    rng: np.random.Generator | None,
+    *,
+    photons_per_pixel: float | None = None,
+    device: torch.device | str | None = None,
+) -> Measurement:
+    """Detector data from per-material path lengths.
+
+    Args:
+        paths: ``(M, V, rows, cols)`` path lengths in mm (tensor or array), one per material.
+        materials: ``M`` material names.
+        physics_cfg: the measurement model.
+        rng: numpy generator for the noise; unused (may be ``None``) when ``noise`` is off.
+        photons_per_pixel: unattenuated photons of one of these pixels; default
+            ``physics_cfg.photons_per_pixel`` (the pixels are binned pixels).
+        device: torch device; default the device of ``paths`` (CPU for arrays).
+
+    Returns:
+        ``Measurement`` with ``(V, rows, cols)`` float32 projections and counts.
+    """
+    if isinstance(paths, torch.Tensor):
+        dev = torch.device(device) if device is not None else paths.device
+        lengths = paths.to(dev)
+    else:
+        dev = torch.device(device if device is not None else "cpu")
+        lengths = torch.as_tensor(np.asarray(paths, dtype=np.float32), device=dev)
+    materials = tuple(materials)
+    if lengths.ndim != 4 or lengths.shape[0] != len(materials):
+        raise GeometryError(
+            f"paths must be (M, V, rows, cols) with M = {len(materials)} materials, got {tuple(lengths.shape)}"
+        )
+    n0 = float(physics_cfg.photons_per_pixel if photons_per_pixel is None else photons_per_pixel)
+    if not n0 > 0:
+        raise ConfigError(f"photons_per_pixel must be > 0, got {n0}")
+    # float64 on CPU for exactness; float32 on accelerators (finite in the log domain either way)
+    work = torch.float64 if dev.type == "cpu" else torch.float32
+    lengths = lengths.to(work)
+    spec = detector_spectrum(physics_cfg)
+    mu = torch.as_tensor(attenuation_table(materials, physics_cfg), dtype=work, device=dev)  # (M, E)
+    shape = tuple(lengths.shape[1:])
+    if not physics_cfg.polychromatic or spec.energies_kev.size == 1:
+        line = torch.einsum("m,mvrc->vrc", mu[:, 0], lengths) if materials else torch.zeros(shape, dtype=work, device=dev)
+        proj = line  # (V, rows, cols), exactly sum_m mu_m L_m
+    else:
+        # -log sum_E w_E exp(-sum_m mu_mE L_m), a streaming log-sum-exp over energies
+        log_w = torch.as_tensor(np.log(spec.weights), dtype=work, device=dev)
+        run_max = torch.full(shape, -torch.inf, dtype=work, device=dev)
+        run_sum = torch.zeros(shape, dtype=work, device=dev)
+        for e in range(spec.energies_kev.size):
+            a = log_w[e] - (torch.einsum("m,mvrc->vrc", mu[:, e], lengths) if materials else 0.0)
+            a = torch.as_tensor(a, dtype=work, device=dev).expand(shape)
+            new_max = torch.maximum(run_max, a)
+            run_sum = run_sum * torch.exp(run_max - new_max) + torch.exp(a - new_max)
+            run_max = new_max
+        proj = -(run_max + torch.log(run_sum))  # (V, rows, cols)
+    if not physics_cfg.noise:
+        return Measurement(proj.to(torch.float32), (n0 * torch.exp(-proj)).to(torch.float32), n0)
+    if rng is None:
+        raise ConfigError("noise is on: pass a numpy Generator as rng")
+    gen = _torch_generator(rng, dev)
+    expected = n0 * torch.exp(-proj)  # (V, rows, cols)
+    counts = torch.poisson(expected, generator=gen)
+    if physics_cfg.electronic_noise > 0:
+        counts = counts + physics_cfg.electronic_noise * torch.randn(shape, generator=gen, dtype=work, device=dev)
+    counts = torch.clamp(counts, min=COUNT_FLOOR)
+    proj = -torch.log(counts / n0)
+    return Measurement(proj.to(torch.float32), counts.to(torch.float32), n0)
+
+
+def bin_measurement(measurement: Measurement, binning: int) -> Measurement:
+    """Sum counts and flat over ``binning x binning`` pixel blocks and recompute ``-log``.
+
+    The binned projection is ``-log(sum counts / sum flat)``, evaluated in the log domain from
+    the raw projections so that it stays exact and finite for noise-free data too.
+    """
+    b = int(binning)
+    v, rows, cols = measurement.projections.shape
+    if b != binning or b < 1 or rows % b or cols % b:
+        raise GeometryError(f"binning must be a positive divisor of rows={rows} and cols={cols}, got {binning!r}")
+    if b == 1:
+        return measurement
+    p = measurement.projections.to(torch.float64).reshape(v, rows // b, b, cols // b, b)
+    proj = -(torch.logsumexp(-p, dim=(2, 4)) - math.log(b * b))  # (V, rows/b, cols/b)
+    counts = measurement.counts.to(torch.float64).reshape(v, rows // b, b, cols // b, b).sum(dim=(2, 4))
+    return Measurement(proj.to(torch.float32), counts.to(torch.float32), measurement.flat * b * b)
+
+
+# --- material volumes and paths ---------------------------------------------------------
+
+
+def antialias_factor(vol_geom: VolumeGeometry, physics_cfg: PhysicsConfig) -> int:
+    """Sub-samples per axis per voxel so that they are at most ``antialias_mm`` apart (1 if off)."""
+    if physics_cfg.antialias_mm <= 0:
+        return 1
+    return max(1, math.ceil(max(vol_geom.voxel_size) / physics_cfg.antialias_mm - 1e-9))
+
+
+def simulation_geometry(config: Config) -> VolumeGeometry:
+    """The grid measurements are simulated on: the final grid refined by ``supersample``."""
+    return config.recon.final_geometry().refined(config.physics.supersample)
+
+
+class _DeviceLRU:
+    def __init__(self, maxsize: int):
+        self.maxsize = maxsize
+        self.data: OrderedDict = OrderedDict()
+        self.lock = Lock()
+
+    def get(self, key):
+        with self.lock:
+            if key in self.data:
+                self.data.move_to_end(key)
+                return self.data[key]
+        return None
+
+    def put(self, key, value):
+        with self.lock:
+            self.data[key] = value
+            self.data.move_to_end(key)
+            while len(self.data) > self.maxsize:
+                self.data.popitem(last=False)
+
+
+_LABELS_ON_DEVICE = _DeviceLRU(2)
+_FRACTIONS = _DeviceLRU(4)
+
+
+def _device_labels(sample: Sample, grid: VolumeGeometry, device: torch.device) -> torch.Tensor:
+    """``uint8 (nz, ny, nx)`` labels of ``grid`` as a tensor on ``device`` (cached)."""
+    key = (sample.key, grid, str(device))
+    hit = _LABELS_ON_DEVICE.get(key)
+    if hit is None:
+        labels = sample.labels(grid)
+        if device.type == "cpu":
+            with warnings.catch_warnings():  # shared read-only array: never written through
+                warnings.simplefilter("ignore", UserWarning)
+                hit = torch.from_numpy(labels)
+        else:
+            hit = torch.from_numpy(np.ascontiguousarray(labels).copy()).to(device)
+        _LABELS_ON_DEVICE.put(key, hit)
+    return hit
+
+
+def _index_span(axis: np.ndarray, lo: float, hi: float, half: float) -> tuple[int, int]:
+    """Indices ``[a, b)`` of voxels (centres ``axis``, half-width ``half``) touching ``[lo, hi]``."""
+    return int(np.searchsorted(axis, lo - half, side="left")), int(np.searchsorted(axis, hi + half, side="right"))
+
+
+def _crops(sample: Sample, vol_geom: VolumeGeometry, physics_cfg: PhysicsConfig, device: torch.device):
+    """Per non-air material: ``(name, [(fraction slab, slab grid, centre offset xyz mm, (k, j, i) start)])``.
+
+    A material's crop is the union of the bounding boxes of its parts (a conservative box:
+    voxels of other materials inside it simply get fraction 0), cut into z-slabs of at most
+    ``_SLAB_VOXELS`` voxels.
+    """
+    f = antialias_factor(vol_geom, physics_cfg)
+    labels = _device_labels(sample, vol_geom.refined(f), device)
+    axes = [vol_geom.axis_mm(a) for a in ("x", "y", "z")]
+    halves = [vol_geom.voxel_size[2], vol_geom.voxel_size[1], vol_geom.voxel_size[0]]
+    out = []
+    for m, name in enumerate(sample.materials):
+        if m == 0:
+            continue
+        boxes = [p.shape.bounds() for p in sample.all_parts if p.material == name]
+        lo = np.min([b[0] for b in boxes], axis=0)
+        hi = np.max([b[1] for b in boxes], axis=0)
+        (x0, x1), (y0, y1), (z0, z1) = (_index_span(axes[a], lo[a], hi[a], halves[a] / 2) for a in range(3))
+        if x0 >= x1 or y0 >= y1 or z0 >= z1:
+            continue
+        ny, nx = y1 - y0, x1 - x0
+        step = max(1, _SLAB_VOXELS // (ny * nx))
+        slabs = []
+        for k in range(z0, z1, step):
+            kk = min(k + step, z1)
+            frac = (labels[k * f : kk * f, y0 * f : y1 * f, x0 * f : x1 * f] == m).to(torch.float32)
+            if f > 1:
+                frac = F.avg_pool3d(frac[None, None], kernel_size=f)[0, 0]  # (kk-k, ny, nx)
+            if not bool(frac.any()):
+                continue
+            slab = VolumeGeometry((kk - k, ny, nx), vol_geom.voxel_size)
+            offset = np.array([
+                axes[0][x0] + axes[0][x1 - 1],
+                axes[1][y0] + axes[1][y1 - 1],
+                axes[2][k] + axes[2][kk - 1],
+            ]) / 2
+            slabs.append((frac, slab, offset, (k, y0, x0)))
+        if slabs:
+            out.append((name, slabs))
+    return out
+
+
+def material_fractions(
+    sample: Sample, vol_geom: VolumeGeometry, physics_cfg: PhysicsConfig, device: torch.device | str = "cpu"
+) -> dict[str, torch.Tensor]:
+    """Per non-air material, the ``(nz, ny, nx)`` float32 fraction of each voxel it occupies."""
+    dev = torch.device(device)
+    out = {}
+    for name, slabs in _crops(sample, vol_geom, physics_cfg, dev):
+        vol = torch.zeros(vol_geom.shape, dtype=torch.float32, device=dev)  # (nz, ny, nx)
+        for frac, _, _, (k, j, i) in slabs:
+            vol[k : k + frac.shape[0], j : j + frac.shape[1], i : i + frac.shape[2]] = frac
+        out[name] = vol
+    return out
+
+
+def _shifted(geom: ConeBeamGeometry, offset_xyz: np.ndarray) -> ConeBeamGeometry:
+    """The geometry seen from a grid centred at ``offset_xyz`` instead of the origin."""
+    return ConeBeamGeometry(geom.src - offset_xyz, geom.det - offset_xyz, geom.u, geom.v, geom.det_shape)
+
+
+def material_paths(
+    sample: Sample,
+    vol_geom: VolumeGeometry,
+    geom: ConeBeamGeometry,
+    physics_cfg: PhysicsConfig,
+    device: torch.device | str = "cpu",
+) -> tuple[tuple[str, ...], torch.Tensor]:
+    """Path lengths of every non-air material of ``sample`` on the grid ``vol_geom``.
+
+    Returns:
+        ``(materials, paths)``: ``M`` names and a ``(M, V, rows, cols)`` float32 tensor in mm.
+    """
+    dev = torch.device(device)
+    key = (sample.key, vol_geom, physics_cfg.antialias_mm, str(dev))
+    crops = _FRACTIONS.get(key)
+    if crops is None:
+        crops = _crops(sample, vol_geom, physics_cfg, dev)
+        nbytes = sum(c[0].numel() * 4 for _, slabs in crops for c in slabs)
+        if nbytes <= _FRACTION_CACHE_BYTES:
+            _FRACTIONS.put(key, crops)
+    names, paths = [], []
+    for name, slabs in crops:
+        acc = torch.zeros((geom.n_views, *geom.det_shape), dtype=torch.float32, device=dev)  # (V, rows, cols)
+        for frac, slab, offset, _ in slabs:
+            acc += forward_project(frac, slab, _shifted(geom, offset))
+        names.append(name)
+        paths.append(acc)
+    if not paths:
+        return (), torch.zeros((0, geom.n_views, *geom.det_shape), dtype=torch.float32, device=dev)
+    return tuple(names), torch.stack(paths)  # (M, V, rows, cols)
+
+
+def _photons_for(geom: ConeBeamGeometry, config: Config) -> float:
+    """Unattenuated photons of one pixel of ``geom``: ``photons_per_pixel`` scaled by its area."""
+    area = float(np.linalg.norm(geom.u[0]) * np.linalg.norm(geom.v[0]))
+    binned = config.scanner.pixel_mm * config.scanner.binning
+    return float(config.physics.photons_per_pixel) * area / binned**2
+
+
+def simulate(
+    sample: Sample,
+    geom: ConeBeamGeometry,
+    config: Config,
+    rng: np.random.Generator | None,
+    device: torch.device | str | None = None,
+) -> Measurement:
+    """Simulate the detector images of ``sample`` for the views of ``geom``.
+
+    The sample is voxelised on ``simulation_geometry(config)`` (cached per sample and grid),
+    one path-length image per material is projected, and ``measure_from_paths`` applies the
+    spectrum, detector and noise. A pixel of ``geom`` receives ``photons_per_pixel`` scaled by
+    its area relative to a binned pixel, so raw images (``scanner.geometry(..., binning=1)``)
+    binned with ``bin_measurement(m, scanner.binning)`` give ``photons_per_pixel`` per pixel.
+
+    Args:
+        sample: the sample (with its holder).
+        geom: ``V`` views in the sample frame.
+        config: the whole configuration (scanner pixel size, reconstruction grid, physics).
+        rng: numpy generator for the noise (``None`` allowed when ``physics.noise`` is off).
+        device: torch device; default ``config.device``.
+
+    Returns:
+        ``Measurement`` of ``(V, rows, cols)`` images.
+    """
+    dev = torch.device(device if device is not None else config.device)
+    grid = simulation_geometry(config)
+    names, paths = material_paths(sample, grid, geom, config.physics, dev)
+    return measure_from_paths(paths, names, config.physics, rng, photons_per_pixel=_photons_for(geom, config), device=dev)
+
+
+def ground_truth_volume(
+    sample: Sample,
+    vol_geom: VolumeGeometry,
+    physics_cfg: PhysicsConfig,
+    device: torch.device | str = "cpu",
+) -> torch.Tensor:
+    """``(nz, ny, nx)`` float32 attenuation (1/mm) at the effective energy, for quality metrics.
+
+    Each voxel is the mean of ``effective_mu`` over sub-samples of a finer grid (refined by
+    at least 2, and so that sub-samples are at most ``antialias_mm`` apart), so partial
+    volumes at edges are right. Holder included.
+    """
+    dev = torch.device(device)
+    f = max(2, antialias_factor(vol_geom, physics_cfg))
+    fine = vol_geom.refined(f)
+    lut = torch.tensor([0.0 if m == "air" else effective_mu(m, physics_cfg) for m in sample.materials],
+                       dtype=torch.float32, device=dev)
+    labels = _device_labels(sample, fine, dev)
+    out = torch.empty(vol_geom.shape, dtype=torch.float32, device=dev)  # (nz, ny, nx)
+    step = max(1, _SLAB_VOXELS // (fine.shape[1] * fine.shape[2] * f))
+    for k in range(0, vol_geom.shape[0], step):
+        kk = min(k + step, vol_geom.shape[0])
+        mu = lut[labels[k * f : kk * f].long()]
+        out[k:kk] = F.avg_pool3d(mu[None, None], kernel_size=f)[0, 0]
+    return out

@@ -1,0 +1,235 @@
+"""Measurement physics: exact mono line integrals, beam hardening, noise statistics, binning."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from ctgym.config import load_config
+from ctgym.ct import physics as ph
+from ctgym.ct.projector import forward_project
+from ctgym.errors import GeometryError
+from ctgym.geometry import ConeBeamGeometry, VolumeGeometry, rotation_from_direction
+from ctgym.samples import Box, Part, Sample, get_sample, mu_per_mm
+
+
+def _phys(**kw):
+    return load_config("fast", {f"physics.{k}": v for k, v in kw.items()}).physics
+
+
+def _cfg(**kw):
+    return load_config("fast", {f"physics.{k}": v for k, v in kw.items()})
+
+
+def _paths(shape=(2, 3, 5, 7), scale=20.0, seed=0):
+    return torch.as_tensor(np.random.default_rng(seed).uniform(0, scale, size=shape), dtype=torch.float32)
+
+
+def test_noise_free_mono_equals_line_integral():
+    phys = _phys(polychromatic=False, noise=False)
+    paths = _paths()
+    m = ph.measure_from_paths(paths, ["pmma", "aluminium"], phys, None)
+    mu = [float(mu_per_mm(n, 45.0)) for n in ("pmma", "aluminium")]
+    ref = mu[0] * paths[0].double() + mu[1] * paths[1].double()
+    torch.testing.assert_close(m.projections, ref.float(), rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(m.counts.double(), m.flat * torch.exp(-ref), rtol=1e-5, atol=0)
+    assert m.flat == phys.photons_per_pixel
+    # the paper's contrast at the mono energy
+    assert mu[1] / mu[0] == pytest.approx(7.0 / 1.5, rel=0.01)
+
+
+def test_mono_mode_uses_table_values():
+    phys = _phys(polychromatic=False, mono_energy_kev=60.0)
+    assert ph.effective_mu("steel", phys) == pytest.approx(float(mu_per_mm("steel", 60.0)))
+
+
+def test_polychromatic_beam_hardening():
+    phys = _phys(noise=False)
+    thick = np.array([1e-4, 1.0, 5.0, 20.0, 50.0])
+    paths = torch.as_tensor(thick, dtype=torch.float32).reshape(1, 1, 1, -1)
+    p = ph.measure_from_paths(paths, ["aluminium"], phys, None).projections.double().ravel().numpy()
+    per_mm = p / thick
+    assert np.all(np.diff(per_mm) < 0)  # -log(I/I0)/L falls with L: sub-linear growth
+    assert np.all(np.diff(p) > 0)
+    # the thin limit is the effective attenuation; thick slabs see a harder beam
+    assert per_mm[0] == pytest.approx(ph.effective_mu("aluminium", phys), rel=1e-3)
+    mu_kvp = float(mu_per_mm("aluminium", phys.kvp - 1))
+    assert mu_kvp < per_mm[-1] < per_mm[0]
+
+
+def test_spectrum_model():
+    phys = _phys()
+    s = ph.tube_spectrum(phys)
+    assert s.photons.sum() == pytest.approx(1.0) and s.weights.sum() == pytest.approx(1.0)
+    assert np.all(s.energies_kev < phys.kvp) and np.all(s.photons >= 0)
+    i_ka = np.argmin(np.abs(s.energies_kev - 59.3))
+    assert s.photons[i_ka] > 1.5 * s.photons[i_ka - 1]  # the K-alpha line stands out at 90 kVp
+    low = ph.tube_spectrum(_phys(kvp=65.0))
+    j = np.argmin(np.abs(low.energies_kev - 59.3))
+    assert low.photons[j] < low.photons[j - 1]  # below the K edge: no line
+    # more filtration hardens the beam; more kVp too
+    assert ph.tube_spectrum(_phys(filter_al_mm=3.0)).mean_energy_kev > s.mean_energy_kev
+    assert ph.tube_spectrum(_phys(kvp=120.0)).mean_energy_kev > s.mean_energy_kev
+    # Kramers' continuum: per keV, N(E) ~ (kVp - E)/E between the lines, before filtration
+    unfiltered = ph.tube_spectrum(_phys(filter_al_mm=0.0, window_be_mm=0.0))
+    e = unfiltered.energies_kev
+    sel = (e > 20) & (e < 55)
+    ratio = unfiltered.photons[sel] / ((phys.kvp - e[sel]) / e[sel])
+    assert np.ptp(ratio) / ratio.mean() < 0.01
+
+
+def test_photon_starvation_is_finite():
+    for kw in ({"noise": True}, {"noise": True, "polychromatic": False}, {"noise": False}):
+        phys = _phys(**kw)
+        paths = torch.tensor([100.0, 1000.0, 0.0]).reshape(1, 1, 1, 3)
+        m = ph.measure_from_paths(paths, ["steel"], phys, np.random.default_rng(0))
+        assert torch.isfinite(m.projections).all() and torch.isfinite(m.counts).all()
+        if kw["noise"]:
+            assert m.projections[0, 0, 1] == pytest.approx(-math.log(ph.COUNT_FLOOR / m.flat), rel=1e-5)
+            assert m.projections[0, 0, 0] >= m.projections[0, 0, 2] + 5
+        else:
+            assert m.projections[0, 0, 1] > 100
+
+
+def test_same_seed_same_data_different_seed_different_data():
+    phys = _phys()
+    paths = _paths(shape=(2, 2, 16, 16), scale=5.0)
+    a = ph.measure_from_paths(paths, ["pmma", "aluminium"], phys, np.random.default_rng(7))
+    b = ph.measure_from_paths(paths, ["pmma", "aluminium"], phys, np.random.default_rng(7))
+    c = ph.measure_from_paths(paths, ["pmma", "aluminium"], phys, np.random.default_rng(8))
+    assert torch.equal(a.projections, b.projections) and torch.equal(a.counts, b.counts)
+    assert not torch.equal(a.counts, c.counts)
+
+
+@pytest.mark.parametrize("sigma", [0.0, 20.0])
+def test_poisson_variance_matches_mean(sigma):
+    phys = _phys(polychromatic=False, electronic_noise=sigma)
+    paths = torch.full((1, 4, 64, 64), 10.0)  # 10 mm of PMMA: a uniform transmission
+    m = ph.measure_from_paths(paths, ["pmma"], phys, np.random.default_rng(1), photons_per_pixel=5000.0)
+    mean = 5000.0 * math.exp(-10.0 * float(mu_per_mm("pmma", 45.0)))
+    counts = m.counts.double()
+    assert counts.mean().item() == pytest.approx(mean, rel=0.005)
+    assert counts.var().item() == pytest.approx(mean + sigma**2, rel=0.05)
+
+
+def _slab_sample(thickness=20.0):
+    return Sample("slab", [Part(Box((0.0, 0.0, 0.0), (thickness, 40.0, 40.0)), "aluminium")])
+
+
+def test_binning_equals_binned_line_integral():
+    cfg = _cfg(polychromatic=False, noise=False, antialias_mm=0.0)
+    scanner = cfg.scanner.setup()
+    geom_raw = scanner.geometry(np.eye(3), np.zeros(3), binning=1)
+    sample = _slab_sample()
+    raw = ph.simulate(sample, geom_raw, cfg, None)
+    assert raw.flat == pytest.approx(cfg.physics.photons_per_pixel / scanner.binning**2)
+    binned = ph.bin_measurement(raw, scanner.binning)
+    assert binned.projections.shape == (1, *scanner.det_shape)
+    assert binned.flat == pytest.approx(cfg.physics.photons_per_pixel)
+    # the mono line integrals on the raw detector, binned in the intensity domain
+    grid = ph.simulation_geometry(cfg)
+    lab = torch.from_numpy(np.array(sample.labels(grid))).long()
+    lut = torch.tensor([0.0] + [float(mu_per_mm(n, 45.0)) for n in sample.materials[1:]])
+    mu_vol = lut[lab]  # (nz, ny, nx) attenuation of slab and holder
+    line = forward_project(mu_vol, grid, geom_raw).double()  # (1, 256, 256)
+    b = scanner.binning
+    ref = -torch.log(torch.exp(-line).reshape(1, 64, b, 64, b).mean(dim=(2, 4)))
+    torch.testing.assert_close(binned.projections.double(), ref, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(raw.projections.double(), line, rtol=1e-5, atol=1e-5)
+    # counts sum
+    torch.testing.assert_close(binned.counts.double(), raw.counts.double().reshape(1, 64, b, 64, b).sum(dim=(2, 4)))
+    # the slab's centre pixel: its voxelised thickness of aluminium, nearly parallel rays
+    centre_row = sample.sample_mask(grid)[grid.shape[0] // 2, grid.shape[1] // 2]
+    thickness = centre_row.sum() * grid.voxel_size[2]
+    assert abs(thickness - 20.0) <= grid.voxel_size[2]
+    c = binned.projections[0, 32, 32].item()
+    assert c == pytest.approx(thickness * float(mu_per_mm("aluminium", 45.0)), rel=0.005)
+    with pytest.raises(GeometryError, match="divisor"):
+        ph.bin_measurement(raw, 3)
+
+
+def test_binned_noise_sums_counts():
+    cfg = _cfg()
+    scanner = cfg.scanner.setup()
+    geom = scanner.geometry(np.eye(3), np.zeros(3), binning=1)
+    raw = ph.simulate(_slab_sample(5.0), geom, cfg, np.random.default_rng(3))
+    binned = ph.bin_measurement(raw, 4)
+    torch.testing.assert_close(binned.projections, -torch.log(binned.counts / binned.flat), rtol=1e-5, atol=1e-5)
+
+
+def test_cropped_slab_projection_equals_full_grid(monkeypatch):
+    cfg = _cfg(noise=False)
+    sample = get_sample("paper-1")
+    grid = VolumeGeometry.cube(40, 100.0)
+    geom = ConeBeamGeometry.circular(n_views=3, sod_mm=300, sdd_mm=1200, det_shape=(40, 40), pixel_mm=6.75,
+                                     tilt_rad=0.4)
+    names, paths = ph.material_paths(sample, grid, geom, cfg.physics)
+    fr = ph.material_fractions(sample, grid, cfg.physics)
+    assert set(names) == set(fr) == {"pom", "aluminium", "pmma"}
+    for name, p in zip(names, paths):
+        torch.testing.assert_close(p, forward_project(fr[name], grid, geom), rtol=1e-4, atol=1e-4)
+    # tiny slabs: the same paths
+    ph._FRACTIONS.data.clear()
+    monkeypatch.setattr(ph, "_SLAB_VOXELS", 2000)
+    names2, paths2 = ph.material_paths(sample, grid, geom, cfg.physics)
+    assert names2 == names
+    torch.testing.assert_close(paths2, paths, rtol=1e-4, atol=1e-4)
+    ph._FRACTIONS.data.clear()
+
+
+def test_fractions_keep_sub_voxel_plates():
+    cfg = _cfg()
+    sample = get_sample("paper-2")
+    grid = ph.simulation_geometry(cfg)  # ~1 mm voxels: the 1 mm plate falls between centres
+    assert sample.absorber_mask(grid).sum() == 0
+    fr = ph.material_fractions(sample, grid, cfg.physics)["aluminium"]
+    z = torch.as_tensor(grid.axis_mm("z"))
+    plate = float(fr[z > -17.5].sum()) * grid.voxel_volume_mm3
+    spacing = max(grid.voxel_size) / ph.antialias_factor(grid, cfg.physics)
+    assert abs(plate - 144.0) <= 2 * 144.0 * spacing / 2  # the two large faces, half a spacing each
+    spheres = float(fr[z < -17.5].sum()) * grid.voxel_volume_mm3
+    assert spheres == pytest.approx(8 * 4 / 3 * math.pi * 2.5**3, rel=0.03)
+
+
+def test_simulate_paper_sample_shows_the_absorber():
+    cfg = _cfg()
+    scanner = cfg.scanner.setup()
+    s = get_sample("paper-1")
+    # beam along y: the plate (x 15.5 .. 19.5) is seen edge-on through its 30 mm width
+    geom = scanner.geometry(rotation_from_direction([0.0, 1.0, 0.0]), np.zeros(3))
+    m = ph.simulate(s, geom, cfg, np.random.default_rng(0))
+    assert m.projections.shape == (1, *scanner.det_shape)
+    assert torch.isfinite(m.projections).all()
+    p = m.projections[0]
+    # detector columns run along lab y = the sample's x at this pose (roll 0)
+    assert p.max() > 3 * float(ph.effective_mu("pmma", cfg.physics)) * 20
+    assert p[0, 0].abs() < 0.05  # air at the corner
+
+
+def test_effective_mu_and_ground_truth_volume():
+    phys = _phys()
+    for name in ("pmma", "aluminium", "pom"):
+        mu = ph.effective_mu(name, phys)
+        spec = ph.tube_spectrum(phys)
+        table = mu_per_mm(name, spec.energies_kev)
+        assert table.min() < mu < table.max()
+    sample = Sample("cube", [Part(Box((0.3, -0.2, 0.1), (30.0, 30.0, 30.0)), "pmma")])
+    vg = VolumeGeometry.cube(24, 100.0)
+    gt = ph.ground_truth_volume(sample, vg, phys)
+    assert gt.shape == vg.shape and gt.dtype == torch.float32
+    mu = ph.effective_mu("pmma", phys)
+    c = vg.shape[0] // 2
+    assert gt[c, c, c].item() == pytest.approx(mu, rel=1e-5)
+    assert gt[0, 0, 0].item() == 0.0
+    # partial volumes: the integral is mu x volume to within the fine grid's error
+    inside = torch.from_numpy(vg.centres_mm()[..., 2] > -17.0)  # above the holder
+    total = float(gt[inside].sum()) * vg.voxel_volume_mm3
+    assert total == pytest.approx(mu * 27000.0, rel=0.02)
+    edge = gt[inside & (gt > 0) & (gt < mu * 0.999)]
+    assert edge.numel() > 0  # boundary voxels hold fractions
+
+
+def test_measure_from_paths_validates():
+    with pytest.raises(GeometryError, match="M = 1"):
+        ph.measure_from_paths(torch.zeros(2, 1, 2, 2), ["pmma"], _phys(), np.random.default_rng(0))
