@@ -2,13 +2,17 @@
 
 ``get_sample("paper-1")`` returns a frozen ``Sample``; ``Sample.labels(vol_geom)`` voxelises
 it at any grid. See ``sample.py`` for the type, ``holder.py`` for the holder and its
-calibration spheres, ``paper.py`` for the paper's samples 1 and 2.
+calibration spheres, ``paper.py`` for the paper's samples 1 and 2, ``procedural.py`` for
+random training samples, ``io.py`` for importing ``.npz``/``.npy``/``.tif``/``.stl`` files and
+``materials.py`` for the material table.
 """
 
 from ctgym.samples.catalog import get_sample, list_samples
 from ctgym.samples.holder import GRIP_Z_MM, HOLDER_TOP_Z_MM, Holder, standard_holder
+from ctgym.samples.io import load_sample, sample_from_labels, sample_from_mesh
 from ctgym.samples.materials import MATERIALS, Material, get_material, list_materials, mu_per_mm
 from ctgym.samples.paper import paper_sample_1, paper_sample_2
+from ctgym.samples.procedural import random_sample
 from ctgym.samples.sample import MAX_RADIUS_MM, Part, Sample
 from ctgym.samples.shapes import Box, Cylinder, MeshShape, Shape, Sphere, VoxelShape
 
@@ -31,8 +35,12 @@ __all__ = [
     "get_sample",
     "list_materials",
     "list_samples",
+    "load_sample",
     "mu_per_mm",
     "paper_sample_1",
     "paper_sample_2",
+    "random_sample",
+    "sample_from_labels",
+    "sample_from_mesh",
     "standard_holder",
 ]

@@ -1,0 +1,179 @@
+"""Random procedural samples for training, mounted on the standard holder.
+
+``random_sample(rng)`` draws 1-4 objects (cuboids and cylinders of ``object_material``, each
+with 0-2 through-holes of air) and 1-2 absorbers (plates, rods or blocks of
+``absorber_material``) of random size, shape, orientation and position, every draw from the
+generator it is given (same generator state, same sample).
+
+Placement is by rejection: a part is kept when its bounding box lies above the holder's top
+face, its farthest point within ``MAX_RADIUS_MM - 1`` mm of the isocentre, and its bounding
+box at least 1 mm away from every earlier part's. Holes run inside their object only, and
+absorbers overlap nothing, so ``absorber_volume_mm3()`` is exact. When a part cannot be
+placed after a few dozen tries its size is shrunk by 15 % and the search goes on.
+
+Size ranges (mm): cuboid edges 6-30, cylinder radius 3-14 and length 6-35; plate thickness
+0.5-4 and sides 5-30, rod radius 0.5-3 and length 5-30, block edges 2-10. Objects stand
+upright with a random turn about ``z`` (60 %) or take any orientation; absorbers take any
+orientation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ctgym.errors import SampleError
+from ctgym.samples.holder import Holder, standard_holder
+from ctgym.samples.materials import get_material
+from ctgym.samples.sample import MAX_RADIUS_MM, Part, Sample
+from ctgym.samples.shapes import Box, Cylinder, Shape, random_rotation
+
+__all__ = ["random_sample"]
+
+_MARGIN_MM = 1.0
+_TRIES = 40
+_SHRINKS = 12
+
+
+def _yaw(rng: np.random.Generator) -> np.ndarray:
+    a = rng.uniform(0, 2 * np.pi)
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+class _Packer:
+    """Accepts shapes that fit above the holder, inside the radius, apart from each other."""
+
+    def __init__(self, holder: Holder):
+        self.floor = holder.top_z_mm
+        self.boxes: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def fits(self, shape: Shape) -> bool:
+        lo, hi = shape.bounds()
+        if lo[2] < self.floor or shape.max_radius_mm > MAX_RADIUS_MM - _MARGIN_MM:
+            return False
+        return all(np.any(lo > h + _MARGIN_MM) or np.any(hi < lw - _MARGIN_MM) for lw, h in self.boxes)
+
+    def add(self, shape: Shape) -> None:
+        self.boxes.append(shape.bounds())
+
+
+def _position(rng: np.random.Generator, floor: float) -> np.ndarray:
+    r = 28.0 * np.sqrt(rng.uniform())
+    a = rng.uniform(0, 2 * np.pi)
+    return np.array([r * np.cos(a), r * np.sin(a), rng.uniform(floor, floor + 60.0)])
+
+
+def _object(rng: np.random.Generator, centre: np.ndarray, scale: float):
+    """An object shape, its rotation, and its holes (all shapes of the sample frame)."""
+    rot = _yaw(rng) if rng.uniform() < 0.6 else random_rotation(rng)
+    holes = []
+    if rng.uniform() < 0.5:
+        size = rng.uniform(6.0, 30.0, 3) * scale
+        shape = Box(tuple(centre), tuple(size), rot)
+        for _ in range(int(rng.integers(0, 3))):
+            ax = int(rng.integers(0, 3))
+            cross = np.delete(size, ax)
+            room = cross.min() / 2 - 1.0  # keep a 1 mm wall
+            if room <= 0.4:
+                break
+            radius = rng.uniform(0.2, 0.7) * room
+            off = np.zeros(3)
+            free = cross / 2 - radius - 1.0
+            off[np.arange(3) != ax] = rng.uniform(-1, 1, 2) * np.maximum(free, 0.0)
+            axis = rot[:, ax]
+            holes.append(Cylinder(tuple(centre + rot @ off), radius, float(size[ax]), tuple(axis)))
+    else:
+        radius = rng.uniform(3.0, 14.0) * scale
+        length = rng.uniform(6.0, 35.0) * scale
+        axis = rot[:, 2]
+        shape = Cylinder(tuple(centre), radius, length, tuple(axis))
+        e1, e2 = rot[:, 0], rot[:, 1]
+        for _ in range(int(rng.integers(0, 3))):
+            room = radius - 1.0
+            if room <= 0.4:
+                break
+            r_hole = rng.uniform(0.15, 0.45) * room
+            rho = rng.uniform(0, 1) * max(room - r_hole, 0.0)
+            phi = rng.uniform(0, 2 * np.pi)
+            c = centre + rho * (np.cos(phi) * e1 + np.sin(phi) * e2)
+            holes.append(Cylinder(tuple(c), r_hole, length, tuple(axis)))
+    return shape, holes
+
+
+def _absorber(rng: np.random.Generator, centre: np.ndarray, scale: float) -> Shape:
+    rot = random_rotation(rng)
+    kind = int(rng.integers(0, 3))
+    if kind == 0:  # plate
+        size = np.array([rng.uniform(0.5, 4.0), rng.uniform(5.0, 30.0) * scale, rng.uniform(5.0, 30.0) * scale])
+        return Box(tuple(centre), tuple(size), rot)
+    if kind == 1:  # rod
+        return Cylinder(tuple(centre), rng.uniform(0.5, 3.0), rng.uniform(5.0, 30.0) * scale, tuple(rot[:, 2]))
+    return Box(tuple(centre), tuple(rng.uniform(2.0, 10.0, 3) * scale), rot)  # block
+
+
+def _place(rng: np.random.Generator, packer: _Packer, make):
+    scale = 1.0
+    for _ in range(_SHRINKS):
+        for _ in range(_TRIES):
+            result = make(rng, _position(rng, packer.floor), scale)
+            shape = result[0] if isinstance(result, tuple) else result
+            if packer.fits(shape):
+                packer.add(shape)
+                return result
+        scale *= 0.85
+    return None
+
+
+def random_sample(
+    rng: np.random.Generator,
+    *,
+    n_objects: int | None = None,
+    n_absorbers: int | None = None,
+    object_material: str = "pmma",
+    absorber_material: str = "aluminium",
+    name: str = "random",
+    holder: Holder | None = None,
+) -> Sample:
+    """A random sample (see the module docstring), every draw from ``rng``.
+
+    Args:
+        rng: the numpy generator.
+        n_objects: 1-4 objects; default drawn uniformly.
+        n_absorbers: 1-3 absorbers; default 1 or 2, drawn uniformly.
+        object_material, absorber_material: materials of the table.
+        name: the sample's name.
+        holder: default the standard holder.
+    """
+    if not isinstance(rng, np.random.Generator):
+        raise SampleError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+    get_material(object_material)
+    get_material(absorber_material)
+    if object_material == absorber_material or "air" in (object_material, absorber_material):
+        raise SampleError(
+            f"object and absorber materials must differ and not be 'air', got {object_material!r}, {absorber_material!r}"
+        )
+    n_obj = int(rng.integers(1, 5)) if n_objects is None else int(n_objects)
+    n_abs = int(rng.integers(1, 3)) if n_absorbers is None else int(n_absorbers)
+    if not 1 <= n_obj <= 4:
+        raise SampleError(f"n_objects must be 1 to 4, got {n_objects!r}")
+    if not 1 <= n_abs <= 3:
+        raise SampleError(f"n_absorbers must be 1 to 3, got {n_absorbers!r}")
+    holder = standard_holder() if holder is None else holder
+    packer = _Packer(holder)
+    parts: list[Part] = []
+    for _ in range(n_obj):
+        placed = _place(rng, packer, _object)
+        if placed is None:
+            continue
+        shape, holes = placed
+        parts.append(Part(shape, object_material))
+        parts.extend(Part(h, "air") for h in holes)
+    absorbers = 0
+    for _ in range(n_abs):
+        shape = _place(rng, packer, _absorber)
+        if shape is not None:
+            parts.append(Part(shape, absorber_material))
+            absorbers += 1
+    if absorbers == 0 or not any(p.material == object_material for p in parts):
+        raise SampleError("random_sample could not place its parts (this should not happen with the standard holder)")
+    return Sample(name, parts, absorber_materials=(absorber_material,), holder=holder)
