@@ -49,6 +49,11 @@ projections equal the line integral ``sum_m mu_m L_m`` to float rounding; polych
 are ``-log`` of the transmission computed in the log domain (finite at any thickness). In
 noise-free mode counts are ``N0 exp(-projections)`` and are not floored.
 
+**Effective energy** (``effective_energy_kev``, ``effective_mu``, ``ground_truth_volume``):
+the energy of a monochromatic beam with the spectrum's first half-value layer in aluminium,
+about 40 keV for the default 90 kVp / 1 mm Al (HVL 4.5 mm Al); ground truths are
+``mu(E_eff)`` per material.
+
 **Binning.** Acquisitions are simulated at the raw detector resolution (calibration needs
 fine pixels) and binned for reconstruction by ``bin_measurement``, which sums counts and flat
 over ``b x b`` blocks and recomputes ``-log``.
@@ -88,6 +93,7 @@ __all__ = [
     "attenuation_table",
     "bin_measurement",
     "detector_spectrum",
+    "effective_energy_kev",
     "effective_mu",
     "ground_truth_volume",
     "material_fractions",
@@ -210,15 +216,55 @@ def attenuation_table(materials, physics_cfg: PhysicsConfig) -> np.ndarray:
     return np.stack([mu_per_mm(m, e) for m in materials]) if len(materials) else np.zeros((0, e.size))
 
 
-def effective_mu(material: str, physics_cfg: PhysicsConfig) -> float:
-    """Spectrum-weighted attenuation of ``material``, 1/mm: ``sum_E w(E) mu(E)``.
+def _bisect(f, lo: float, hi: float, iterations: int = 80) -> float:
+    """The root of a function that changes sign on ``[lo, hi]`` (f(lo) < 0 < f(hi))."""
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        if f(mid) < 0:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
 
-    ``w`` are the detector weights (photons times energy, after filtration), so this is the
-    thin-object limit of ``-log(I / I0) / L``; in monochromatic mode it is ``mu(E_mono)``.
+
+@lru_cache(maxsize=32)
+def _effective_energy(kvp: float, filter_al_mm: float, energy_bin_kev: float, window_be_mm: float) -> float:
+    spec = _tube_spectrum(kvp, filter_al_mm, energy_bin_kev, window_be_mm)
+    mu_al = mu_per_mm("aluminium", spec.energies_kev)
+    log_w = np.log(spec.weights)
+
+    def excess(t):  # -log T(t) - ln 2 for t mm of aluminium
+        a = log_w - mu_al * t
+        return -(a.max() + np.log(np.exp(a - a.max()).sum())) - math.log(2.0)
+
+    hvl = _bisect(excess, 0.0, 1e4)
+    target = math.log(2.0) / hvl
+    return _bisect(lambda e: target - float(mu_per_mm("aluminium", e)), 2.0, 1000.0)
+
+
+def effective_energy_kev(physics_cfg: PhysicsConfig) -> float:
+    """The effective energy of the beam, keV: the energy of a monochromatic beam with the same
+    first half-value layer in aluminium (the classical definition); ``mono_energy_kev`` in
+    monochromatic mode. About 40 keV for the default 90 kVp, 1 mm Al spectrum."""
+    if not physics_cfg.polychromatic:
+        return float(physics_cfg.mono_energy_kev)
+    return _effective_energy(
+        float(physics_cfg.kvp), float(physics_cfg.filter_al_mm), float(physics_cfg.energy_bin_kev),
+        float(physics_cfg.window_be_mm),
+    )
+
+
+def effective_mu(material: str, physics_cfg: PhysicsConfig) -> float:
+    """Attenuation of ``material`` at the beam's effective energy, 1/mm (for ground truths and metrics).
+
+    ``mu(E_eff)`` with ``E_eff = effective_energy_kev(physics_cfg)``: the spectrum enters
+    through its aluminium half-value layer, so an aluminium slab of one HVL measures exactly
+    ``effective_mu * HVL = ln 2``. It is close to what a reconstruction of a few-mm object shows
+    (the thin-object limit ``sum_E w(E) mu(E)`` is dominated by the soft tail of the spectrum
+    and overstates aluminium by about 60 %). In monochromatic mode it is ``mu(E_mono)``.
     """
     get_material(material)
-    spec = detector_spectrum(physics_cfg)
-    return float(spec.weights @ mu_per_mm(material, spec.energies_kev))
+    return float(mu_per_mm(material, effective_energy_kev(physics_cfg)))
 
 
 def _torch_generator(rng: np.random.Generator, device: torch.device) -> torch.Generator:

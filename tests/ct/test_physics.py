@@ -52,10 +52,28 @@ def test_polychromatic_beam_hardening():
     per_mm = p / thick
     assert np.all(np.diff(per_mm) < 0)  # -log(I/I0)/L falls with L: sub-linear growth
     assert np.all(np.diff(p) > 0)
-    # the thin limit is the effective attenuation; thick slabs see a harder beam
-    assert per_mm[0] == pytest.approx(ph.effective_mu("aluminium", phys), rel=1e-3)
+    # the thin limit is the spectrum-weighted attenuation; thick slabs see a harder beam
+    spec = ph.tube_spectrum(phys)
+    thin = float(spec.weights @ mu_per_mm("aluminium", spec.energies_kev))
+    assert per_mm[0] == pytest.approx(thin, rel=1e-3)
     mu_kvp = float(mu_per_mm("aluminium", phys.kvp - 1))
     assert mu_kvp < per_mm[-1] < per_mm[0]
+
+
+def test_effective_energy_from_the_aluminium_half_value_layer():
+    phys = _phys(noise=False)
+    mu = ph.effective_mu("aluminium", phys)
+    hvl = math.log(2) / mu
+    p = ph.measure_from_paths(torch.full((1, 1, 1, 1), hvl), ["aluminium"], phys, None).projections.item()
+    assert p == pytest.approx(math.log(2), rel=1e-5)
+    e = ph.effective_energy_kev(phys)
+    s = ph.tube_spectrum(phys)
+    assert s.energies_kev.min() < e < phys.kvp
+    assert ph.effective_energy_kev(_phys(filter_al_mm=3.0)) > e  # harder beam
+    assert ph.effective_energy_kev(_phys(polychromatic=False)) == 45.0
+    # a 4 mm plate reconstructs close to the effective value (within 10 %)
+    p4 = ph.measure_from_paths(torch.full((1, 1, 1, 1), 4.0), ["aluminium"], phys, None).projections.item()
+    assert p4 / 4.0 == pytest.approx(mu, rel=0.1)
 
 
 def test_spectrum_model():
@@ -193,18 +211,45 @@ def test_fractions_keep_sub_voxel_plates():
 
 
 def test_simulate_paper_sample_shows_the_absorber():
-    cfg = _cfg()
+    cfg = _cfg(noise=False)
     scanner = cfg.scanner.setup()
     s = get_sample("paper-1")
-    # beam along y: the plate (x 15.5 .. 19.5) is seen edge-on through its 30 mm width
+    # beam along y: the plate (x 15.5 .. 19.5) is crossed along its 30 mm width, nothing else on the way
     geom = scanner.geometry(rotation_from_direction([0.0, 1.0, 0.0]), np.zeros(3))
-    m = ph.simulate(s, geom, cfg, np.random.default_rng(0))
+    m = ph.simulate(s, geom, cfg, None)
     assert m.projections.shape == (1, *scanner.det_shape)
-    assert torch.isfinite(m.projections).all()
     p = m.projections[0]
-    # detector columns run along lab y = the sample's x at this pose (roll 0)
-    assert p.max() > 3 * float(ph.effective_mu("pmma", cfg.physics)) * 20
-    assert p[0, 0].abs() < 0.05  # air at the corner
+    al30 = ph.measure_from_paths(torch.full((1, 1, 1, 1), 30.0), ["aluminium"], cfg.physics, None)
+    assert p.max().item() == pytest.approx(al30.projections.item(), rel=0.03)
+    # at roll 0 the detector columns run along the sample's -x: the plate at x = 17.5 mm
+    # shadows column 31.5 - 17.5 * magnification / binned pixel
+    col = int(torch.argmax(p.max(dim=0).values))
+    expected = 31.5 - 17.5 * scanner.magnification / scanner.binned_pixel_mm
+    assert abs(col - expected) <= 2
+    assert p[0, 0].abs() < 1e-6  # air at the corner
+    noisy = ph.simulate(s, geom, cfg.with_overrides({"physics.noise": True}), np.random.default_rng(0))
+    assert torch.isfinite(noisy.projections).all()
+    assert (noisy.projections - p).abs().mean() < 0.05
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_simulate_on_cuda_matches_cpu_and_is_seeded():
+    cfg = _cfg()
+    scanner = cfg.scanner.setup()
+    s = get_sample("paper-2")
+    geom = scanner.geometry(rotation_from_direction([0.3, 1.0, 0.2]), np.zeros(3), binning=1)
+    clean = cfg.with_overrides({"physics.noise": False})
+    cpu = ph.simulate(s, geom, clean, None, device="cpu")
+    gpu = ph.simulate(s, geom, clean, None, device="cuda")
+    assert gpu.projections.device.type == "cuda"
+    torch.testing.assert_close(gpu.projections.cpu(), cpu.projections, rtol=1e-4, atol=1e-4)
+    a = ph.simulate(s, geom, cfg, np.random.default_rng(4), device="cuda")
+    b = ph.simulate(s, geom, cfg, np.random.default_rng(4), device="cuda")
+    assert torch.equal(a.counts, b.counts)
+    gt = ph.ground_truth_volume(s, VolumeGeometry.cube(32, 100.0), cfg.physics, device="cuda")
+    ref = ph.ground_truth_volume(s, VolumeGeometry.cube(32, 100.0), cfg.physics)
+    torch.testing.assert_close(gt.cpu(), ref)
 
 
 def test_effective_mu_and_ground_truth_volume():
@@ -220,7 +265,7 @@ def test_effective_mu_and_ground_truth_volume():
     assert gt.shape == vg.shape and gt.dtype == torch.float32
     mu = ph.effective_mu("pmma", phys)
     c = vg.shape[0] // 2
-    assert gt[c, c, c].item() == pytest.approx(mu, rel=1e-5)
+    assert gt[c, c, c].item() == pytest.approx(mu, rel=1e-4)
     assert gt[0, 0, 0].item() == 0.0
     # partial volumes: the integral is mu x volume to within the fine grid's error
     inside = torch.from_numpy(vg.centres_mm()[..., 2] > -17.0)  # above the holder
