@@ -17,7 +17,7 @@ from torch import nn
 
 from ctgym.observation import PIXEL_KEYS
 
-__all__ = ["neighbour_table", "SphereConv", "SphereConvExtractor"]
+__all__ = ["SphereConv", "SphereConvExtractor", "neighbour_table"]
 
 
 def neighbour_table(nside: int) -> np.ndarray:

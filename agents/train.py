@@ -9,15 +9,16 @@ alike.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
 from agents.features import SphereConvExtractor
 
-__all__ = ["make_env_fn", "make_vec_env", "train", "MaskedAgent"]
+__all__ = ["MaskedAgent", "make_env_fn", "make_vec_env", "train"]
 
 
 def make_env_fn(config="fast", sample="random", seed: int = 0, **env_kwargs: Any) -> Callable[[], gym.Env]:
@@ -87,7 +88,7 @@ class MaskedAgent:
         self.model = model
 
     @classmethod
-    def load(cls, path: str | Path) -> "MaskedAgent":
+    def load(cls, path: str | Path) -> MaskedAgent:
         from sb3_contrib import MaskablePPO
 
         return cls(MaskablePPO.load(str(path), device="cpu"))

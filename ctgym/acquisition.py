@@ -38,7 +38,7 @@ from ctgym.robot import RobotCell
 from ctgym.samples import Sample
 from ctgym.sphere import Outcome, ScoreMap
 
-__all__ = ["PoseRecord", "Acquired", "AcquisitionSession", "StepResult"]
+__all__ = ["Acquired", "AcquisitionSession", "PoseRecord", "StepResult"]
 
 
 @dataclass

@@ -11,8 +11,9 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Literal, Mapping
+from typing import Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -21,19 +22,19 @@ from ctgym.errors import ConfigError
 from ctgym.geometry import ScannerSetup, VolumeGeometry
 
 __all__ = [
-    "ScannerConfig",
-    "ReconConfig",
-    "PhysicsConfig",
-    "RobotConfig",
-    "CalibrationConfig",
-    "SphereConfig",
     "AcquisitionConfig",
-    "EnvConfig",
+    "CalibrationConfig",
     "Config",
-    "load_config",
+    "EnvConfig",
+    "PhysicsConfig",
+    "ReconConfig",
+    "RobotConfig",
+    "ScannerConfig",
+    "SphereConfig",
     "builtin_config_names",
     "config_dir",
     "config_hash",
+    "load_config",
 ]
 
 
@@ -174,7 +175,7 @@ class Config(_Section):
     acquisition: AcquisitionConfig = AcquisitionConfig()
     env: EnvConfig = EnvConfig()
 
-    def with_overrides(self, overrides: Mapping[str, Any]) -> "Config":
+    def with_overrides(self, overrides: Mapping[str, Any]) -> Config:
         return _validate(_merge(self.model_dump(), _nest(overrides)), source="overrides")
 
 
@@ -240,7 +241,7 @@ def builtin_config_names() -> list[str]:
     return sorted(p.stem for p in folder.glob("*.yaml")) if folder.is_dir() else []
 
 
-def load_config(config: "str | Path | Config | None" = "fast", overrides: Mapping[str, Any] | None = None) -> Config:
+def load_config(config: str | Path | Config | None = "fast", overrides: Mapping[str, Any] | None = None) -> Config:
     """Load a built-in config by name, a YAML file by path, or pass a ``Config`` through.
 
     Args:

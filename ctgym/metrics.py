@@ -21,7 +21,7 @@ from skimage.metrics import structural_similarity
 
 from ctgym.geometry import VolumeGeometry
 
-__all__ = ["quality_masks", "reconstruction_quality", "profile_sharpness"]
+__all__ = ["profile_sharpness", "quality_masks", "reconstruction_quality"]
 
 
 _MASKS: OrderedDict = OrderedDict()  # (repr(sample), grid, margin, shell) -> masks; a small LRU

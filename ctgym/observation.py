@@ -24,7 +24,7 @@ from gymnasium import spaces
 
 from ctgym.sphere import OBSERVATION_MAP_KEYS as PIXEL_KEYS
 
-__all__ = ["PIXEL_KEYS", "RECON_SUMMARY_SHAPE", "observation_space", "build_observation"]
+__all__ = ["PIXEL_KEYS", "RECON_SUMMARY_SHAPE", "build_observation", "observation_space"]
 
 RECON_SUMMARY_SHAPE = (8, 8, 8)
 

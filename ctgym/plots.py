@@ -11,13 +11,13 @@ import healpy as hp
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
 
-from ctgym.sphere import Outcome  # noqa: E402
+from ctgym.sphere import Outcome
 
-__all__ = ["mollweide_image", "trajectory_figure", "slices_figure", "episode_frame"]
+__all__ = ["episode_frame", "mollweide_image", "slices_figure", "trajectory_figure"]
 
 
 def mollweide_image(values: np.ndarray, xsize: int = 400) -> np.ndarray:
@@ -41,7 +41,8 @@ def _draw_map(ax, session, title: str) -> None:
     ax.axis("off")
     plt.colorbar(im, ax=ax, orientation="horizontal", fraction=0.05, pad=0.02, label="L0 absorption score")
     proj = hp.projector.MollweideProj(xsize=img.shape[1])
-    for outcome, style in ((Outcome.ACQUIRED, dict(c="red", s=6)), (Outcome.UNREACHABLE, dict(c="k", s=3, marker="x"))):
+    for outcome, style in ((Outcome.ACQUIRED, {"c": "red", "s": 6}),
+                           (Outcome.UNREACHABLE, {"c": "k", "s": 3, "marker": "x"})):
         lon, lat = _directions_lonlat(dense, outcome)
         if lon.size:
             x, y = proj.ang2xy(lon, lat, lonlat=True)

@@ -71,7 +71,7 @@ def run_episode(
         raise ConfigError(str(exc)) from None
     t0 = time.perf_counter()
     env = RoboticCTEnv(config=config, sample=sample, overrides=overrides, reward="quality")
-    obs, info = env.reset(seed=seed)
+    obs, _ = env.reset(seed=seed)
     session = env.session
     cfg = env.config
     bar = _progress_bar(progress, cfg.acquisition.budget)
@@ -81,7 +81,7 @@ def run_episode(
     while not (terminated or truncated):
         action, _ = agent.predict(obs, deterministic=False)
         before = session.n_acquired
-        obs, _, terminated, truncated, info = env.step(int(action))
+        obs, _, terminated, truncated, _ = env.step(int(action))
         if bar is not None:
             bar.update(session.n_acquired - before)
     if bar is not None:

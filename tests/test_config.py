@@ -1,6 +1,7 @@
 """Config loading: built-ins, overrides, and errors that name the key, value and allowed values."""
 
 import pytest
+from pydantic import ValidationError
 
 from ctgym.config import Config, builtin_config_names, config_hash, load_config
 from ctgym.errors import ConfigError
@@ -28,7 +29,7 @@ def test_overrides_dotted_and_nested_agree():
 
 def test_config_objects_are_frozen():
     cfg = load_config("fast")
-    with pytest.raises(Exception):
+    with pytest.raises(ValidationError, match="frozen"):
         cfg.sphere.s = 3  # type: ignore[misc]
 
 

@@ -12,7 +12,7 @@ from ctgym.envs.robotic_ct_v0 import RoboticCTEnv
 from ctgym.observation import PIXEL_KEYS
 from ctgym.sphere import Outcome
 
-TINY = dict(config="tiny", sample="paper-1")
+TINY = {"config": "tiny", "sample": "paper-1"}
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +45,7 @@ def test_sb3_check_env_without_warnings(recwarn):
 
 
 def test_spaces_and_observation_contents(env):
-    obs, info = env.reset(seed=3)
+    obs, _ = env.reset(seed=3)
     space = env.observation_space
     assert space.contains(obs)
     npix = env.action_space.n
@@ -78,7 +78,7 @@ def _rollout(seed, n=4):
     rewards = []
     rng = np.random.default_rng(0)
     for _ in range(n):
-        obs, r, term, trunc, info = e.step(int(rng.choice(_valid(e))))
+        obs, r, term, trunc, _ = e.step(int(rng.choice(_valid(e))))
         out.append(obs)
         rewards.append(r)
         if term or trunc:
@@ -99,7 +99,7 @@ def test_quality_rewards_sum_to_last_quality(env):
     env.reset(seed=2)
     total, last = 0.0, None
     for _ in range(4):
-        _, r, term, trunc, info = env.step(int(_valid(env)[0]))
+        _, _, term, trunc, info = env.step(int(_valid(env)[0]))
         total += info["reward_terms"].get("quality", 0.0)
         last = info.get("quality", last)
         if term or trunc:
