@@ -18,19 +18,22 @@ __all__ = ["build_parser", "main"]
 
 
 def _cmd_samples(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from ctgym import samples
 
     if args.materials:
-        rows = samples.material_table()
-        print(f"{'material':<14}{'density g/cm3':>14}{'mu @45 keV 1/mm':>18}")
-        for row in rows:
-            print(f"{row['name']:<14}{row['density']:>14.3f}{row['mu_45kev_per_mm']:>18.4f}")
+        print(f"{'material':<14}{'density g/cm3':>14}{'mu @45 keV 1/mm':>18}  description")
+        for m in samples.list_materials():
+            print(f"{m.name:<14}{m.density_g_cm3:>14.3f}{m.mu_per_mm:>18.4f}  {m.description}")
         return 0
-    print(f"{'sample':<10}{'size (x, y, z) mm':>24}  materials")
+    print(f"{'sample':<10}{'sample size x, y, z (mm)':>28}  materials (absorbers *)")
     for name in samples.list_samples():
         s = samples.get_sample(name)
-        size = " x ".join(f"{v:.1f}" for v in s.size_mm)
-        print(f"{name:<10}{size:>24}  {', '.join(m for m in s.materials if m != 'air')}")
+        bounds = np.array([p.shape.bounds() for p in s.parts])  # (parts, 2, 3) lo, hi
+        size = bounds[:, 1].max(0) - bounds[:, 0].min(0)
+        mats = [m + ("*" if m in s.absorber_materials else "") for m in s.materials if m != "air"]
+        print(f"{name:<10}{' x '.join(f'{v:.1f}' for v in size):>28}  {', '.join(mats)}")
     return 0
 
 
