@@ -26,7 +26,8 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from ctgym.calibration import CalibrationError, calibrate
+from ctgym.calibration import calibrate
+from ctgym.errors import CalibrationError
 from ctgym.config import Config
 from ctgym.ct.physics import Measurement, bin_measurement, ground_truth_volume, simulate
 from ctgym.ct.reconstruct import reconstruct
