@@ -1,0 +1,27 @@
+"""The robotic sample holder: a Franka Panda in a MuJoCo model of the CT cell.
+
+``RobotCell(config)`` solves acquisition poses (mink IK with roll and seed search, beam and
+collision checks), plans and times moves (straight joint paths, OMPL RRTConnect, ruckig), and
+draws hardware failures and pose errors. ``reachability_map`` tabulates which HEALPix viewing
+directions the arm can reach.
+"""
+
+from ctgym.robot.cell import RobotCell
+from ctgym.robot.ik import PoseCheck, PoseSolution, PoseSolver
+from ctgym.robot.motion import MotionPlanner, MoveResult
+from ctgym.robot.scene import HOME_Q, JOINT_LIMITS, LAB_TO_WORLD, Scene, SceneParams, build_scene
+
+__all__ = [
+    "RobotCell",
+    "PoseSolution",
+    "PoseCheck",
+    "PoseSolver",
+    "MoveResult",
+    "MotionPlanner",
+    "Scene",
+    "SceneParams",
+    "build_scene",
+    "HOME_Q",
+    "JOINT_LIMITS",
+    "LAB_TO_WORLD",
+]
