@@ -12,16 +12,16 @@ from ctgym.robot.motion import MotionPlanner, MoveResult
 from ctgym.robot.scene import HOME_Q, JOINT_LIMITS, LAB_TO_WORLD, Scene, SceneParams, build_scene
 
 __all__ = [
-    "RobotCell",
-    "PoseSolution",
-    "PoseCheck",
-    "PoseSolver",
-    "MoveResult",
-    "MotionPlanner",
-    "Scene",
-    "SceneParams",
-    "build_scene",
     "HOME_Q",
     "JOINT_LIMITS",
     "LAB_TO_WORLD",
+    "MotionPlanner",
+    "MoveResult",
+    "PoseCheck",
+    "PoseSolution",
+    "PoseSolver",
+    "RobotCell",
+    "Scene",
+    "SceneParams",
+    "build_scene",
 ]

@@ -43,13 +43,13 @@ from ctgym.geometry import rotation_from_direction
 from ctgym.robot.scene import EXCLUDED_LINK_PAIRS, Scene
 
 __all__ = [
-    "PoseSolution",
-    "PoseCheck",
-    "PoseSolver",
-    "SEED_CONFIGURATIONS",
-    "PREFERRED_AXIS_WORLD",
-    "POSITION_TOL_MM",
     "ORIENTATION_TOL_DEG",
+    "POSITION_TOL_MM",
+    "PREFERRED_AXIS_WORLD",
+    "SEED_CONFIGURATIONS",
+    "PoseCheck",
+    "PoseSolution",
+    "PoseSolver",
 ]
 
 POSITION_TOL_MM = 0.1

@@ -21,6 +21,7 @@ limits (``limits: hardware``); jerk libfranka's in both cases (MoveIt's Panda co
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import mujoco
@@ -31,9 +32,9 @@ from ctgym.errors import RobotError
 from ctgym.robot.scene import Scene
 
 __all__ = [
-    "VELOCITY_LIMITS",
     "ACCELERATION_LIMITS",
     "JERK_LIMITS",
+    "VELOCITY_LIMITS",
     "MotionPlanner",
     "MoveResult",
 ]
@@ -158,7 +159,7 @@ class MotionPlanner:
         return True
 
     def path_clear(self, path) -> bool:
-        return all(self.segment_clear(a, b) for a, b in zip(path[:-1], path[1:]))
+        return all(self.segment_clear(a, b) for a, b in itertools.pairwise(path))
 
     # -- planning ---------------------------------------------------------------------------
     def plan(self, q_from, q_to, seed: int) -> tuple[np.ndarray, str] | None:
@@ -232,13 +233,13 @@ class MotionPlanner:
 
     def duration(self, path) -> float:
         """Seconds to follow ``path`` ``(K, 7)``, stopping at every waypoint."""
-        return float(sum(self.segment_trajectory(a, b).duration for a, b in zip(path[:-1], path[1:])))
+        return float(sum(self.segment_trajectory(a, b).duration for a, b in itertools.pairwise(path)))
 
     def stop_at(self, path, t_s: float) -> np.ndarray:
         """``(K', 7)``: the part of ``path`` travelled in the first ``t_s`` seconds (ends where the arm is)."""
         out = [np.asarray(path[0], dtype=float)]
         t_left = float(t_s)
-        for a, b in zip(path[:-1], path[1:]):
+        for a, b in itertools.pairwise(path):
             traj = self.segment_trajectory(a, b)
             if t_left >= traj.duration:
                 out.append(np.asarray(b, dtype=float))
@@ -259,7 +260,7 @@ def _bisection_order(n: int) -> list[int]:
         half = step / 2
         k = half
         while k < n:
-            i = int(round(k))
+            i = round(k)
             if i not in seen:
                 seen.add(i)
                 order.append(i)

@@ -48,13 +48,13 @@ from ctgym.config import Config
 from ctgym.errors import RobotError
 
 __all__ = [
-    "LAB_TO_WORLD",
     "ARM_JOINTS",
-    "JOINT_LIMITS",
-    "HOME_Q",
     "EXCLUDED_LINK_PAIRS",
-    "SceneParams",
+    "HOME_Q",
+    "JOINT_LIMITS",
+    "LAB_TO_WORLD",
     "Scene",
+    "SceneParams",
     "build_scene",
     "panda_asset_dir",
 ]
@@ -98,7 +98,7 @@ def panda_asset_dir() -> Path:
     spec = importlib.util.find_spec("gymnasium_robotics")
     if spec is None or not spec.submodule_search_locations:
         raise RobotError("gymnasium-robotics is not installed; it ships the Panda model (pip install gymnasium-robotics)")
-    path = Path(list(spec.submodule_search_locations)[0]) / "envs" / "assets" / "kitchen_franka" / "franka_assets"
+    path = Path(next(iter(spec.submodule_search_locations))) / "envs" / "assets" / "kitchen_franka" / "franka_assets"
     if not (path / "chain.xml").is_file():
         raise RobotError(f"no Panda model at {path}; expected gymnasium-robotics >= 1.2 with kitchen_franka assets")
     return path
@@ -140,7 +140,7 @@ class SceneParams:
     beam_margin_mm: float = 2.0
 
     @classmethod
-    def from_config(cls, config: Config, sample_radius_mm: float = 50.0) -> "SceneParams":
+    def from_config(cls, config: Config, sample_radius_mm: float = 50.0) -> SceneParams:
         setup = config.scanner.setup()
         rows, cols = setup.det_rows, setup.det_cols
         if sample_radius_mm <= 0:
@@ -419,7 +419,7 @@ class Scene:
             raise RobotError(f"could not compile the cell model: {exc}") from None
         self.xml = spec.to_xml()
         m = self.model
-        name = lambda kind, i: mujoco.mj_id2name(m, kind, i) or ""  # noqa: E731
+        name = lambda kind, i: mujoco.mj_id2name(m, kind, i) or ""
         g_body = [name(mujoco.mjtObj.mjOBJ_BODY, m.geom_bodyid[g]) for g in range(m.ngeom)]
         colliding = (m.geom_contype != 0) | (m.geom_conaffinity != 0)
         self.arm_geoms = np.array(
