@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import mujoco
 import numpy as np
 import pytest
@@ -63,7 +65,7 @@ def test_blocked_straight_path_is_caught_and_replanned(cell):
     np.testing.assert_allclose(path[-1], BLOCKED_TO, atol=1e-12)
     # Independent check at 2 mm: no configuration along the path collides.
     fine = MotionPlanner(cell.scene, resolution_mm=2.0)
-    for a, b in zip(path[:-1], path[1:]):
+    for a, b in itertools.pairwise(path):
         n = fine.n_checks(a, b)
         assert all(fine.valid(a + (b - a) * k / n) for k in range(n + 1))
     again, _ = planner.plan(BLOCKED_FROM, BLOCKED_TO, seed=7)
