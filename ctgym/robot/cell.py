@@ -8,6 +8,8 @@ hardware failures during a move and the error between the commanded and the reac
 
 from __future__ import annotations
 
+import importlib.metadata
+
 import mujoco
 import numpy as np
 
@@ -16,7 +18,7 @@ from ctgym.errors import RobotError
 from ctgym.geometry import rotation_matrix
 from ctgym.robot.ik import ORIENTATION_TOL_DEG, POSITION_TOL_MM, PoseCheck, PoseSolution, PoseSolver
 from ctgym.robot.motion import MotionPlanner, MoveResult
-from ctgym.robot.scene import HOME_Q, Scene, build_scene
+from ctgym.robot.scene import HOME_Q, Scene, build_scene, panda_asset_dir
 
 __all__ = ["RobotCell"]
 
@@ -48,10 +50,15 @@ class RobotCell:
         return HOME_Q.copy()
 
     def cache_key(self) -> str:
-        """Hash of everything a pose search depends on: the model, the solver settings, the version."""
+        """Hash of everything a pose search depends on: the model XML (asset paths left out), the
+        solver settings, the versions of the Panda assets and of the libraries, this code's version.
+        """
         s = self.solver
+        xml = self.scene.xml.replace(str(panda_asset_dir()), "<panda_assets>")
+        versions = {pkg: importlib.metadata.version(pkg) for pkg in ("gymnasium-robotics", "mujoco", "mink")}
         return config_hash(
-            self.scene.xml,
+            xml,
+            versions,
             {"n_rolls": s.n_rolls, "n_seeds": s.n_seeds, "max_iters": s.max_iters},
             {"pos_tol_mm": POSITION_TOL_MM, "ori_tol_deg": ORIENTATION_TOL_DEG, "version": _CELL_VERSION},
         )
