@@ -20,10 +20,11 @@ Speed (a solve is the unit the environment and the reachability map pay for):
   the seed's joint 7 is first set (in closed form) to the angle that best matches the target's
   turn about that axis. Neighbouring directions on a HEALPix ring differ mostly by such a turn,
   which makes the previous solution an almost exact seed.
-* Seeds: ``q_start`` (the caller's current configuration: a warm start) first, then the fixed seeds of
-  :data:`SEED_CONFIGURATIONS` nearest (by holder axis) to the target.
-* Rolls are tried nearest first: by the rotation from the pose at ``q_start``, else by how well
-  the holder axis points toward the robot (:data:`PREFERRED_AXIS_WORLD`).
+* Seeds: ``q_start`` (the caller's current configuration: a warm start) first, then the fixed
+  seeds of :data:`SEED_CONFIGURATIONS`, sorted by how close they come to the target once joint 7
+  is aligned.
+* Rolls are tried nearest first: by the rotation from the pose at ``q_start`` (short moves),
+  else by the best aligned fixed seed (fast convergence).
 * ``CollisionAvoidanceLimit`` (mink; arm vs scene, non-adjacent links, sample vs scene and
   arm) enters only when the plain solution from a seed collides: the IK is then re-run from that
   seed with the limit, which keeps the common collision-free case cheap.
@@ -45,7 +46,6 @@ from ctgym.robot.scene import EXCLUDED_LINK_PAIRS, Scene
 __all__ = [
     "ORIENTATION_TOL_DEG",
     "POSITION_TOL_MM",
-    "PREFERRED_AXIS_WORLD",
     "SEED_CONFIGURATIONS",
     "PoseCheck",
     "PoseSolution",
@@ -54,10 +54,6 @@ __all__ = [
 
 POSITION_TOL_MM = 0.1
 ORIENTATION_TOL_DEG = 0.05
-
-PREFERRED_AXIS_WORLD = np.array([-0.8, 0.0, 0.6])
-"""Holder axis (sample -> flange, world) preferred when no start configuration is given: from the
-robot side and a little above, the Panda's most dexterous way to hold a point at the isocentre."""
 
 SEED_CONFIGURATIONS = {
     # name: (holder axis sample -> flange in the world, q rad). Each q puts the sample at the
@@ -141,8 +137,11 @@ class PoseSolver:
     # Internal convergence thresholds, tighter than the validity tolerances.
     _POS_TOL_M = 2e-5
     _ORI_TOL_RAD = np.deg2rad(0.01)
+    # A run is abandoned once, after 10 iterations, its error fell by less than 40 % over the last 5
+    # (converging runs are quadratic near the solution: 90 % need <= 8 iterations, 99 % <= 33).
+    STAG_START, STAG_RATIO, STAG_LAG = 10, 0.6, 5
 
-    def __init__(self, scene: Scene, n_rolls: int = 8, n_seeds: int = 3, max_iters: int = 60):
+    def __init__(self, scene: Scene, n_rolls: int = 8, n_seeds: int = 3, max_iters: int = 40):
         if n_rolls < 1 or n_seeds < 1 or max_iters < 1:
             raise RobotError(f"n_rolls, n_seeds and max_iters must be >= 1, got {n_rolls}, {n_seeds}, {max_iters}")
         self.scene = scene
@@ -307,15 +306,16 @@ class PoseSolver:
         if q_start is not None:
             self.scene.kinematics(self.data, q_start)
             ref_rot = self.data.site_xmat[self.scene.sample_site].reshape(3, 3).copy()
-
-        def order(c):
-            if ref_rot is not None:
-                return _rot_angle(ref_rot, c[3])
-            return -float(-c[3][:, 2] @ _unit(PREFERRED_AXIS_WORLD))  # holder axis toward the robot first
-
-        candidates.sort(key=order)
+        ranked = []
         for roll, r_lab, pos, rot in candidates:
-            q = self._solve_target(pos, rot, q_start)
+            seeds = self._ranked_seeds(pos, rot, q_start)
+            # With a start configuration, the roll nearest to the current pose first (short moves);
+            # else the roll that some fixed seed matches best (fast convergence).
+            key = seeds[0][0] if ref_rot is None else _rot_angle(ref_rot, rot)
+            ranked.append((key, roll, r_lab, pos, rot, [q for _, q in seeds[: self.n_seeds]]))
+        ranked.sort(key=lambda c: c[0])
+        for _, roll, r_lab, pos, rot, seeds in ranked:
+            q = self._solve_target(pos, rot, seeds)
             if q is None:
                 continue
             chk = self.check(q, r_lab)
@@ -331,17 +331,22 @@ class PoseSolver:
                 )
 
     # -- internals --------------------------------------------------------------------------
-    def _seeds(self, rot: np.ndarray, q_start) -> list[np.ndarray]:
-        seeds = []
+    def _ranked_seeds(self, pos: np.ndarray, rot: np.ndarray, q_start) -> list[tuple[float, np.ndarray]]:
+        """Seeds with joint 7 aligned to the target: ``q_start`` first if given, then the fixed
+        seeds sorted by their remaining distance to the target (rotation angle in rad plus the
+        position error over 0.2 m). Returns ``[(residual, q_aligned), ...]``.
+        """
+        out = []
+        for q in self._seed_qs:
+            qa = self._align_q7(np.clip(q, self._lo, self._hi), rot)
+            self.scene.kinematics(self.data, qa)
+            cur = self.data.site_xmat[self.scene.sample_site].reshape(3, 3)
+            res = _rot_angle(cur, rot) + float(np.linalg.norm(self.data.site_xpos[self.scene.sample_site] - pos)) / 0.2
+            out.append((res, qa))
+        out.sort(key=lambda x: x[0])
         if q_start is not None:
-            seeds.append(np.asarray(q_start, dtype=float))
-        axis = -rot[:, 2]  # sample -> flange, world
-        order = np.argsort(-(self._seed_axes @ axis))
-        for i in order:
-            if len(seeds) >= self.n_seeds:
-                break
-            seeds.append(self._seed_qs[i])
-        return seeds[: self.n_seeds]
+            out.insert(0, (0.0, self._align_q7(np.clip(q_start, self._lo, self._hi), rot)))
+        return out
 
     def _align_q7(self, q: np.ndarray, rot: np.ndarray) -> np.ndarray:
         """``q`` with joint 7 turned to best match ``rot``'s turn about the holder axis."""
@@ -358,10 +363,9 @@ class PoseSolver:
         q[6] = min(inside, key=lambda c: abs(c - q[6])) if inside else np.clip(q7, lo, hi)
         return q
 
-    def _solve_target(self, pos: np.ndarray, rot: np.ndarray, q_start) -> np.ndarray | None:
+    def _solve_target(self, pos: np.ndarray, rot: np.ndarray, seeds) -> np.ndarray | None:
         self.frame_task.set_target(mink.SE3.from_rotation_and_translation(mink.SO3.from_matrix(rot), pos))
-        for seed in self._seeds(rot, q_start):
-            q0 = self._align_q7(np.clip(seed, self._lo, self._hi), rot)
+        for q0 in seeds:
             q = self._run_ik(q0, self.limits_plain)
             if q is None:
                 continue
@@ -387,7 +391,7 @@ class PoseSolver:
                 return np.clip(conf.q.copy(), self._lo, self._hi)
             total = pe + 0.2 * oe
             history.append(total)
-            if it >= 12 and total > 0.7 * history[it - 6]:
+            if it >= self.STAG_START and total > self.STAG_RATIO * history[it - self.STAG_LAG]:
                 break  # stagnating: a limit or a collision blocks this seed
             try:
                 vel = mink.solve_ik(conf, self.tasks, 1.0, "daqp", damping=1e-4, limits=limits)
@@ -396,11 +400,6 @@ class PoseSolver:
             conf.integrate_inplace(vel, 1.0)
         self.stats["ik_iters"] += it
         return None
-
-
-def _unit(v) -> np.ndarray:
-    v = np.asarray(v, dtype=float)
-    return v / np.linalg.norm(v)
 
 
 _VMAX = np.array([2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61])
