@@ -363,6 +363,18 @@ class PoseSolver:
         q[6] = min(inside, key=lambda c: abs(c - q[6])) if inside else np.clip(q7, lo, hi)
         return q
 
+    def ik_from(self, seed, pos, rot, avoid_collisions: bool = False) -> np.ndarray | None:
+        """One IK run from ``seed`` (joint 7 aligned first) to the world target ``pos`` (m), ``rot``.
+
+        ``avoid_collisions`` adds mink's ``CollisionAvoidanceLimit``. Returns the converged
+        configuration (not yet validated: see :meth:`check`) or ``None``.
+        """
+        rot = np.asarray(rot, dtype=float)
+        pos = np.asarray(pos, dtype=float)
+        self.frame_task.set_target(mink.SE3.from_rotation_and_translation(mink.SO3.from_matrix(rot), pos))
+        q0 = self._align_q7(np.clip(np.asarray(seed, dtype=float), self._lo, self._hi), rot)
+        return self._run_ik(q0, self.limits_avoid if avoid_collisions else self.limits_plain)
+
     def _solve_target(self, pos: np.ndarray, rot: np.ndarray, seeds) -> np.ndarray | None:
         self.frame_task.set_target(mink.SE3.from_rotation_and_translation(mink.SO3.from_matrix(rot), pos))
         for q0 in seeds:

@@ -123,3 +123,24 @@ def test_bad_direction_raises(cell):
         cell.solve([0, 0, 0])
     with pytest.raises(RobotError, match="q_start"):
         cell.solve([1, 0, 0], q_start=[0, 0, 0])
+
+
+def test_collision_avoidance_limit_steers_the_ik_clear(cell):
+    """From the "below" seed, plain IK to this target ends with the sample touching link 4 (the
+    elbow); with mink's CollisionAvoidanceLimit the same run converges collision-free."""
+    solver = cell.solver
+    d = np.array(hp.pix2vec(4, 22, nest=False))
+    _, pos, rot = solver.target(d, np.pi)
+    seed = SEED_CONFIGURATIONS["below"][1]
+    plain = solver.ik_from(seed, pos, rot)
+    assert plain is not None
+    data = cell.planner.data
+    cell.scene.kinematics(data, plain)
+    assert cell.scene.in_collision(data)
+    avoided = solver.ik_from(seed, pos, rot, avoid_collisions=True)
+    assert avoided is not None
+    cell.scene.kinematics(data, avoided)
+    assert not cell.scene.in_collision(data)
+    r_lab = rotation_from_direction(d, np.pi)
+    chk = cell.check(avoided, r_lab)
+    assert chk.position_error_mm <= 0.1 and chk.orientation_error_deg <= 0.05
