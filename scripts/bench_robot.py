@@ -9,8 +9,8 @@ Pose solves run over uniformly random viewing directions in episode order: each 
 from the previous pose reached (as the environment does), with the default settings (the
 closer of the first two valid rolls), with every roll (``max_solutions = n_rolls``), and cold
 (no start configuration). The map is computed once into an empty temporary cache (cold) and
-read back (cached). Timings are wall clock on this machine; other processes sharing the cores
-slow them down.
+read back (cached). Timings are wall clock on this machine (other processes sharing the cores
+slow them down); ``*_cpu_ms_*`` are this process's CPU time, which sharing does not inflate.
 """
 
 from __future__ import annotations
@@ -43,20 +43,22 @@ def bench_solves(cell: RobotCell, n: int, seed: int) -> dict:
     out: dict = {}
     for label, kwargs in (("", {}), ("_all_rolls", {"max_solutions": cell.solver.n_rolls}), ("_cold", None)):
         q = cell.home_q
-        times, reached = [], []
+        times, cpu, reached = [], [], []
         for d in dirs:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             if kwargs is None:
                 sol = cell.solve(d)
             else:
                 sol = cell.solve(d, q_start=q, **kwargs)
             times.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
             reached.append(sol is not None)
             if sol is not None and kwargs is not None:
                 q = sol.q
         t = np.array(times) * 1e3
         r = np.array(reached)
         out[f"solve{label}_ms_median"] = float(np.median(t))
+        out[f"solve{label}_cpu_ms_median"] = float(np.median(cpu) * 1e3)
         out[f"solve{label}_ms_p90"] = float(np.percentile(t, 90))
         out[f"solve{label}_reachable_ms_median"] = float(np.median(t[r])) if r.any() else float("nan")
         out[f"solve{label}_reached_fraction"] = float(r.mean())

@@ -194,6 +194,8 @@ def reachability_map(cell, nside: int, cache_dir: str | Path | None = None, n_wo
     if n_workers is None:
         n_workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     n_workers = max(1, min(int(n_workers), 4 * nside - 1))
+    if mp.current_process().daemon:
+        n_workers = 1  # a daemonic worker (e.g. a vectorised env) may not start processes
     reachable, rolls, qs = _compute(cell, nside, n_workers)
     result = ReachabilityMap(nside, reachable, rolls, qs, key)
     result.save(path)
