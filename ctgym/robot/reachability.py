@@ -10,16 +10,17 @@ the first pixel of a ring starts cold, so the map does not depend on the number 
 Maps are cached as ``.npz`` under ``$CTGYM_CACHE/reachability`` (default
 ``~/.cache/ctgym``), keyed by the model XML, the solver settings and Nside.
 
-What limits reachability in the default cell (about 63 % of all directions; the paper's arm
-reached about 82 %): not the arm's reach, but the beam. The hand and fingers are rigid with the
-sample 86 to 200 mm from it, and the holder axis (the sample's ``-z``) must leave the beam
-pyramid, whose square cross-section reaches ``sqrt(2)`` times its half-width along the
-diagonals. When the beam looks along the sample's ``z`` axis within about 53 deg (holder toward
-the detector, where the pyramid is wide) or about 30 deg (toward the source), every roll puts
-the fingers or the hand in the beam; in between, the fingers clip the pyramid's corners for some
-rolls only. The arm reaches almost every direction the hand-in-beam test lets through. A longer
-holder stem lifts the limit (upper bounds from the rigid test alone, 16 rolls: 63 % at the
-default 198.4 mm flange-to-sample, 82 % at 250 mm, 86 % at 300 mm).
+What limits reachability in the default cell (62.2 % of the directions at Nside 19, 63.0 % at
+Nside 8; the paper's arm reached about 82 %) is not the arm's reach but the beam. The hand and
+fingers are rigid with the sample, about 86 to 225 mm from it along the holder axis (the sample's
+``-z``), and the beam pyramid's square cross-section reaches ``sqrt(2)`` times its half-width
+along the diagonals. When the beam looks along the sample's ``z`` axis within about 53 deg
+(holder toward the detector, where the pyramid is wide) or about 30 deg (toward the source),
+every roll puts the fingers or the hand in the beam; in between, the fingers clip the pyramid's
+corners for some rolls only. The arm reaches almost every direction this hand-in-beam test
+lets through (at Nside 8 all of them; at Nside 19 all but 3 of 4332 pixels). A longer holder stem lifts the limit: 79.2 % at
+250 mm flange-to-sample, 84.2 % at 300 mm (Nside 8, 8 rolls), against 63.0 % at the default
+198.4 mm.
 """
 
 from __future__ import annotations
