@@ -57,9 +57,10 @@ ORIENTATION_TOL_DEG = 0.05
 
 SEED_CONFIGURATIONS = {
     # name: (holder axis sample -> flange in the world, q rad). Each q puts the sample at the
-    # default isocentre with that holder axis (exact to 1e-6; tests/robot/test_ik.py checks it);
-    # found by multi-start least squares, keeping the collision-free solution farthest from the
-    # joint limits. Joint 7 is free (aligned per target), so it is left at 0.
+    # default isocentre with that holder axis (rounded to 1e-4 rad: within 1 mm and 0.5 deg,
+    # which tests/robot/test_ik.py checks); found by multi-start least squares over the joint
+    # box, keeping the collision-free solution farthest from the joint limits. Joint 7 is
+    # aligned per target, so it is left at 0.
     "above": ((0.0, 0.0, 1.0), (0.0, -0.1588, 0.0, -1.6908, 0.0, 1.532, 0.0)),
     "side_above": ((-0.7071, 0.0, 0.7071), (0.0, -0.8059, 0.0, -2.6077, 0.0, 2.5872, 0.0)),
     "side": ((-1.0, 0.0, 0.0), (-2.3196, 1.3686, 2.1748, -2.9256, -2.6148, 2.4935, 0.0)),
@@ -134,7 +135,8 @@ class PoseSolver:
         max_iters: IK iterations per seed.
     """
 
-    # Internal convergence thresholds, tighter than the validity tolerances.
+    # Internal convergence thresholds, 5x tighter than the validity tolerances, so a converged run
+    # has been refined well past them before the forward-kinematics check.
     _POS_TOL_M = 2e-5
     _ORI_TOL_RAD = np.deg2rad(0.01)
     # A run is abandoned once, after 10 iterations, its error fell by less than 40 % over the last 5
@@ -210,7 +212,6 @@ class PoseSolver:
         s_rot = d.site_xmat[sc.sample_site].reshape(3, 3).copy()
         self._rigid_pos = np.array([s_rot.T @ (d.geom_xpos[g] - s_pos) for g in self._rigid_all])  # (G, 3)
         self._rigid_rot = np.array([s_rot.T @ d.geom_xmat[g].reshape(3, 3) for g in self._rigid_all])  # (G, 3, 3)
-        # Link 6 swings about joint 7's axis; the rest of the arm is far from the sample.
         self._scene_geoms = [int(g) for g in sc.scene_geoms]
 
     # -- public -----------------------------------------------------------------------------

@@ -481,7 +481,6 @@ class Scene:
         m = self.model
         margin = self._beam_margin_m
         for g in self.arm_geoms:
-            # Cheap bounding-sphere reject before the exact convex distance.
             dist = mujoco.mj_geomDistance(m, data, self.beam_geom, int(g), margin + 1e-3, self._fromto)
             if dist < margin:
                 out.append(self._geom_label(int(g)))
