@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -497,7 +498,9 @@ class Scene:
         Needs an OpenGL backend (``MUJOCO_GL=egl`` or ``osmesa``); raises ``RobotError`` otherwise.
         """
         try:
-            renderer = mujoco.Renderer(self.model, height=height, width=width)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # GLFW warns before it fails without a display
+                renderer = mujoco.Renderer(self.model, height=height, width=width)
         except Exception as exc:  # noqa: BLE001 - any GL failure means the same to the caller
             raise RobotError(
                 f"no OpenGL backend: set MUJOCO_GL=egl or osmesa; rendering is optional ({type(exc).__name__}: {exc})"
