@@ -9,6 +9,7 @@ directions the arm can reach.
 from ctgym.robot.cell import RobotCell
 from ctgym.robot.ik import PoseCheck, PoseSolution, PoseSolver
 from ctgym.robot.motion import MotionPlanner, MoveResult
+from ctgym.robot.reachability import ReachabilityMap, reachability_map, write_reachability
 from ctgym.robot.scene import HOME_Q, JOINT_LIMITS, LAB_TO_WORLD, Scene, SceneParams, build_scene
 
 __all__ = [
@@ -20,8 +21,11 @@ __all__ = [
     "PoseCheck",
     "PoseSolution",
     "PoseSolver",
+    "ReachabilityMap",
     "RobotCell",
     "Scene",
     "SceneParams",
     "build_scene",
+    "reachability_map",
+    "write_reachability",
 ]
