@@ -147,15 +147,16 @@ class AcquisitionSession:
         if solution is None:
             return record
         move = self.robot.move(self.q, solution, self.rng)
-        if move is None:
+        if move is None:  # no collision-free path to any valid roll
             return record
+        solution = move.solution  # the roll really moved to
         record.roll_rad = float(solution.roll_rad)
-        record.move_s = float(move.duration_s)
+        record.move_s = float(move.motion_s)
         self.measurement_time_s += record.move_s
+        self.q = np.asarray(move.path[-1], dtype=np.float64)  # where the arm stopped, failed or not
         if move.failed:
             record.outcome = Outcome.HARDWARE_FAILURE
             return record
-        self.q = np.asarray(solution.q, dtype=np.float64)
         record.q = tuple(float(x) for x in solution.q)
         record.exposure_s = cfg.robot.exposure_s
         self.measurement_time_s += record.exposure_s

@@ -110,7 +110,8 @@ class RobotConfig(_Section):
 
     isocentre_m: tuple[float, float, float] = Field((0.5, 0.0, 0.45), description="isocentre in the robot base frame, m")
     flange_to_sample_mm: float = Field(
-        198.4, gt=0, description="flange to sample origin along the flange z axis (hand 103.4 mm + stem 95 mm)"
+        253.4, gt=0, description="flange to sample origin along the flange z axis (hand 103.4 mm + the holder's "
+        "150 mm stem below the sample origin, ctgym.samples.GRIP_Z_MM)"
     )
     n_rolls: int = Field(8, ge=1, le=72, description="rolls about the beam tried per direction")
     n_seeds: int = Field(3, ge=1, le=32, description="IK seeds per roll")

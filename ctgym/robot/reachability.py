@@ -10,17 +10,17 @@ the first pixel of a ring starts cold, so the map does not depend on the number 
 Maps are cached as ``.npz`` under ``$CTGYM_CACHE/reachability`` (default
 ``~/.cache/ctgym``), keyed by the model XML, the solver settings and Nside.
 
-What limits reachability in the default cell (62.2 % of the directions at Nside 19, 63.0 % at
-Nside 8; the paper's arm reached about 82 %) is not the arm's reach but the beam. The hand and
-fingers are rigid with the sample, about 86 to 225 mm from it along the holder axis (the sample's
+What limits reachability is not the arm's reach but the beam. The hand and fingers are rigid
+with the sample, along the holder axis (the sample's
 ``-z``), and the beam pyramid's square cross-section reaches ``sqrt(2)`` times its half-width
 along the diagonals. When the beam looks along the sample's ``z`` axis within about 53 deg
 (holder toward the detector, where the pyramid is wide) or about 30 deg (toward the source),
 every roll puts the fingers or the hand in the beam; in between, the fingers clip the pyramid's
 corners for some rolls only. The arm reaches almost every direction this hand-in-beam test
-lets through (at Nside 8 all of them; at Nside 19 all but 3 of 4332 pixels). A longer holder stem lifts the limit: 79.2 % at
-250 mm flange-to-sample, 84.2 % at 300 mm (Nside 8, 8 rolls), against 63.0 % at the default
-198.4 mm.
+lets through (at Nside 8 all of them; at Nside 19 all but 3 of 4332 pixels). A longer holder stem lifts the limit: 63.0 % of the
+directions at 198.4 mm flange-to-sample (a 95 mm stem; 62.2 % at Nside 19), 79.2 % at 250 mm,
+84.2 % at 300 mm (Nside 8, 8 rolls). The default holder has a 150 mm stem (253.4 mm
+flange-to-sample): 80.2 % at Nside 8, near the paper's 82 %.
 """
 
 from __future__ import annotations

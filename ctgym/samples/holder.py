@@ -7,9 +7,11 @@ mm, ``z`` up, origin at the isocentre):
   face, ``top_z_mm = -18``, centred on the ``z`` axis. Placing the top 18 mm below the
   isocentre lets the 60 mm tall paper sample 1 (top at ``z = 42``) and the holder fit the
   50 mm bounding radius together (sample 1 reaches 46.3 mm, the disc rim 45.3 mm).
-* **Stem**: POM rod of radius 5 mm along ``-z`` from the disc down to ``grip_z_mm = -95``,
-  where the gripper fingers hold it (the robot config's 95 mm stem). It must be that long so
-  the fingers stay out of the X-ray cone (half-width about 54 mm at the isocentre). The stem
+* **Stem**: POM rod of radius 5 mm along ``-z`` from the disc down to ``grip_z_mm = -150``,
+  where the gripper fingers hold it (the robot config's ``flange_to_sample_mm`` = 103.4 mm of
+  hand + 150 mm). It must be that long so the hand and fingers stay out of the X-ray cone
+  (half-width about 54 mm at the isocentre) for most viewing directions: with a 95 mm stem the
+  arm reached 63 % of the directions, with 150 mm 80 % (Nside 8), near the paper's 82 %. The stem
   leaves the 100 mm reconstruction cube at ``z = -50``; like the rod of a real holder, it is
   truncated by the field of view and is excluded from ``bounding_radius_mm``.
 * **Calibration spheres**: 8 aluminium balls of radius 2.5 mm embedded in the disc, on two
@@ -41,8 +43,9 @@ __all__ = ["GRIP_Z_MM", "HOLDER_TOP_Z_MM", "Holder", "standard_holder"]
 
 HOLDER_TOP_Z_MM = -18.0
 """``z`` of the face samples rest on, mm."""
-GRIP_Z_MM = -95.0
-"""``z`` of the stem end held by the gripper, mm."""
+GRIP_Z_MM = -150.0
+"""``z`` of the stem end held by the gripper, mm. The stem is this long so that the hand stays
+out of the beam for most directions (see ``ctgym.robot.reachability``)."""
 
 _DISC_RADIUS_MM = 30.0
 _DISC_BOTTOM_Z_MM = -34.0

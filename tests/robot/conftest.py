@@ -59,7 +59,7 @@ PLANTED = {
     "detector": [1.33, 1.33, -0.12, -0.4, 0.02, 2.49, -0.67],  # hand into the detector housing
     "source": [0.43, 1.33, -1.53, -1.76, 0.15, 0.41, 1.15],  # link 6 into the tube head
     "self": [-2.78, -0.74, 1.63, -3.01, -1.94, 1.15, 0.19],  # link 2 against link 5
-    "beam": [1.62, 1.3, -1.07, -1.55, 0.55, 2.71, -2.04],  # link 6 in the beam, touching nothing
+    "beam": [1.25, 1.08, -1.23, -1.64, 0.67, 3.02, -2.08],  # links 5 and 6 in the beam, touching nothing
 }
 
 

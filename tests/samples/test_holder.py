@@ -41,11 +41,11 @@ def test_spheres_inside_field_of_view_and_visible(config):
 
 def test_grip_and_stem():
     h = standard_holder()
-    assert h.grip_z_mm == -95.0
+    assert h.grip_z_mm == -150.0
     stem = [p for p in h.parts if not p.bounded]
     assert len(stem) == 1
     lo, _hi = stem[0].shape.bounds()
-    assert lo[2] == pytest.approx(-95.0) and stem[0].material == "pom"
+    assert lo[2] == pytest.approx(-150.0) and stem[0].material == "pom"
     assert all(p.material == "pom" for p in h.parts[:2])
     assert all(p.material == "aluminium" for p in h.parts[2:])
 
