@@ -22,6 +22,8 @@ physics:
 robot:
   n_rolls: 6
   n_seeds: 2
+calibration:
+  enabled: false       # 3.4 mm raw pixels are too coarse for the holder's 2.5 mm spheres
 sphere:
   scout_nside: 1
   loop_nside: 2
