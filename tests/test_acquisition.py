@@ -1,5 +1,6 @@
 """The acquisition session: scout scan, loop step, time accounting, seeding, cache."""
 
+import healpy as hp
 import numpy as np
 import pytest
 import torch
@@ -51,7 +52,10 @@ def test_step_rescores_and_updates_the_disc(robot, sample):
             break
     assert result.outcome == Outcome.ACQUIRED and result.quality is not None
     rec = result.record
-    assert s.dense.score[pix] == rec.score
+    assert s.dense.scores[pix] == rec.score
+    disc = hp.query_disc(s.dense.nside, s.dense.direction(int(pix)), np.radians(CFG.sphere.r_deg), inclusive=False)
+    free = [int(p) for p in disc if not s.dense.attempted[p]]
+    assert free and all(s.dense.scores[p] == rec.score for p in free)
     with pytest.raises(ValueError, match="already attempted"):
         s.step(int(pix))
     with pytest.raises(ValueError, match="outside the dense sphere"):
