@@ -10,7 +10,7 @@
 | ``unreachable`` | (npix,) | 1 where the arm could not reach, or under an unreachable scout pixel |
 | ``action_mask`` | (npix,) | 1 where an action is valid (not attempted, not unreachable) |
 | ``budget_used`` | (1,) | images in the pool / budget, in [0, 1] |
-| ``time_used`` | (1,) | measurement time so far, hours |
+| ``time_used`` | (1,) | measurement time so far, hours (clipped at ``MAX_HOURS``) |
 | ``recon`` (optional) | (8, 8, 8) | the loop reconstruction average-pooled, / its maximum, clipped to [0, 1] |
 
 Nothing undefined reaches an observation: unknown scores are 0 with ``score_known`` 0.
@@ -27,13 +27,14 @@ from ctgym.sphere import OBSERVATION_MAP_KEYS as PIXEL_KEYS
 __all__ = ["PIXEL_KEYS", "RECON_SUMMARY_SHAPE", "build_observation", "observation_space"]
 
 RECON_SUMMARY_SHAPE = (8, 8, 8)
+MAX_HOURS = 1000.0  # a finite bound for the time channel (gymnasium warns on infinite boxes)
 
 
 def observation_space(npix: int, with_recon: bool = False) -> spaces.Dict:
     """The ``Dict`` space of ``build_observation`` for a dense sphere of ``npix`` pixels."""
     items = {k: spaces.Box(0.0, 1.0, (npix,), np.float32) for k in PIXEL_KEYS}
     items["budget_used"] = spaces.Box(0.0, 1.0, (1,), np.float32)
-    items["time_used"] = spaces.Box(0.0, np.inf, (1,), np.float32)
+    items["time_used"] = spaces.Box(0.0, MAX_HOURS, (1,), np.float32)
     if with_recon:
         items["recon"] = spaces.Box(0.0, 1.0, RECON_SUMMARY_SHAPE, np.float32)
     return spaces.Dict(items)
@@ -44,7 +45,7 @@ def build_observation(session, budget: int, with_recon: bool = False) -> dict[st
     obs = session.dense.observation()  # the per-pixel maps, float32 (npix,)
     obs.update({
         "budget_used": np.array([min(1.0, session.n_acquired / budget)], np.float32),
-        "time_used": np.array([session.measurement_time_s / 3600.0], np.float32),
+        "time_used": np.array([min(MAX_HOURS, session.measurement_time_s / 3600.0)], np.float32),
     })
     if with_recon:
         obs["recon"] = _recon_summary(session.volume)

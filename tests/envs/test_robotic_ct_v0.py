@@ -27,12 +27,13 @@ def _valid(env) -> np.ndarray:
 
 
 @pytest.mark.parametrize("env_id", ENV_IDS)
-def test_gymnasium_check_env(env_id):
+def test_gymnasium_check_env_without_warnings(env_id, recwarn):
     from gymnasium.utils.env_checker import check_env
 
     e = gym.make(env_id, **TINY)
     check_env(e.unwrapped, skip_render_check=True)
     e.close()
+    assert not [str(w.message) for w in recwarn.list if "env_checker" in str(w.filename)]
 
 
 def test_sb3_check_env_without_warnings(recwarn):
