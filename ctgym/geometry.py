@@ -157,7 +157,9 @@ class ConeBeamGeometry:
 
     def __repr__(self) -> str:
         def lst(a):
-            return np.array2string(a, separator=", ", precision=17, threshold=10**9).replace("\n", "")
+            # Python's float repr is the shortest string that reads back to the same double;
+            # np.array2string(precision=17) keeps 17 *fractional* digits and loses small values.
+            return repr(a.tolist())
 
         return (
             f"ConeBeamGeometry(src={lst(self.src)}, det={lst(self.det)}, u={lst(self.u)}, "
