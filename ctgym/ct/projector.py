@@ -175,88 +175,127 @@ class Projector:
         return [c for plan in plans for c in plan]
 
     def _plan_block(self, v_lo: int, v_hi: int) -> list[_Chunk]:
-        """Plan the rays of views ``v_lo .. v_hi - 1`` (float64 on the device, stored float32)."""
+        """Plan the rays of views ``v_lo .. v_hi - 1`` (float64 on the device, stored float32).
+
+        All rays of the block are handled in one vectorised pass; they are then sorted by
+        (dominant axis, slice bucket) once, so that every chunk is a contiguous slice.
+        """
         g, vg, dev = self.geom, self.vol_geom, self.device
         f64 = {"dtype": torch.float64, "device": dev}
         rows, cols = g.det_shape
-        src, det, u, v = (torch.tensor(getattr(g, n)[v_lo:v_hi], **f64)
-                          for n in ("src", "det", "u", "v"))
-        cc = torch.arange(cols, **f64) - (cols - 1) / 2.0
-        rr = torch.arange(rows, **f64) - (rows - 1) / 2.0
-        # (B, rows, cols, 3) pixel centres minus the source: the ray directions.
-        d = (det - src)[:, None, None, :] + cc[None, None, :, None] * u[:, None, None, :] \
-            + rr[None, :, None, None] * v[:, None, None, :]
-        d = d.reshape(-1, 3)  # (N, 3)
-        n_pix = rows * cols
-        view = torch.arange(v_hi - v_lo, device=dev).repeat_interleave(n_pix)  # (N,)
-        if bool((d == 0).all(dim=1).any()):
+        n_rays = (v_hi - v_lo) * rows * cols
+        if n_rays == 0:
+            return []
+        # Every per-ray quantity is kept as separate contiguous (N,) components: PyTorch's
+        # elementwise kernels are many times slower on (N, 3) arrays with broadcast columns.
+        src, det, u, v = (torch.tensor(getattr(g, n)[v_lo:v_hi], **f64) for n in ("src", "det", "u", "v"))
+        cc = (torch.arange(cols, **f64) - (cols - 1) / 2.0)[None, None, :]  # (1, 1, cols)
+        rr = (torch.arange(rows, **f64) - (rows - 1) / 2.0)[None, :, None]  # (1, rows, 1)
+        d_xyz, s_xyz = [], []
+        for i in range(3):
+            # (B, rows, cols) -> (N,): pixel centre minus source, and the source.
+            src_i, u_i, v_i = src[:, i, None, None], u[:, i, None, None], v[:, i, None, None]
+            d_xyz.append((det[:, i, None, None] - src_i + cc * u_i + rr * v_i).reshape(-1))
+            s_xyz.append(src_i.expand(-1, rows, cols).reshape(-1))
+        length = torch.sqrt(d_xyz[0] ** 2 + d_xyz[1] ** 2 + d_xyz[2] ** 2)  # (N,)
+        if bool((length == 0).any()):
             raise GeometryError("a detector pixel centre coincides with its source")
-        delta = torch.tensor([vg.voxel_size[_ZYX[i]] for i in range(3)], **f64)  # (dx, dy, dz) mm
+        delta = [vg.voxel_size[_ZYX[i]] for i in range(3)]  # (dx, dy, dz) mm
         n_vox = [vg.shape[_ZYX[i]] for i in range(3)]  # (nx, ny, nz)
-        half = torch.tensor(n_vox, **f64) * delta / 2.0  # half extents, mm
-        dominant = torch.argmax(d.abs() / delta, dim=1)  # (N,)
-        first_ray = v_lo * n_pix
+        half = [n * dd / 2.0 for n, dd in zip(n_vox, delta)]  # half extents, mm
+        ax, ay, az = (d_xyz[i].abs() / delta[i] for i in range(3))
+        # Dominant axis (xyz index), ties to the lower index as argmax does.
+        a = torch.where((ax >= ay) & (ax >= az), 0, torch.where(ay >= az, 1, 2))  # (N,)
+        is_x, is_z = a == 0, a == 2
 
+        def per_axis(values):  # a per-axis table looked up for every ray
+            return torch.tensor(values, **f64)[a]
+
+        # Along the dominant axis; the in-slice axes W (x, or y for x slices) and H (z, or y for z slices).
+        d_a = torch.where(is_x, d_xyz[0], torch.where(is_z, d_xyz[2], d_xyz[1]))
+        s_a = torch.where(is_x, s_xyz[0], torch.where(is_z, s_xyz[2], s_xyz[1]))
+        d_w, s_w = torch.where(is_x, d_xyz[1], d_xyz[0]), torch.where(is_x, s_xyz[1], s_xyz[0])
+        d_h, s_h = torch.where(is_z, d_xyz[1], d_xyz[2]), torch.where(is_z, s_xyz[1], s_xyz[2])
+        n_a, delta_a = per_axis(n_vox), per_axis(delta)
+        half_w, half_h = per_axis([half[1], half[0], half[0]]), per_axis([half[2], half[2], half[1]])
+        n_w, n_h = per_axis([n_vox[1], n_vox[0], n_vox[0]]), per_axis([n_vox[2], n_vox[2], n_vox[1]])
+        inv = 1.0 / d_a
+        # Slice k at c0 + k delta_a; t_k = (c0 + k delta_a - s_a) / d_a, point s + t_k d (t = 0 source, 1 pixel).
+        t0 = (-(n_a - 1.0) / 2.0 * delta_a - s_a) * inv
+        dt = delta_a * inv
+        # Normalised grid_sample coordinates of slice 0, and their change per slice.
+        base_w, base_h = (s_w + t0 * d_w) / half_w, (s_h + t0 * d_h) / half_h
+        slope_w, slope_h = dt * d_w / half_w, dt * d_h / half_h
+        step = delta_a * length * inv.abs()  # (N,) mm
+        # Slices where the point is inside the support (-1 - 1/n, 1 + 1/n) of both in-slice axes.
+        lo, hi = torch.zeros_like(t0), n_a - 1.0
+        for b, sl, n in ((base_w, slope_w, n_w), (base_h, slope_h, n_h)):
+            lim = 1.0 + 1.0 / n
+            flat = sl == 0
+            safe = torch.where(flat, 1.0, sl)
+            k1, k2 = (-lim - b) / safe, (lim - b) / safe
+            inside = b.abs() < lim
+            big = n_a + 1.0
+            lo = torch.maximum(lo, torch.where(flat, torch.where(inside, -big, big), torch.minimum(k1, k2)))
+            hi = torch.minimum(hi, torch.where(flat, torch.where(inside, big, -big), torch.maximum(k1, k2)))
+        # Slices between source and pixel.
+        ka, kb = -t0 / dt, (1.0 - t0) / dt
+        t_lo, t_hi = torch.minimum(ka, kb), torch.maximum(ka, kb)
+        needs_mask = (t_lo > lo - _EPS) | (t_hi < hi + _EPS)
+        k_in = torch.ceil(torch.maximum(lo, t_lo) - _EPS).clamp_min(0.0)
+        k_out = torch.minimum(torch.floor(torch.minimum(hi, t_hi) + _EPS), n_a - 1.0)
+        keep = torch.nonzero(k_in <= k_out).view(-1)
+        if keep.numel() == 0:
+            return []
+        # Sort the rays that meet the volume by (axis, first-slice bin, last-slice bin).
+        width = n_a / _N_BINS
+        key = (a * _N_BINS + torch.floor(k_in / width).long()) * _N_BINS + torch.floor(k_out / width).long()
+        # Small integer keys sort an order of magnitude faster than float64 ones on CPU.
+        key, order = torch.sort(key[keep].to(torch.uint8 if 3 * _N_BINS**2 <= 256 else torch.int16), stable=True)
+        keep = keep[order]
+        _, counts = torch.unique_consecutive(key, return_counts=True)
+        starts = torch.cumsum(counts, 0) - counts
+        seg = torch.repeat_interleave(torch.arange(counts.numel(), device=dev), counts)  # (K,) bucket of each ray
+        k_in, k_out = k_in[keep], k_out[keep]
+        k0 = torch.full((counts.numel(),), float("inf"), **f64).scatter_reduce(0, seg, k_in, "amin")
+        k1_b = torch.full((counts.numel(),), -1.0, **f64).scatter_reduce(0, seg, k_out, "amax")
+        k0_ray = k0[seg]
+        sw, sh = slope_w[keep], slope_h[keep]
+        # (K, 2) as (W, H), referred to the bucket's first slice.
+        base_k = torch.stack([base_w[keep] + k0_ray * sw, base_h[keep] + k0_ray * sh], 1).float()
+        slope_k = torch.stack([sw, sh], 1).float()
+        step_k = step[keep].float()
+        rays_k = keep + v_lo * rows * cols
+        t_k = torch.stack([t_lo[keep] - k0_ray, t_hi[keep] - k0_ray], 1).float()  # (K, 2)
+        mask_k = needs_mask[keep]
+        a_k = a[keep]
+
+        # Chunk boundaries: each bucket split so that a chunk has at most max_samples points.
+        parts = []  # (start, stop, axis, k0, n_k)
+        meta = torch.stack([starts.double(), counts.double(), k0, k1_b, a_k[starts].double()], 1).tolist()
+        for start, count, b_k0, b_k1, axis in meta:
+            start, stop, b_k0, n_k = int(start), int(start + count), int(b_k0), int(b_k1) - int(b_k0) + 1
+            per = max(1, self.max_samples // n_k)
+            parts += [(i, min(stop, i + per), int(axis), b_k0, n_k) for i in range(start, stop, per)]
+        if bool(mask_k.any()):
+            cum = torch.cumsum(torch.cat([mask_k.new_zeros(1), mask_k]).long(), 0)
+            bounds = torch.tensor([[p[0], p[1]] for p in parts], device=dev)
+            masked = (cum[bounds[:, 1]] > cum[bounds[:, 0]]).tolist()
+        else:
+            masked = [False] * len(parts)
         chunks: list[_Chunk] = []
-        for a in (2, 1, 0):
-            idx = torch.nonzero(dominant == a).view(-1)
-            if idx.numel() == 0:
-                continue
-            _, ih, iw = _AXIS_LAYOUT[a]
-            s, da = src[view[idx]], d[idx]  # (R, 3)
-            n_a, delta_a = n_vox[a], float(delta[a])
-            c0 = -(n_a - 1) / 2.0 * delta_a  # position of slice 0 along a, mm
-            inv = 1.0 / da[:, a]
-            # Slice k: t_k = (c0 + k delta_a - s_a) / d_a, point = s + t_k d (t = 0 source, 1 pixel).
-            t0 = (c0 - s[:, a]) * inv
-            dt = delta_a * inv
-            wh = [iw, ih]
-            base = torch.stack([(s[:, i] + t0 * da[:, i]) / half[i] for i in wh], 1)  # (R, 2)
-            slope = torch.stack([dt * da[:, i] / half[i] for i in wh], 1)  # (R, 2)
-            step = delta_a * torch.linalg.vector_norm(da, dim=1) * inv.abs()  # (R,)
-            # Slices where the point is inside the support (-1 - 1/n, 1 + 1/n) of both in-slice axes.
-            lo = torch.zeros_like(t0)
-            hi = torch.full_like(t0, n_a - 1.0)
-            for col, i in enumerate(wh):
-                lim = 1.0 + 1.0 / n_vox[i]
-                b, sl = base[:, col], slope[:, col]
-                flat = sl == 0
-                safe = torch.where(flat, torch.ones_like(sl), sl)
-                k1, k2 = (-lim - b) / safe, (lim - b) / safe
-                inside = b.abs() < lim
-                big = torch.full_like(b, float(n_a) + 1.0)
-                lo = torch.maximum(lo, torch.where(flat, torch.where(inside, -big, big), torch.minimum(k1, k2)))
-                hi = torch.minimum(hi, torch.where(flat, torch.where(inside, big, -big), torch.maximum(k1, k2)))
-            # Slices between source (t = 0) and pixel (t = 1).
-            ka, kb = -t0 / dt, (1.0 - t0) / dt
-            t_lo, t_hi = torch.minimum(ka, kb), torch.maximum(ka, kb)
-            needs_mask = (t_lo > lo - _EPS) | (t_hi < hi + _EPS)
-            k_in = torch.ceil(torch.maximum(lo, t_lo) - _EPS).clamp_min(0)
-            k_out = torch.floor(torch.minimum(hi, t_hi) + _EPS).clamp_max(n_a - 1)
-            keep = torch.nonzero(k_in <= k_out).view(-1)
-            if keep.numel() == 0:
-                continue
-            width = n_a / _N_BINS
-            bucket = torch.floor(k_in[keep] / width) * _N_BINS + torch.floor(k_out[keep] / width)
-            bucket, order = torch.sort(bucket, stable=True)
-            keep = keep[order]
-            _, counts = torch.unique_consecutive(bucket, return_counts=True)
-            for sel in torch.split(keep, counts.tolist()):
-                k0 = int(k_in[sel].min())
-                n_k = int(k_out[sel].max()) - k0 + 1
-                per = max(1, self.max_samples // n_k)
-                for part in torch.split(sel, per):
-                    mask = bool(needs_mask[part].any())
-                    chunks.append(_Chunk(
-                        axis=int(a),
-                        k0=k0,
-                        n_k=n_k,
-                        rays=idx[part] + first_ray,
-                        base=(base[part] + k0 * slope[part]).float(),
-                        slope=slope[part].float(),
-                        step=step[part].float(),
-                        t_range=torch.stack([t_lo[part], t_hi[part]], 1).sub(k0).float() if mask else None,
-                    ))
+        for (lo_i, hi_i, axis, b_k0, n_k), with_mask in zip(parts, masked):
+            sl = slice(lo_i, hi_i)
+            chunks.append(_Chunk(
+                axis=axis,
+                k0=b_k0,
+                n_k=n_k,
+                rays=rays_k[sl],
+                base=base_k[sl],
+                slope=slope_k[sl],
+                step=step_k[sl],
+                t_range=t_k[sl] if with_mask else None,
+            ))
         return chunks
 
     def _grid(self, chunk: _Chunk) -> torch.Tensor:
