@@ -64,8 +64,9 @@ def default_max_samples(device: torch.device | str) -> int:
     return 1 << 26 if torch.device(device).type == "cuda" else 1 << 22
 
 
-# Rays planned together (one block of whole views), and the plan sizes kept for reuse.
-_BLOCK_RAYS = {"cpu": 1 << 20, "cuda": 1 << 23}
+# Rays planned together (one block of whole views; the set-up's float64 temporaries take about
+# 400 bytes a ray while it runs), and the plan sizes kept for reuse.
+_BLOCK_RAYS = {"cpu": 1 << 19, "cuda": 1 << 23}
 _PLAN_CACHE_BYTES = {"cpu": 512 << 20, "cuda": 4 << 30}
 # Per-ray plan storage: flat index (8), base (8), slope (8), step (4) bytes.
 _PLAN_BYTES_PER_RAY = 28
@@ -266,8 +267,10 @@ class Projector:
         slope_k = torch.stack([sw, sh], 1).float()
         step_k = step[keep].float()
         rays_k = keep + v_lo * rows * cols
-        t_k = torch.stack([t_lo[keep] - k0_ray, t_hi[keep] - k0_ray], 1).float()  # (K, 2)
         mask_k = needs_mask[keep]
+        any_mask = bool(mask_k.any())
+        if any_mask:
+            t_k = torch.stack([t_lo[keep] - k0_ray, t_hi[keep] - k0_ray], 1).float()  # (K, 2)
         a_k = a[keep]
 
         # Chunk boundaries: each bucket split so that a chunk has at most max_samples points.
@@ -277,7 +280,7 @@ class Projector:
             start, stop, b_k0, n_k = int(start), int(start + count), int(b_k0), int(b_k1) - int(b_k0) + 1
             per = max(1, self.max_samples // n_k)
             parts += [(i, min(stop, i + per), int(axis), b_k0, n_k) for i in range(start, stop, per)]
-        if bool(mask_k.any()):
+        if any_mask:
             cum = torch.cumsum(torch.cat([mask_k.new_zeros(1), mask_k]).long(), 0)
             bounds = torch.tensor([[p[0], p[1]] for p in parts], device=dev)
             masked = (cum[bounds[:, 1]] > cum[bounds[:, 0]]).tolist()
