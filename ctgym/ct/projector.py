@@ -15,9 +15,10 @@ Discretisation (one operator ``A``, used by both functions):
 * Only the part of the line between source and pixel counts: slices beyond either end are left
   out (this only matters when the source or detector lies inside the volume's slab).
 
-All rays with the same dominant axis are processed together: the volume is permuted once so
-that its slices along ``a`` are the batch dimension of ``torch.nn.functional.grid_sample``, and
-the sampling grid holds, for every slice, the in-slice point of every ray of a chunk. The
+Rays are grouped by dominant axis and by the run of slices they cross inside the volume: the
+volume is permuted once per axis so that its slices along ``a`` are the batch dimension of
+``torch.nn.functional.grid_sample``, and the sampling grid of a chunk holds, for each of its
+slices, the in-slice point of each of its rays. The
 adjoint ``back_project`` runs the transpose of exactly that computation (PyTorch's
 ``grid_sampler_2d_backward``, which scatters with the same bilinear weights), so
 ``<A x, y> = <x, A^T y>`` up to float32 rounding. CPU and CUDA run the same code; memory is
@@ -320,7 +321,8 @@ class Projector:
 
     # ------------------------------------------------------------------ operators
 
-    def _check(self, x: torch.Tensor, shape: tuple, what: str) -> None:
+    def check_tensor(self, x: torch.Tensor, shape: tuple, what: str) -> None:
+        """Raise GeometryError unless ``x`` is a float32 tensor of ``shape`` on the projector's device."""
         if not isinstance(x, torch.Tensor):
             raise GeometryError(f"{what} must be a torch.Tensor, got {type(x).__name__}")
         if tuple(x.shape) != tuple(shape):
@@ -332,7 +334,7 @@ class Projector:
 
     def forward(self, volume: torch.Tensor) -> torch.Tensor:
         """Line integrals ``A x``: ``(nz, ny, nx)`` float32 -> ``(V, rows, cols)`` float32."""
-        self._check(volume, self.vol_geom.shape, "volume")
+        self.check_tensor(volume, self.vol_geom.shape, "volume")
         out = torch.zeros(int(np.prod(self.proj_shape)), dtype=torch.float32, device=volume.device)  # (V*rows*cols,)
         with torch.no_grad():
             slices: dict[int, torch.Tensor] = {}
@@ -347,7 +349,7 @@ class Projector:
 
     def adjoint(self, projections: torch.Tensor) -> torch.Tensor:
         """The exact transpose ``A^T y``: ``(V, rows, cols)`` float32 -> ``(nz, ny, nx)`` float32."""
-        self._check(projections, self.proj_shape, "projections")
+        self.check_tensor(projections, self.proj_shape, "projections")
         flat = projections.reshape(-1)
         acc: dict[int, torch.Tensor] = {}
         zero = torch.zeros((), dtype=torch.float32, device=projections.device)

@@ -60,14 +60,14 @@ def _projector(projections, vol_geom, geom, projector: Projector | None) -> Proj
         projector.keep_grids(_GRID_BYTES["cuda" if projections.device.type == "cuda" else "cpu"])
     elif projector.vol_geom != vol_geom or projector.geom != geom:
         raise GeometryError("projector was built for another volume or cone-beam geometry")
-    projector._check(projections, projector.proj_shape, "projections")
+    projector.check_tensor(projections, projector.proj_shape, "projections")
     return projector
 
 
 def _weights(weights, op: Projector) -> torch.Tensor | None:
     if weights is None:
         return None
-    op._check(weights, op.proj_shape, "weights")
+    op.check_tensor(weights, op.proj_shape, "weights")
     if not bool(torch.isfinite(weights).all()) or bool((weights < 0).any()):
         raise GeometryError("weights must be finite and >= 0")
     return weights
@@ -76,7 +76,7 @@ def _weights(weights, op: Projector) -> torch.Tensor | None:
 def _start(x0, op: Projector, device) -> torch.Tensor:
     if x0 is None:
         return torch.zeros(op.vol_geom.shape, dtype=torch.float32, device=device)  # (nz, ny, nx)
-    op._check(x0, op.vol_geom.shape, "x0")
+    op.check_tensor(x0, op.vol_geom.shape, "x0")
     return x0.clone()
 
 
