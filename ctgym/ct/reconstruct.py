@@ -119,7 +119,8 @@ def cg(
         x0: ``(nz, ny, nx)`` float32 warm start; None for zeros.
         callback: called as ``callback(k, x, residual_norm)`` after iteration ``k`` (1-based)
             with ``residual_norm = sqrt(||A x - b||_W^2 + lam ||x||^2)``, the square root of the
-            objective, which CG decreases monotonically.
+            objective, which CG decreases monotonically. ``x`` is the live iterate; clone it to
+            keep it.
         nonneg: clip the result at 0 after the last iteration (CG itself is unconstrained).
         tol: relative gradient norm at which to stop early.
         projector: a :class:`Projector` of this geometry to reuse.
@@ -143,8 +144,10 @@ def cg(
     if lam:
         s.sub_(x, alpha=lam)
     gamma = _dot(s, s)
-    ref = op.adjoint(weighted(projections)) if x0 is not None else s
-    stop = (tol * tol) * _dot(ref, ref)
+    stop = 0.0
+    if tol > 0:  # relative to ||A^T W b||, which a warm start costs one more back projection
+        ref = op.adjoint(weighted(projections)) if x0 is not None else s
+        stop = (tol * tol) * _dot(ref, ref)
     p = s.clone()
     for k in range(1, n_iter + 1):
         if gamma <= stop or gamma == 0.0:
@@ -190,8 +193,9 @@ def sirt(
     Args:
         projections, vol_geom, geom, weights, x0, projector: as in :func:`cg`.
         iterations: this many iterations (fewer if an update is exactly zero).
-        callback: ``callback(k, x, residual_norm)``, ``residual_norm = ||A x_{k-1} - b||_W``,
-            the residual of the iterate the update ``k`` was computed from.
+        callback: called as ``callback(k, x, residual_norm)`` after update ``k`` (1-based) with
+            ``residual_norm = ||A x_{k-1} - b||_W``, the residual the update was computed from
+            (known without an extra projection). ``x`` is the live iterate; clone it to keep it.
         nonneg: project onto ``x >= 0`` after every update.
         relaxation: ``omega`` in ``(0, 2)``.
 
@@ -216,13 +220,13 @@ def sirt(
     for k in range(1, n_iter + 1):
         res = projections - op.forward(x)  # (V, rows, cols)
         update = op.adjoint(r_w * res) * c_w
-        if callback is not None:
-            callback(k, x, _dot(res, res if w is None else w * res) ** 0.5)
         if not bool(update.any()):
             break
         x.add_(update)
         if nonneg:
             x.clamp_(min=0)
+        if callback is not None:
+            callback(k, x, _dot(res, res if w is None else w * res) ** 0.5)
     return x
 
 
