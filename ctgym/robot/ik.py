@@ -21,8 +21,8 @@ Speed (a solve is the unit the environment and the reachability map pay for):
   turn about that axis. Neighbouring directions on a HEALPix ring differ mostly by such a turn,
   which makes the previous solution an almost exact seed.
 * Seeds: ``q_start`` (the caller's current configuration: a warm start) first, then the fixed
-  seeds of :data:`SEED_CONFIGURATIONS`, sorted by how close they come to the target once joint 7
-  is aligned.
+  seeds of :data:`SEED_CONFIGURATIONS` (derived in :mod:`ctgym.robot.seeds`), sorted by how
+  close they come to the target once joint 7 is aligned.
 * Rolls are tried nearest first: by the rotation from the pose at ``q_start`` (short moves),
   else by the best aligned fixed seed (fast convergence).
 * ``CollisionAvoidanceLimit`` (mink; arm vs scene, non-adjacent links, sample vs scene and
@@ -42,6 +42,7 @@ import numpy as np
 from ctgym.errors import RobotError
 from ctgym.geometry import rotation_from_direction
 from ctgym.robot.scene import EXCLUDED_LINK_PAIRS, Scene
+from ctgym.robot.seeds import SEED_CONFIGURATIONS
 
 __all__ = [
     "ORIENTATION_TOL_DEG",
@@ -54,21 +55,6 @@ __all__ = [
 
 POSITION_TOL_MM = 0.1
 ORIENTATION_TOL_DEG = 0.05
-
-SEED_CONFIGURATIONS = {
-    # name: (holder axis sample -> flange in the world, q rad). Each q puts the sample at the
-    # default isocentre with that holder axis (rounded to 1e-4 rad: within 1 mm and 0.5 deg,
-    # which tests/robot/test_ik.py checks); found by multi-start least squares over the joint
-    # box, keeping the collision-free solution farthest from the joint limits. Joint 7 is
-    # aligned per target, so it is left at 0.
-    "above": ((0.0, 0.0, 1.0), (0.0, -0.1588, 0.0, -1.6908, 0.0, 1.532, 0.0)),
-    "side_above": ((-0.7071, 0.0, 0.7071), (0.0, -0.8059, 0.0, -2.6077, 0.0, 2.5872, 0.0)),
-    "side": ((-1.0, 0.0, 0.0), (-2.3196, 1.3686, 2.1748, -2.9256, -2.6148, 2.4935, 0.0)),
-    "side_below": ((-0.7071, 0.0, -0.7071), (1.8599, 0.9381, -1.423, -2.9179, -2.2345, 1.4474, 0.0)),
-    "below": ((0.0, 0.0, -1.0), (0.9931, 1.1045, -0.8351, -2.1243, -1.6722, 0.7283, 0.0)),
-}
-"""Fixed IK seeds, one per holder-axis family, for the default cell geometry. They need not be
-exact: they are starting points, refined by the IK for the actual target."""
 
 
 @dataclass(frozen=True, eq=False)
