@@ -126,12 +126,17 @@ def test_bad_direction_raises(cell):
 
 
 def test_collision_avoidance_limit_steers_the_ik_clear(cell):
-    """From the "below" seed, plain IK to this target ends with the sample touching link 4 (the
-    elbow); with mink's CollisionAvoidanceLimit the same run converges collision-free."""
+    """From the "side_below" seed, plain IK to this target ends with link 5 28 mm inside the
+    tube head; with mink's CollisionAvoidanceLimit the same run converges collision-free.
+
+    The pair is the one with the deepest contact among the runs that end like this when every
+    Nside 4 pixel (RING), roll and fixed seed of the default cell is tried
+    (:func:`_avoidance_cases`; ``test_avoidance_case_is_the_deepest_of_the_search`` reruns it).
+    """
     solver = cell.solver
-    d = np.array(hp.pix2vec(4, 22, nest=False))
-    _, pos, rot = solver.target(d, np.pi)
-    seed = SEED_CONFIGURATIONS["below"][1]
+    d = np.array(hp.pix2vec(4, 14, nest=False))
+    _, pos, rot = solver.target(d, 0.0)
+    seed = SEED_CONFIGURATIONS["side_below"][1]
     plain = solver.ik_from(seed, pos, rot)
     assert plain is not None
     data = cell.planner.data
@@ -141,6 +146,41 @@ def test_collision_avoidance_limit_steers_the_ik_clear(cell):
     assert avoided is not None
     cell.scene.kinematics(data, avoided)
     assert not cell.scene.in_collision(data)
-    r_lab = rotation_from_direction(d, np.pi)
+    r_lab = rotation_from_direction(d, 0.0)
     chk = cell.check(avoided, r_lab)
     assert chk.position_error_mm <= 0.1 and chk.orientation_error_deg <= 0.05
+
+
+def _avoidance_cases(cell, nside: int = 4):
+    """``(depth m, pixel, roll index, seed name)`` of every run where plain IK converges into a
+    penetrating contact and IK with CollisionAvoidanceLimit converges clear within the tolerances."""
+    solver = cell.solver
+    data = cell.planner.data
+    for pix in range(hp.nside2npix(nside)):
+        d = np.array(hp.pix2vec(nside, pix, nest=False))
+        for k, roll in enumerate(solver.rolls()):
+            r_lab, pos, rot = solver.target(d, roll)
+            if not solver.rigid_ok(pos, rot):
+                continue
+            for name, (_, seed) in SEED_CONFIGURATIONS.items():
+                plain = solver.ik_from(seed, pos, rot)
+                if plain is None:
+                    continue
+                cell.scene.kinematics(data, plain)
+                contacts = cell.scene.contacts(data)
+                if not contacts:
+                    continue
+                avoided = solver.ik_from(seed, pos, rot, avoid_collisions=True)
+                if avoided is None:
+                    continue
+                cell.scene.kinematics(data, avoided)
+                chk = cell.check(avoided, r_lab)
+                if not cell.scene.in_collision(data) and chk.position_error_mm <= 0.1 and chk.orientation_error_deg <= 0.05:
+                    yield -min(c[2] for c in contacts), pix, k, name
+
+
+@pytest.mark.slow
+def test_avoidance_case_is_the_deepest_of_the_search(cell):
+    cases = sorted(_avoidance_cases(cell), reverse=True)
+    assert len(cases) >= 2
+    assert cases[0][1:] == (14, 0, "side_below")
