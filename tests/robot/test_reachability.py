@@ -34,9 +34,17 @@ def _rotation(direction, roll):
     return rotation_from_direction(direction, roll)
 
 
-def test_map_unreachable_where_the_holder_runs_along_the_beam(map2):
+def test_map_unreachable_where_the_holder_runs_along_the_beam(cell, map2):
+    # Beam within 10 deg of the stem axis (the sample's z), either way: the hand and fingers, rigid
+    # on the axis 141 to 279 mm from the sample, are in the beam for every roll. (The hand first
+    # clears it 16 deg off the axis with the holder toward the source, 37 deg toward the detector.)
+    for sign in (1.0, -1.0):
+        for tilt in np.radians([0.0, 5.0, 10.0]):
+            for phi in np.arange(8) * np.pi / 4:
+                d = np.array([np.sin(tilt) * np.cos(phi), np.sin(tilt) * np.sin(phi), sign * np.cos(tilt)])
+                assert cell.solve(d) is None, (sign, np.degrees(tilt), np.degrees(phi))
     z = hp.pix2vec(2, np.arange(48), nest=False)[2]
-    assert not map2.reachable[np.abs(z) > 0.9].any()  # the polar rings: beam along the stem
+    assert not map2.reachable[z < -0.9].any()  # 23.6 deg off the axis, holder toward the detector
     assert map2.reachable[np.abs(z) < 0.1].all()  # the equator: beam across the stem
 
 
