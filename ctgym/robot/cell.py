@@ -19,6 +19,7 @@ from ctgym.geometry import rotation_matrix
 from ctgym.robot.ik import ORIENTATION_TOL_DEG, POSITION_TOL_MM, PoseCheck, PoseSolution, PoseSolver
 from ctgym.robot.motion import MotionPlanner, MoveResult
 from ctgym.robot.scene import HOME_Q, Scene, build_scene, panda_asset_dir
+from ctgym.robot.seeds import SEED_CONFIGURATIONS
 
 __all__ = ["RobotCell"]
 
@@ -51,7 +52,8 @@ class RobotCell:
 
     def cache_key(self) -> str:
         """Hash of everything a pose search depends on: the model XML (asset paths left out), the
-        solver settings, the versions of the Panda assets and of the libraries, this code's version.
+        solver settings and fixed IK seeds, the versions of the Panda assets and of the libraries,
+        this code's version.
         """
         s = self.solver
         xml = self.scene.xml.replace(str(panda_asset_dir()), "<panda_assets>")
@@ -59,7 +61,7 @@ class RobotCell:
         return config_hash(
             xml,
             versions,
-            {"n_rolls": s.n_rolls, "n_seeds": s.n_seeds, "max_iters": s.max_iters},
+            {"n_rolls": s.n_rolls, "n_seeds": s.n_seeds, "max_iters": s.max_iters, "seeds": SEED_CONFIGURATIONS},
             {"pos_tol_mm": POSITION_TOL_MM, "ori_tol_deg": ORIENTATION_TOL_DEG, "version": _CELL_VERSION},
         )
 

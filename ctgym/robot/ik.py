@@ -126,7 +126,9 @@ class PoseSolver:
     _POS_TOL_M = 2e-5
     _ORI_TOL_RAD = np.deg2rad(0.01)
     # A run is abandoned once, after 10 iterations, its error fell by less than 40 % over the last 5
-    # (converging runs are quadratic near the solution: 90 % need <= 8 iterations, 99 % <= 33).
+    # (converging runs are quadratic near the solution: without the cut, 90 % of them need <= 10
+    # iterations and 99 % <= 35; over the benchmark's 200 directions, warm and cold, the cut halves
+    # the CPU time and loses 1 of the 326 solves that succeed without it).
     STAG_START, STAG_RATIO, STAG_LAG = 10, 0.6, 5
 
     def __init__(self, scene: Scene, n_rolls: int = 8, n_seeds: int = 3, max_iters: int = 40):

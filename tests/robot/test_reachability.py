@@ -76,6 +76,17 @@ def test_cache_hits_and_invalidates_when_the_scene_changes(cell, tmp_path):
     assert not list(tmp_path.glob("*.tmp*"))
 
 
+def test_cache_key_changes_with_the_fixed_ik_seeds(cell, monkeypatch):
+    import ctgym.robot.cell as cell_module
+
+    key = cell.cache_key()
+    seeds = dict(cell_module.SEED_CONFIGURATIONS)
+    axis, q = seeds["above"]
+    seeds["above"] = (axis, (0.1,) + tuple(q[1:]))
+    monkeypatch.setattr(cell_module, "SEED_CONFIGURATIONS", seeds)
+    assert cell.cache_key() != key
+
+
 def test_corrupt_cache_file_is_recomputed(cell, tmp_path):
     first = reachability_map(cell, 1, cache_dir=tmp_path, n_workers=1)
     path = next(tmp_path.glob("*.npz"))
