@@ -3,13 +3,14 @@
 Usage::
 
     PYTHONPATH=$PWD python scripts/bench_robot.py [--config fast] [--n-solves 200] [--json]
-        [--map-nside 19] [--skip-map] [--workers N]
+        [--map-nside 19] [--skip-map] [--workers N] [--map-cache DIR]
 
 Pose solves run over uniformly random viewing directions in episode order: each solve starts
 from the previous pose reached (as the environment does), with the default settings (the
 closer of the first two valid rolls), with every roll (``max_solutions = n_rolls``), and cold
-(no start configuration). The map is computed once into an empty temporary cache (cold) and
-read back (cached). Timings are wall clock on this machine (other processes sharing the cores
+(no start configuration). The map is computed once into an empty cache folder (cold: a temporary
+one, or ``--map-cache DIR``, which must hold no map of this cell yet and keeps it) and read back
+(cached). Timings are wall clock on this machine (other processes sharing the cores
 slow them down); ``*_cpu_ms_*`` are this process's CPU time, which sharing does not inflate.
 """
 
@@ -92,8 +93,11 @@ def bench_moves(cell: RobotCell, n: int, seed: int) -> dict:
     }
 
 
-def bench_map(cell: RobotCell, nside: int, workers: int | None) -> dict:
-    with tempfile.TemporaryDirectory() as tmp:
+def bench_map(cell: RobotCell, nside: int, workers: int | None, cache_dir: str | None = None) -> dict:
+    with tempfile.TemporaryDirectory() as scratch:
+        tmp = scratch if cache_dir is None else cache_dir
+        if list(Path(tmp).glob(f"reachability_nside{nside}_*.npz")):
+            raise SystemExit(f"{tmp} already holds an Nside {nside} map: the cold timing needs an empty cache")
         t0 = time.perf_counter()
         rmap = reachability_map(cell, nside, cache_dir=tmp, n_workers=workers)
         cold = time.perf_counter() - t0
@@ -117,6 +121,7 @@ def main(argv=None) -> int:
     ap.add_argument("--map-nside", type=int, default=19)
     ap.add_argument("--skip-map", action="store_true")
     ap.add_argument("--workers", type=int, default=None, help="map processes (default: usable cores)")
+    ap.add_argument("--map-cache", default=None, help="keep the map in this folder (default: a temporary one)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args(argv)
@@ -131,7 +136,7 @@ def main(argv=None) -> int:
     result.update(bench_solves(cell, args.n_solves, args.seed))
     result.update(bench_moves(cell, args.n_moves, args.seed))
     if not args.skip_map:
-        result.update(bench_map(cell, args.map_nside, args.workers))
+        result.update(bench_map(cell, args.map_nside, args.workers, args.map_cache))
     if args.json:
         print(json.dumps(result))
     else:
