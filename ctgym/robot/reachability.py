@@ -8,19 +8,22 @@ cell); inside a ring each pixel starts from its neighbour's solution, which is n
 after the joint-7 alignment (neighbours on a ring differ by a turn about the holder axis), and
 the first pixel of a ring starts cold, so the map does not depend on the number of workers.
 Maps are cached as ``.npz`` under ``$CTGYM_CACHE/reachability`` (default
-``~/.cache/ctgym``), keyed by the model XML, the solver settings and Nside.
+``~/.cache/ctgym``), keyed by the model XML, the solver settings, the fixed IK seeds and Nside.
 
-What limits reachability is not the arm's reach but the beam. The hand and fingers are rigid
-with the sample, along the holder axis (the sample's
-``-z``), and the beam pyramid's square cross-section reaches ``sqrt(2)`` times its half-width
-along the diagonals. When the beam looks along the sample's ``z`` axis within about 53 deg
-(holder toward the detector, where the pyramid is wide) or about 30 deg (toward the source),
-every roll puts the fingers or the hand in the beam; in between, the fingers clip the pyramid's
-corners for some rolls only. The arm reaches almost every direction this hand-in-beam test
-lets through (at Nside 8 all of them; at Nside 19 all but 3 of 4332 pixels). A longer holder stem lifts the limit: 63.0 % of the
-directions at 198.4 mm flange-to-sample (a 95 mm stem; 62.2 % at Nside 19), 79.2 % at 250 mm,
-84.2 % at 300 mm (Nside 8, 8 rolls). The default holder has a 150 mm stem (253.4 mm
-flange-to-sample): 80.2 % at Nside 8, near the paper's 82 %.
+What limits reachability in the default cell (150 mm holder stem, 253.4 mm flange to sample:
+80.4 % of the directions at Nside 19, 3484 of 4332; 80.1 % at Nside 8; the paper's arm reached
+about 82 %) is not the arm's reach but the beam. The fingers and the hand are rigid with the
+sample, 141 to 279 mm from it along the holder axis (the sample's ``-z``; up to 104 mm off the
+axis), and the beam pyramid's square cross-section reaches ``sqrt(2)`` times its half-width along
+the diagonals. When the beam runs within about 16 deg of the sample's ``+z`` (holder toward the
+source) or 37 deg of its ``-z`` (holder toward the detector, where the pyramid is wide), every
+roll puts the fingers or the hand in the beam; out to about 32 and 53 deg only some rolls, at
+some azimuths, get them out (measured with 72 rolls, 36 azimuths, 1 deg steps). The arm reaches
+almost every direction this hand-in-beam test lets through for one of the 8 rolls: at Nside 8
+615 of 618, at Nside 19 all but 4 (17 deg off ``+z``). A longer holder stem lifts the limit:
+63.0 % of the directions at 198.4 mm flange to sample (the first holder's 95 mm stem), 79.2 % at
+250 mm, 80.1 % at the default 253.4 mm, 84.6 % at 300 mm (Nside 8, 8 rolls). Nside 19 figures:
+``scripts/bench_robot.py --json`` (``reachable_fraction``).
 """
 
 from __future__ import annotations

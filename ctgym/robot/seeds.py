@@ -21,7 +21,7 @@ in every joint:
 
 The table depends on the cell geometry, ``flange_to_sample_mm`` above all. It was derived for
 the default cell (``configs/fast.yaml``: 253.4 mm flange to sample, a 150 mm holder stem) with
-seed 0 and 400 starts per family (about a minute)::
+seed 0 and 400 starts per family (about a minute of CPU)::
 
     python -c "from ctgym.config import load_config; from ctgym.robot import build_scene; \\
     from ctgym.robot.seeds import *; print(seed_table(derive_seed_configurations(build_scene(load_config('fast')))))"
