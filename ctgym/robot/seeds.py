@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
-from scipy.optimize import least_squares, minimize
 
 from ctgym.errors import RobotError
 
@@ -89,6 +88,8 @@ def derive_seed_configuration(scene, holder_axis, rng: np.random.Generator, n_st
     Raises:
         RobotError: no collision-free configuration of the family was found.
     """
+    from scipy.optimize import least_squares  # only the derivation needs scipy, not the solver
+
     axis = np.asarray(holder_axis, dtype=float).reshape(3)
     axis = axis / np.linalg.norm(axis)
     data = mujoco.MjData(scene.model)
@@ -155,6 +156,7 @@ def _refine(x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, residual, equations)
     """From a point of the family to the nearest local maximum of its margin to the joint limits,
     then along the stretch of equal margin to the point nearest the middle of the ranges; rounded
     to 1e-4 rad. Falls back to the previous point when SLSQP fails."""
+    from scipy.optimize import minimize
     mid = (lo + hi) / 2
     on_family = {"type": "eq", "fun": lambda z: equations(z[:6])}
     # Epigraph form: maximise t subject to equations(x) = 0 and t <= every distance to a limit.
