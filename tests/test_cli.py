@@ -62,3 +62,17 @@ def test_run_writes_every_output_and_refuses_to_overwrite(tmp_path, capsys):
     again = json.loads((out / "report.json").read_text())
     assert [p["pixel"] for p in again["poses"]] == [p["pixel"] for p in report["poses"]]
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary left behind
+
+
+def test_reachability_writes_fits_and_png(tmp_path, monkeypatch, capsys):
+    import healpy as hp
+
+    monkeypatch.setenv("CTGYM_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "reach"
+    assert main(["reachability", "--config", "tiny", "--nside", "1", "--out", str(out)]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    fits = sorted(out.glob("*.fits"))
+    assert len(fits) == 1 and sorted(out.glob("*.png"))
+    reachable = hp.read_map(str(fits[0]), field=0)
+    assert reachable.size == 12
+    assert summary["reachable_fraction"] == pytest.approx(float(np.mean(reachable > 0.5)))
