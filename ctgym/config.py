@@ -117,9 +117,20 @@ class RobotConfig(_Section):
 
 
 class CalibrationConfig(_Section):
+    """Geometric calibration of each image from the holder's spheres (``ctgym.calibration``).
+    Pixel figures are raw (unbinned) detector pixels."""
+
     enabled: bool = Field(True, description="calibrate each image; else use the commanded geometry")
     max_reprojection_px: float = Field(0.5, gt=0, description="reject a calibration above this RMS error")
     min_spheres: int = Field(4, ge=4, description="spheres needed for a pose")
+    gate_mm: float = Field(
+        1.5, gt=0, description="matching gate: a blob farther than this (at the isocentre) from its predicted sphere is not it"
+    )
+    refine_iterations: int = Field(
+        3, ge=0, le=20, description="re-centre the windows and re-predict the cone-beam bias this many times"
+    )
+    max_correction_deg: float = Field(2.0, gt=0, description="reject a calibrated rotation this far from the commanded")
+    max_correction_mm: float = Field(5.0, gt=0, description="reject a calibrated translation this far from the commanded")
 
 
 class SphereConfig(_Section):
