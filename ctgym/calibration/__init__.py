@@ -1,0 +1,24 @@
+"""Geometric calibration: the pose of each view from the calibration spheres in the holder.
+
+``calibrate(image, sample, scanner, rotation_cmd, translation_cmd_mm, cfg) -> CalibratedPose``
+(:mod:`ctgym.calibration.pose`), built on the pinhole model of a cone-beam view
+(:mod:`ctgym.calibration.camera`) and OpenCV sphere detection (:mod:`ctgym.calibration.detect`).
+"""
+
+from ctgym.calibration.camera import PinholeCamera, camera_for, project_points, shadow_ellipses
+from ctgym.calibration.detect import Blobs, detect_blobs, match_blobs
+from ctgym.calibration.pose import CalibratedPose, SphereHolder, calibrate, calibrated_or_commanded
+
+__all__ = [
+    "Blobs",
+    "CalibratedPose",
+    "PinholeCamera",
+    "SphereHolder",
+    "calibrate",
+    "calibrated_or_commanded",
+    "camera_for",
+    "detect_blobs",
+    "match_blobs",
+    "project_points",
+    "shadow_ellipses",
+]

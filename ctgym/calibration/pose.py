@@ -1,0 +1,303 @@
+"""Calibrating one image: the sample pose from the holder's spheres, and its geometry.
+
+:func:`calibrate` takes the raw-resolution ``-log`` image of one view, the holder model (sphere
+centres in the sample frame and their radius), the scanner and the commanded pose, and returns
+the pose that the spheres' shadows say the sample really had:
+
+1. predict every sphere's shadow from the commanded pose (exact cone-tangent ellipses); spheres
+   whose shadows would leave the detector or touch another's are not usable;
+2. detect blobs (OpenCV top-hat, threshold, moments) and assign them to the predictions
+   (Hungarian, gated); a blob that is not one sphere's shadow (merged, cut) makes that sphere
+   unusable, an extra blob is never assigned, a missing one leaves its sphere out;
+3. ``cv2.solvePnP`` (iterative, seeded with the commanded pose) and ``cv2.solvePnPRefineLM`` on
+   the blob centres, then, ``refine_iterations`` times: fit each shadow in a window with the exact
+   image of its sphere at the current pose plus a quadratic background, which gives how far the
+   measured shadow lies from the predicted one (the cone-beam offset of a shadow's centre from the
+   projected sphere centre is in the template, not in the estimate); drop spheres whose shadows
+   are too faint or misshapen (partly hidden), re-solve, drop residual outliers;
+4. refuse (``CalibrationError``, saying why) with fewer than ``min_spheres`` usable spheres, an
+   RMS reprojection error above ``max_reprojection_px``, or a correction beyond
+   ``max_correction_deg`` / ``max_correction_mm`` -- never return a wrong geometry silently.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Protocol
+
+import cv2
+import numpy as np
+
+from ctgym.calibration.camera import camera_for, project_points, shadow_ellipses
+from ctgym.calibration.detect import (
+    detect_blobs,
+    extract,
+    fit_shadows,
+    make_windows,
+    match_blobs,
+    render_sphere_windows,
+)
+from ctgym.config import CalibrationConfig
+from ctgym.errors import CalibrationError, GeometryError
+from ctgym.geometry import ConeBeamGeometry, ScannerSetup, rotation_angle_deg
+
+__all__ = ["CalibratedPose", "SphereHolder", "calibrate", "calibrated_or_commanded"]
+
+_OUTLIER_SIGMAS = 5.0
+"""A sphere whose residual exceeds this many standard errors of its centre is an outlier."""
+
+_OUTLIER_FLOOR = 0.25
+"""... or this fraction of ``max_reprojection_px``, whichever is larger (model errors, not noise)."""
+
+_AMPLITUDE_RANGE = (0.6, 1.5)
+"""A shadow's contrast relative to the median sphere's; outside it, the sphere is partly hidden."""
+
+_MAX_SHAPE_MISFIT = 0.25
+"""Largest RMS misfit, beyond noise, of a shadow to the exact sphere image, relative to the
+shadow's RMS: beam hardening makes ~0.05, a sphere a quarter hidden several times that."""
+
+_CONVERGED_PX = 1e-4
+_CONVERGED_SIGMAS = 0.1
+"""Stop re-centring once no measured centre moves by more than the larger of ``_CONVERGED_PX``
+pixels and ``_CONVERGED_SIGMAS`` of the centres' standard error (what is left is noise)."""
+
+
+class SphereHolder(Protocol):
+    """What calibration needs of a sample: its holder's spheres (``ctgym.samples.Sample``)."""
+
+    @property
+    def sphere_centres_mm(self) -> np.ndarray: ...  # (N, 3) x, y, z in the sample frame
+
+    @property
+    def sphere_radius_mm(self) -> float: ...
+
+
+class CalibratedPose(NamedTuple):
+    """The pose of one view as the image says it was.
+
+    Attributes:
+        rotation: ``(3, 3)`` sample -> lab.
+        translation_mm: ``(3,)`` sample origin in the lab, mm.
+        geometry: the view's ``ConeBeamGeometry`` (one view) at the scanner's binning.
+        reprojection_px: RMS distance of the corrected sphere centres to the reprojected ones, raw
+            pixels (NaN when not calibrated).
+        n_spheres: spheres the pose rests on (0 when not calibrated).
+        spheres: indices of those spheres in the holder's ``sphere_centres_mm``.
+        calibrated: False when this is the commanded pose (calibration disabled).
+    """
+
+    rotation: np.ndarray
+    translation_mm: np.ndarray
+    geometry: ConeBeamGeometry
+    reprojection_px: float
+    n_spheres: int
+    spheres: tuple[int, ...] = ()
+    calibrated: bool = True
+
+
+def _as_image(image, scanner: ScannerSetup) -> np.ndarray:
+    if hasattr(image, "detach"):  # a torch tensor, on any device
+        image = image.detach().cpu().numpy()
+    img = np.asarray(image, dtype=np.float64)
+    if img.ndim == 3 and img.shape[0] == 1:
+        img = img[0]
+    shape = (scanner.det_rows, scanner.det_cols)
+    if img.shape != shape:
+        raise GeometryError(f"calibration needs the raw-resolution image of shape {shape} (rows, cols), got {img.shape}")
+    finite = np.isfinite(img)
+    if not finite.all():
+        # Photon starvation: an infinite -log is "very attenuated"; it must not poison the fits.
+        img = np.where(finite, img, np.max(img[finite]) if finite.any() else 0.0)
+    return img
+
+
+def _solve(cam, obj, img_rc, rvec, tvec) -> tuple[np.ndarray, np.ndarray]:
+    pts = np.ascontiguousarray(cam.to_image_points(img_rc))
+    ok, rvec, tvec = cv2.solvePnP(
+        np.ascontiguousarray(obj), pts, cam.matrix, None, rvec.reshape(3, 1).copy(), tvec.reshape(3, 1).copy(),
+        useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE,
+    )
+    if not ok:
+        raise CalibrationError("cv2.solvePnP found no pose for the matched spheres")
+    rvec, tvec = cv2.solvePnPRefineLM(np.ascontiguousarray(obj), pts, cam.matrix, None, rvec, tvec)
+    return rvec.reshape(3), tvec.reshape(3)
+
+
+def _residuals(cam, obj, img_rc, rvec, tvec) -> np.ndarray:
+    proj, _ = cv2.projectPoints(np.ascontiguousarray(obj), rvec, tvec, cam.matrix, None)
+    return np.linalg.norm(cam.to_image_points(img_rc) - proj.reshape(-1, 2), axis=1)
+
+
+def calibrate(
+    image,
+    sample: SphereHolder,
+    scanner: ScannerSetup,
+    rotation_cmd,
+    translation_cmd_mm,
+    cfg: CalibrationConfig,
+) -> CalibratedPose:
+    """The calibrated pose and geometry of one view, from its spheres.
+
+    Args:
+        image: ``(rows, cols)`` raw-resolution ``-log`` image (NumPy array or torch tensor), as
+            simulated with ``scanner.geometry(R, t, binning=1)``.
+        sample: the sample, for ``sphere_centres_mm (N, 3)`` and ``sphere_radius_mm``.
+        scanner: the scanner set-up; the returned geometry has its binning.
+        rotation_cmd: ``(3, 3)`` commanded sample -> lab rotation (the prior).
+        translation_cmd_mm: ``(3,)`` commanded sample origin in the lab, mm.
+        cfg: calibration settings.
+
+    Raises:
+        CalibrationError: fewer than ``cfg.min_spheres`` usable spheres (each unusable one with
+            its reason: shadow off the detector, overlapping another, blob merged or cut, not
+            found), RMS reprojection error above ``cfg.max_reprojection_px``, or a correction of
+            the commanded pose beyond ``cfg.max_correction_deg`` / ``cfg.max_correction_mm``.
+        GeometryError: the image does not have the raw detector shape.
+    """
+    img = _as_image(image, scanner)
+    centres = np.asarray(sample.sphere_centres_mm, dtype=np.float64).reshape(-1, 3)
+    radius = float(sample.sphere_radius_mm)
+    r_cmd = np.asarray(rotation_cmd, dtype=np.float64).reshape(3, 3)
+    t_cmd = np.asarray(translation_cmd_mm, dtype=np.float64).reshape(3)
+    cam = camera_for(scanner, 1)
+    rows, cols = img.shape
+    n = len(centres)
+    need = cfg.min_spheres
+
+    geom_cmd = scanner.geometry(r_cmd, t_cmd, binning=1)
+    pred = project_points(geom_cmd, centres)[0]  # (N, 2)
+    _, axes, _ = shadow_ellipses(geom_cmd, centres, radius)
+    a_major = axes[:, 0]
+    gate = cfg.gate_mm * scanner.magnification / scanner.pixel_mm
+    disc = a_major + max(1.5, 0.1 * float(np.median(a_major)))  # each shadow with room for the pose error, px
+    fit_radius = disc + max(3.0, 0.5 * float(np.median(a_major)))  # and a ring of background around it
+
+    reasons: dict[int, str] = {}
+    reach = fit_radius + gate + 1.0
+    for i in range(n):
+        (r, c), h = pred[i], reach[i]
+        if r - h < 0 or c - h < 0 or r + h > rows - 1 or c + h > cols - 1:
+            reasons[i] = f"its shadow (predicted at row {r:.1f}, col {c:.1f}) leaves the detector"
+    for i in range(n):
+        for j in range(i + 1, n):
+            dist = float(np.linalg.norm(pred[i] - pred[j]))
+            # Neither shadow may reach into the other's centroid disc. The commanded pose's error
+            # moves neighbouring shadows together (the translation error cancels), so 1 px will do.
+            clear = max(disc[i] + a_major[j], disc[j] + a_major[i]) + 1.0
+            if dist < clear:
+                msg = "its shadow overlaps sphere {} ({:.1f} px apart, need {:.1f})"
+                reasons.setdefault(i, msg.format(j, dist, clear))
+                reasons.setdefault(j, msg.format(i, dist, clear))
+
+    # Only the spheres still in the running set the threshold: overlapping pairs peak higher.
+    cand = np.array([i for i in range(n) if i not in reasons], dtype=int)
+    blobs = detect_blobs(img, float(np.median(a_major)), pred[cand], n_reference=need)
+    for i, lab in zip(cand, blobs.label_at):
+        if lab >= 0 and not blobs.single[lab]:
+            reasons[i] = (
+                f"its blob is not one sphere's shadow (area {blobs.area_ratio[lab]:.2f}x, axis ratio "
+                f"{blobs.axis_ratio[lab]:.2f}): merged with another structure or partly hidden"
+            )
+    cand = np.array([i for i in range(n) if i not in reasons], dtype=int)
+    single = np.flatnonzero(blobs.single)
+    match = match_blobs(pred[cand], blobs.centre_rc[single], gate)
+    for i, m in zip(cand, match):
+        if m < 0:
+            reasons[i] = f"no sphere shadow within {gate:.1f} px of its predicted centre (hidden or missing)"
+    used = np.array([i for i in cand if i not in reasons], dtype=int)
+
+    def fail(problem: str):
+        why = "; ".join(f"sphere {i}: {reasons[i]}" for i in sorted(reasons))
+        raise CalibrationError(f"{problem}" + (f" ({why})" if why else ""))
+
+    if len(used) < need:
+        fail(f"only {len(used)} of {n} spheres usable, need min_spheres={need}")
+
+    blob_rc = blobs.centre_rc[single[match[np.isin(cand, used)]]]
+    rvec, tvec = cam.pose_to_opencv(r_cmd, t_cmd)
+    rvec, tvec = _solve(cam, centres[used], blob_rc, rvec, tvec)
+    obs, sigma = blob_rc, np.full(len(used), np.inf)
+    floor = _OUTLIER_FLOOR * cfg.max_reprojection_px
+    for _ in range(cfg.refine_iterations):
+        rot, trans = cam.pose_from_opencv(rvec, tvec)
+        geom = scanner.geometry(rot, trans, binning=1)
+        proj_all = project_points(geom, centres)[0]
+        proj = proj_all[used]
+        # The fit leaves out every other shadow; a window's own is its template.
+        win = make_windows(proj, fit_radius[used], proj_all, a_major + 1.5)
+        fit = fit_shadows(extract(img, win), render_sphere_windows(geom, centres[used], radius, win), win)
+        amp_ref = float(np.median(fit.amplitude))
+        shape = np.sqrt(np.maximum(fit.misfit**2 - fit.noise**2, 0.0))
+        bad = ~np.all(np.isfinite(fit.shift_rc), axis=1)
+        for k, i in enumerate(used):
+            if bad[k]:
+                reasons[i] = "no shadow in its window"
+            elif not (_AMPLITUDE_RANGE[0] * amp_ref <= fit.amplitude[k] <= _AMPLITUDE_RANGE[1] * amp_ref):
+                reasons[i] = f"its shadow is {fit.amplitude[k] / amp_ref:.2f}x as dark as the others' (partly hidden)"
+                bad[k] = True
+            elif shape[k] > _MAX_SHAPE_MISFIT:
+                reasons[i] = f"its shadow does not have a sphere's shape (misfit {shape[k]:.2f}; partly hidden)"
+                bad[k] = True
+        new_obs = proj + fit.shift_rc
+        if bad.any():
+            keep = ~bad
+            used, new_obs, proj, sig = used[keep], new_obs[keep], proj[keep], fit.sigma_px[keep]
+            obs = obs[keep]
+            if len(used) < need:
+                fail(f"only {len(used)} of {n} spheres usable, need min_spheres={need}")
+        else:
+            sig = fit.sigma_px
+        moved = float(np.abs(new_obs - obs).max())
+        obs, sigma = new_obs, sig
+        rvec, tvec = _solve(cam, centres[used], obs, rvec, tvec)
+        while True:
+            res = _residuals(cam, centres[used], obs, rvec, tvec)
+            score = res / np.maximum(_OUTLIER_SIGMAS * sigma, floor)
+            worst = int(np.argmax(score))
+            if score[worst] <= 1.0 or len(used) <= need:
+                break
+            reasons[int(used[worst])] = f"outlier: residual {res[worst]:.3f} px after the pose fit"
+            keep = np.arange(len(used)) != worst
+            used, obs, sigma = used[keep], obs[keep], sigma[keep]
+            rvec, tvec = _solve(cam, centres[used], obs, rvec, tvec)
+            moved = np.inf
+        if moved < max(_CONVERGED_PX, _CONVERGED_SIGMAS * float(np.median(sigma))):
+            break
+
+    res = _residuals(cam, centres[used], obs, rvec, tvec)
+    score = res / np.maximum(_OUTLIER_SIGMAS * sigma, floor)
+    if np.any(score > 1.0):
+        worst = int(np.argmax(score))
+        limit = res[worst] / score[worst]
+        fail(f"sphere {used[worst]} misses its reprojection by {res[worst]:.3f} px (limit {limit:.3f} px) and with"
+             f" {len(used)} spheres left, min_spheres={need}, none can be spared to find the culprit")
+    rms = float(np.sqrt(np.mean(res**2)))
+    if rms > cfg.max_reprojection_px:
+        fail(f"RMS reprojection error {rms:.3f} px over {len(used)} spheres exceeds max_reprojection_px="
+             f"{cfg.max_reprojection_px}")
+    rot, trans = cam.pose_from_opencv(rvec, tvec)
+    d_deg, d_mm = rotation_angle_deg(r_cmd, rot), float(np.linalg.norm(trans - t_cmd))
+    if d_deg > cfg.max_correction_deg or d_mm > cfg.max_correction_mm:
+        fail(f"the calibrated pose is {d_deg:.3f} deg and {d_mm:.3f} mm from the commanded one, beyond "
+             f"max_correction_deg={cfg.max_correction_deg} / max_correction_mm={cfg.max_correction_mm}")
+    return CalibratedPose(rot, trans, scanner.geometry(rot, trans), rms, len(used), tuple(int(i) for i in used))
+
+
+def calibrated_or_commanded(
+    image,
+    sample: SphereHolder,
+    scanner: ScannerSetup,
+    rotation_cmd,
+    translation_cmd_mm,
+    cfg: CalibrationConfig,
+) -> CalibratedPose:
+    """:func:`calibrate` when ``cfg.enabled``, else the commanded pose and its geometry.
+
+    With calibration disabled the result has ``calibrated=False``, ``n_spheres=0`` and a NaN
+    ``reprojection_px``, and nothing is raised: the caller reconstructs with the commanded
+    geometry, as an uncalibrated scanner would.
+    """
+    if cfg.enabled:
+        return calibrate(image, sample, scanner, rotation_cmd, translation_cmd_mm, cfg)
+    rot = np.array(rotation_cmd, dtype=np.float64).reshape(3, 3)
+    trans = np.array(translation_cmd_mm, dtype=np.float64).reshape(3)
+    return CalibratedPose(rot, trans, scanner.geometry(rot, trans), float("nan"), 0, (), calibrated=False)
