@@ -131,10 +131,16 @@ class CalibrationConfig(_Section):
         1.5, gt=0, description="matching gate: a blob farther than this (at the isocentre) from its predicted sphere is not it"
     )
     refine_iterations: int = Field(
-        3, ge=0, le=20, description="re-centre the windows and re-predict the cone-beam bias this many times"
+        4, ge=0, le=20, description="re-centre the windows and re-predict the cone-beam bias this many times"
     )
     max_correction_deg: float = Field(2.0, gt=0, description="reject a calibrated rotation this far from the commanded")
     max_correction_mm: float = Field(5.0, gt=0, description="reject a calibrated translation this far from the commanded")
+    prior_deg: float | None = Field(
+        0.1, gt=0, description="std of the commanded rotation's error (as robot.pose_error_deg); None: image only"
+    )
+    prior_mm: float | None = Field(
+        0.2, gt=0, description="std of the commanded translation's error (as robot.pose_error_mm); None: image only"
+    )
 
 
 class SphereConfig(_Section):
