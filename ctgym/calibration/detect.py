@@ -2,10 +2,10 @@
 
 Three steps, each usable alone:
 
-* :func:`detect_blobs` -- OpenCV: background suppression by a morphological top-hat (the spheres
-  are the strongest *compact* absorbers; plates, body edges and smooth backgrounds are wider than
-  the kernel), a threshold relative to the spheres' own peak, connected components, and
-  intensity-weighted moments (centre, area, axis ratio) for each.
+* :func:`detect_blobs` -- OpenCV: a determinant-of-Hessian blob response at the spheres' scale
+  (the spheres are the strongest *compact* absorbers; steps, ramps and ridges of the holder body,
+  plates and smooth backgrounds give almost none), a threshold relative to the spheres' own
+  response, connected components, and response-weighted moments (centre, area, axis ratio).
 * :func:`match_blobs` -- Hungarian assignment of blobs to the predicted sphere centres with a
   gating distance, so that a missing or an extra blob changes nothing else.
 * :func:`fit_shadows` -- the sub-pixel estimate at full resolution: a linear least-squares fit
@@ -23,20 +23,25 @@ from typing import NamedTuple
 
 import cv2
 import numpy as np
+from scipy.ndimage import gaussian_filter
 from scipy.optimize import linear_sum_assignment
 
+from ctgym.calibration.chords import ray_chords
 from ctgym.geometry import ConeBeamGeometry
 
 __all__ = [
     "Blobs",
     "ShadowFit",
     "Windows",
+    "blob_response",
     "detect_blobs",
     "extract",
     "fit_shadows",
     "make_windows",
     "match_blobs",
-    "render_sphere_windows",
+    "render_windows",
+    "window_noise",
+    "window_rays",
 ]
 
 _DETECT_RADIUS_PX = 6.0
@@ -44,11 +49,11 @@ _DETECT_RADIUS_PX = 6.0
 shrunk by an integer factor (the full resolution is only needed for the sub-pixel centres)."""
 
 _THRESHOLD = 0.5
-"""Blob threshold, as a fraction of the spheres' top-hat peak."""
+"""Blob threshold, as a fraction of the spheres' peak response."""
 
 _AREA_RANGE = (0.4, 1.6)
-"""Blob area relative to one sphere's shadow above the threshold: below it a speck or a partly
-hidden sphere, above it two merged shadows or a sphere on another structure."""
+"""Blob area relative to the median blob at a predicted sphere: below it a speck or a partly hidden
+sphere, above it two merged shadows or a sphere on another structure."""
 
 _MIN_AXIS_RATIO = 0.7
 """Minor / major axis of a blob's intensity moments; a sphere's shadow is nearly round."""
@@ -79,14 +84,14 @@ def detect_blobs(image: np.ndarray, shadow_radius_px: float, query_rc, *, n_refe
         image: ``(rows, cols)`` ``-log`` image, float.
         shadow_radius_px: expected shadow radius, full-resolution pixels.
         query_rc: ``(N, 2)`` points (the predicted sphere centres): ``label_at`` says which blob
-            covers each, and the threshold is set from the top-hat peaks near them.
+            covers each, and the threshold is set from the response peaks near them.
         n_reference: the threshold is ``_THRESHOLD`` times the ``n_reference``-th highest of those
             peaks, i.e. relative to the spheres themselves, whatever their material and the
             spectrum (if fewer than ``n_reference`` spheres show, the calibration fails anyway).
     """
     query = np.asarray(query_rc, dtype=np.float64).reshape(-1, 2)
     factor = max(1, int(shadow_radius_px // _DETECT_RADIUS_PX))
-    # Work on the box around the query points that holds their shadows and the top-hat kernel.
+    # Work on the box around the query points that holds their shadows and the filters' reach.
     pad = int(np.ceil(4 * shadow_radius_px)) + factor
     origin = np.clip(np.floor(query.min(axis=0)).astype(int) - pad, 0, None) if len(query) else np.zeros(2, int)
     hi = np.minimum(np.ceil(query.max(axis=0)).astype(int) + pad + 1, image.shape) if len(query) else np.zeros(2, int)
@@ -98,32 +103,37 @@ def detect_blobs(image: np.ndarray, shadow_radius_px: float, query_rc, *, n_refe
         img = cv2.resize(img[: rows - rows % factor, : cols - cols % factor], (cols // factor, rows // factor),
                          interpolation=cv2.INTER_AREA)
     a = shadow_radius_px / factor  # shadow radius at the working scale
-    img = cv2.GaussianBlur(img, (0, 0), sigmaX=0.25 * a)
-    side = 2 * int(np.ceil(a)) + 3
-    tophat = cv2.morphologyEx(img, cv2.MORPH_TOPHAT, np.ones((side, side), np.uint8))  # (h, w)
+    response = blob_response(img, a)  # (h, w)
 
     # Working-scale coordinates of the query points and the top-hat peak near each.
     q = (query + 0.5) / factor - 0.5
-    h, w = tophat.shape
+    h, w = response.shape
     r_near = max(1, int(np.ceil(0.5 * a)))
     peaks = np.zeros(len(q))
     for i, (r, c) in enumerate(np.rint(q).astype(int)):
         r0, r1, c0, c1 = max(r - r_near, 0), min(r + r_near + 1, h), max(c - r_near, 0), min(c + r_near + 1, w)
         if r0 < r1 and c0 < c1:
-            peaks[i] = float(tophat[r0:r1, c0:c1].max())
+            peaks[i] = float(response[r0:r1, c0:c1].max())
     order = np.sort(peaks)[::-1]
     reference = order[min(n_reference, len(order)) - 1] if len(order) else 0.0
     empty = Blobs(np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0, bool), np.full(len(q), -1))
     if not reference > 0 or h < 2 or w < 2:
         return empty
     thr = _THRESHOLD * reference
-    n_lab, labels, stats, _ = cv2.connectedComponentsWithStats((tophat > thr).astype(np.uint8), connectivity=8)
-    # One sphere's shadow above a fraction t of its peak: h0 sqrt(1 - d^2/a^2) > t h0.
-    area_ref = np.pi * a * a * (1.0 - _THRESHOLD**2)
+    n_lab, labels, stats, _ = cv2.connectedComponentsWithStats((response > thr).astype(np.uint8), connectivity=8)
+    qi = np.rint(q).astype(int)
+    inside = (qi[:, 0] >= 0) & (qi[:, 0] < h) & (qi[:, 1] >= 0) & (qi[:, 1] < w)
+    label_at = np.full(len(q), -1)
+    label_at[inside] = labels[qi[inside, 0], qi[inside, 1]] - 1
+    # A single sphere's blob: the median area of the blobs that cover the predicted centres.
+    at_query = np.unique(label_at[label_at >= 0])
+    if len(at_query) == 0:
+        return empty
+    area_ref = float(np.median(stats[at_query + 1, cv2.CC_STAT_AREA]))
     centres, area_ratio, axis_ratio = [], [], []
     for k in range(1, n_lab):
         x0, y0, bw, bh, area = stats[k]
-        crop = tophat[y0 : y0 + bh, x0 : x0 + bw] * (labels[y0 : y0 + bh, x0 : x0 + bw] == k)  # (bh, bw)
+        crop = response[y0 : y0 + bh, x0 : x0 + bw] * (labels[y0 : y0 + bh, x0 : x0 + bw] == k)  # (bh, bw)
         # Intensity moments in NumPy: cv2.moments reads any (n, 2) array as a contour, not an image.
         rr, cc = np.mgrid[0:bh, 0:bw]
         mass = float(crop.sum())
@@ -140,11 +150,28 @@ def detect_blobs(image: np.ndarray, shadow_radius_px: float, query_rc, *, n_refe
     centre_rc = (np.asarray(centres) + 0.5) * factor - 0.5 + origin
     area_ratio, axis_ratio = np.asarray(area_ratio), np.asarray(axis_ratio)
     single = (area_ratio >= _AREA_RANGE[0]) & (area_ratio <= _AREA_RANGE[1]) & (axis_ratio >= _MIN_AXIS_RATIO)
-    qi = np.rint(q).astype(int)
-    inside = (qi[:, 0] >= 0) & (qi[:, 0] < h) & (qi[:, 1] >= 0) & (qi[:, 1] < w)
-    label_at = np.full(len(q), -1)
-    label_at[inside] = labels[qi[inside, 0], qi[inside, 1]] - 1
     return Blobs(centre_rc, area_ratio, axis_ratio, single, label_at)
+
+
+def blob_response(image: np.ndarray, radius_px: float) -> np.ndarray:
+    """Bright-blob response: ``sqrt(det H)`` of the image smoothed at a blob's scale, where both
+    principal curvatures are negative (a local cap), else 0. OpenCV Gaussian and Sobel filters.
+
+    The determinant of the Hessian is large for compact blobs and near zero on steps, ramps and
+    thin ridges (one principal curvature vanishes), so the faces, rims and silhouettes of the
+    holder body and of the sample do not show; its square root keeps the units of the image.
+
+    Args:
+        image: ``(h, w)`` float32.
+        radius_px: the blobs' radius in pixels of ``image``; the smoothing scale is half of it.
+    """
+    smooth = cv2.GaussianBlur(image, (0, 0), sigmaX=0.5 * radius_px)
+    l_rr = cv2.Sobel(smooth, cv2.CV_32F, 0, 2, ksize=3)
+    l_cc = cv2.Sobel(smooth, cv2.CV_32F, 2, 0, ksize=3)
+    l_rc = cv2.Sobel(smooth, cv2.CV_32F, 1, 1, ksize=3)
+    det = l_rr * l_cc - l_rc * l_rc
+    cap = (l_rr < 0) & (l_cc < 0) & (det > 0)
+    return np.where(cap, np.sqrt(np.where(cap, det, 0.0)), 0.0).astype(np.float32)
 
 
 def match_blobs(predicted_rc, blob_rc, gate_px: float) -> np.ndarray:
@@ -223,10 +250,14 @@ class ShadowFit(NamedTuple):
 
     Attributes:
         shift_rc: ``(N, 2)`` how far the measured shadow lies from the template, pixels.
-        amplitude: ``(N,)`` measured shadow / template (the contrast per mm of chord).
+        amplitude: ``(N,)`` the shadow's mean contrast per mm of sphere chord.
         sigma_px: ``(N,)`` standard error of the shift (per axis, RMS of the two), pixels.
-        misfit: ``(N,)`` RMS of the fit residual inside the shadow over the shadow's RMS.
+        misfit: ``(N,)`` RMS of the fit residual inside the shadow over the shadow's RMS (kept
+            pixels only).
         noise: ``(N,)`` the part of ``misfit`` that the window's noise explains.
+        kept: ``(N,)`` fraction of the shadow's pixels the model explains (the rest was left out).
+        rss: ``(N,)`` sum of squared residuals of the first, unweighted fit over the whole window
+            (comparable between templates, as nothing is left out yet).
     """
 
     shift_rc: np.ndarray
@@ -234,6 +265,8 @@ class ShadowFit(NamedTuple):
     sigma_px: np.ndarray
     misfit: np.ndarray
     noise: np.ndarray
+    kept: np.ndarray
+    rss: np.ndarray
 
 
 _FD_STEP_PX = 0.25
@@ -243,97 +276,229 @@ TEMPLATE_OFFSETS = np.array([[0.0, 0.0], [_FD_STEP_PX, 0.0], [-_FD_STEP_PX, 0.0]
 """``(5, 2)`` pixel-coordinate offsets ``(row, col)`` at which :func:`fit_shadows` wants ``T``."""
 
 
-def fit_shadows(values: np.ndarray, templates: np.ndarray, win: Windows) -> ShadowFit:
-    """Fit ``values ~ quadratic background + a T + a dr dT/dr + a dc dT/dc`` in each window.
+def _masked_median(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Median of each row of ``values`` ``(N, P)`` over ``mask`` (one sort for all rows); NaN if empty."""
+    count = mask.sum(axis=1).astype(int)
+    ranked = np.sort(np.where(mask, values, np.inf), axis=1)
+    lo = np.take_along_axis(ranked, np.maximum(count - 1, 0)[:, None] // 2, axis=1)[:, 0]
+    hi = np.take_along_axis(ranked, np.maximum(count, 1)[:, None] // 2, axis=1)[:, 0]
+    return np.where(count > 0, 0.5 * (lo + hi), np.nan)
 
-    A linear least-squares fit, batched over windows: the background is a quadratic in the pixel
-    offsets, ``T`` the exact line-integral image of the sphere alone at the current pose estimate
-    (so cone-beam offset and pixel sampling are in the template, not in the estimate), and the
-    shift ``(dr, dc)`` of the measured shadow from ``T`` comes out linearly. The calibration
-    re-renders ``T`` at each new pose, which makes this a Gauss-Newton iteration that converges
-    on the shadow's true position. One refit leaves out pixels beyond 4 robust sigmas (edges of
-    other structures crossing the window).
+
+def window_noise(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Each window's pixel noise (std), blind to sparse structure: the MAD of the 4-neighbour
+    Laplacian (of a fit residual, so that only noise and the odd unexplained edge are left).
+
+    Edges touch a minority of pixels, so the median ignores them; for white noise of std ``s`` the
+    Laplacian ``v - mean(4 neighbours)`` has std ``s sqrt(1.25)``.
+    ``values``, ``mask``: ``(N, S, S)``. Returns ``(N,)``.
+    """
+    v = values
+    lap = v[:, 1:-1, 1:-1] - 0.25 * (v[:, :-2, 1:-1] + v[:, 2:, 1:-1] + v[:, 1:-1, :-2] + v[:, 1:-1, 2:])
+    m = mask[:, 1:-1, 1:-1] & mask[:, :-2, 1:-1] & mask[:, 2:, 1:-1] & mask[:, 1:-1, :-2] & mask[:, 1:-1, 2:]
+    n = len(v)
+    lap, m = lap.reshape(n, -1), m.reshape(n, -1)
+    med = _masked_median(lap, m)
+    return 1.4826 * _masked_median(np.abs(lap - med[:, None]), m) / np.sqrt(1.25)
+
+
+_REJECT_SIGMAS = 4.0
+"""A pixel whose fit residual exceeds this many noise sigmas is left out (an unmodelled edge)."""
+
+_REJECT_FLOOR = 0.02
+"""... or this fraction of the shadow's peak, whichever is larger (model error of noise-free data)."""
+
+
+def fit_shadows(
+    values: np.ndarray, templates: np.ndarray, win: Windows, body=None, slack_px: float = 0.0, passes: int = 2
+) -> ShadowFit:
+    """Fit ``values ~ background + a T + a dr dT/dr + a dc dT/dc`` in each window.
+
+    A linear least-squares fit, batched over windows: ``T`` is the exact line-integral image of
+    the sphere alone at the current pose estimate (so cone-beam offset and pixel sampling are in
+    the template, not in the estimate), and the shift ``(dr, dc)`` of the measured shadow from
+    ``T`` comes out linearly. The calibration re-renders ``T`` at each new pose, which makes this
+    a Gauss-Newton iteration that converges on the shadow's true position.
+
+    The background is a quadratic in the pixel offsets plus, for each material of the known holder
+    body, its chord image ``B`` and ``dB/dr``, ``dB/dc`` (each with its own coefficient: edges of
+    the body need not move exactly with the shadow), so the faces and rims of the body that cross
+    a window are explained, not mistaken for the sphere, and ``B^2`` for the body's beam
+    hardening. The shadow is ``T (a + b B + c T)`` (beam hardening to second order: the sphere's
+    contrast drops behind more body). A first pass finds ``a, b, c``; the second fits the shift
+    with the columns ``(a + b B + 2 c T) dT/dr`` and ``... dT/dc``, the derivative of that shadow,
+    whose coefficients are the shift in pixels. Pixels are weighted as the ``-log`` of Poisson counts (``exp(-value)``), and pixels
+    the model cannot explain (residual beyond ``_REJECT_SIGMAS`` noise sigmas or ``_REJECT_FLOOR``
+    of the shadow's peak: the edge of an unknown sample or absorber) are left out, three times.
 
     Args:
         values: ``(N, S, S)`` measured ``-log`` values of the windows.
         templates: ``(5, N, S, S)``, ``T`` sampled at the pixel-coordinate offsets
             :data:`TEMPLATE_OFFSETS` (``T`` itself first; the others for central differences),
-            e.g. from :func:`render_sphere_windows`.
+            as :func:`render_windows` makes them.
         win: the windows.
+        body: ``(M, 3, N, S, S)`` the body's chord images and their row / column derivatives, or
+            ``None``.
+        slack_px: how far the templates may still sit off the shadows (the pose is converging):
+            a pixel's residual up to ``2 slack |grad aT|`` is then not taken for an unmodelled
+            edge, or the rim -- where the position information is -- would be cut.
+        passes: refits that leave out unexplained pixels (0: none; ``rss`` does not depend on it).
     """
     n = values.shape[0]
     h = _FD_STEP_PX
-    template = templates[0]
+    t = templates[0]
     # Shifting the shadow by +d moves its image to coordinates -d: dT/d(shift) = -dT/d(coord).
     t_r = -(templates[1] - templates[2]) / (2 * h)
     t_c = -(templates[3] - templates[4]) / (2 * h)
     scale = max(float(np.abs(win.dr).max()), 1.0)
     x, y = win.dr / scale, win.dc / scale
-    design = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y, template, t_r, t_c], axis=-1)  # (N, S, S, 9)
-    design = design.reshape(n, -1, 9)
+    background = [np.ones_like(x), x, y, x * x, x * y, y * y]
+    total = np.zeros_like(t)
+    if body is not None and len(body):
+        for b in body:  # (3, N, S, S) per material: value, d/d row, d/d col
+            background += [b[0], b[1], b[2]]
+        total = body[:, 0].sum(axis=0)
+        background.append(total * total)
+        sphere = [t, total * t, t * t]  # the shadow: T (a + b B + c T), beam hardening to second order
+    else:
+        sphere = [t, t * t]
+    n_bg, n_sp = len(background), len(sphere)
     target = values.reshape(n, -1)
-    mask = win.mask.reshape(n, -1).astype(np.float64)
-    ridge = 1e-12 * np.eye(9)
+    mask0 = win.mask.reshape(n, -1)
+    inside0 = (t.reshape(n, -1) > 0) & mask0
+    flat = lambda cols: np.stack(cols, axis=-1).reshape(n, target.shape[1], len(cols))
 
-    def solve(weight):
-        xw_t = (design * weight[..., None]).transpose(0, 2, 1)  # (N, 9, P)
-        gram = xw_t @ design  # (N, 9, 9)
-        # A whisker of ridge keeps a window without a shadow (all-zero template) solvable.
-        gram = gram + np.trace(gram, axis1=1, axis2=2)[:, None, None] * ridge
-        coef = np.linalg.solve(gram, xw_t @ target[..., None])  # (N, 9, 1)
-        return gram, coef[..., 0], target - (design @ coef)[..., 0]
-
-    # Pass 1, unweighted. Pass 2 weights each pixel by the inverse variance of the -log of Poisson
-    # counts, exp(-fitted value) up to a constant, and leaves out pixels beyond 4 robust sigmas.
-    _, _, res = solve(mask)
-    fitted = target - res
-    weight = np.exp(-(fitted - fitted.max(axis=1, keepdims=True)))
-    norm_res = np.sqrt(weight) * np.abs(res)
-    # Robust sigma: the median of |residual| over each window's mask (one sort for all windows).
-    count = mask.sum(axis=1).astype(int)
-    ranked = np.sort(np.where(mask > 0, norm_res, np.inf), axis=1)
-    sig = 1.4826 * np.take_along_axis(ranked, np.maximum(count - 1, 0)[:, None] // 2, axis=1)[:, 0]  # (N,)
-    mask = mask * (norm_res <= 4.0 * sig[:, None] + 1e-12 * (np.abs(target).max() + 1.0))
-    gram, coef, res = solve(mask * weight)
-    dof = np.maximum(mask.sum(axis=1) - 9, 1.0)
-    rms_w = np.sqrt((mask * weight * res**2).sum(axis=1) / dof)  # noise at unit weight
-    rms = np.sqrt((mask * res**2).sum(axis=1) / dof)
-    amp = coef[:, 6]
+    # Pass A: the shadow's profile coefficients, with plain template derivatives for the shift.
+    coef, _, _ = _weighted_lsq(flat(background + sphere + [t_r, t_c]), target, mask0)
+    a = coef[:, n_bg : n_bg + n_sp]
+    # d(value)/d(chord) of the shadow at each pixel: the slope its shift derivative carries.
+    slope = a[:, 0, None, None] + 2 * a[:, -1, None, None] * t
+    if n_sp == 3:
+        slope = slope + a[:, 1, None, None] * total
     with np.errstate(divide="ignore", invalid="ignore"):
-        shift = coef[:, 7:9] / amp[:, None]
+        shadow = t * (slope - a[:, -1, None, None] * t)  # the fitted shadow, T (a + b B + c T)
+        amp = (shadow * (t > 0)).sum(axis=(1, 2)) / t.sum(axis=(1, 2))  # mean contrast per mm of chord
+    # Pass B: shift columns slope * dT, whose coefficients are the shift itself, in pixels.
+    design = flat(background + sphere + [slope * t_r, slope * t_c])
+    coef, res, gram = _weighted_lsq(design, target, mask0)
+    rss = (mask0 * res**2).sum(axis=1)
+    # The noise from the first residual: the fit took out the shadow and the body, leaving noise
+    # and whatever it cannot explain, which the Laplacian's median ignores.
+    noise = window_noise(res.reshape(values.shape), win.mask)  # (N,)
+    fitted = target - res
+    weight = np.exp(-np.clip(fitted - fitted.max(axis=1, keepdims=True), -30.0, 0.0))
+    weight /= np.maximum((weight * mask0).sum(axis=1, keepdims=True) / np.maximum(mask0.sum(axis=1, keepdims=True), 1), 1e-300)
+    peak = np.abs(shadow).reshape(n, -1).max(axis=1)
+    grad = (np.abs(slope) * np.hypot(t_r, t_c)).reshape(n, -1)
+    keep = mask0
+    for _ in range(passes):
+        tol = np.maximum(_REJECT_SIGMAS * noise, _REJECT_FLOOR * peak)[:, None] + 2.0 * slack_px * grad
+        keep = mask0 & (np.sqrt(weight) * np.abs(res) <= tol)
+        coef, res, gram = _weighted_lsq(design, target, keep * weight)
+    n_par = design.shape[2]
+    dof = np.maximum(keep.sum(axis=1) - n_par, 1.0)
+    rms_w = np.sqrt((keep * weight * res**2).sum(axis=1) / dof)  # residual at unit weight
+    with np.errstate(divide="ignore", invalid="ignore"):
+        shift = coef[:, -2:].copy()
         cov = np.linalg.inv(gram)
-        sigma = rms_w * np.sqrt(0.5 * (cov[:, 7, 7] + cov[:, 8, 8])) / np.abs(amp)
-        inside = (template.reshape(n, -1) > 0) * mask
-        power = (inside * (amp[:, None] * template.reshape(n, -1)) ** 2).sum(axis=1)
+        sigma = rms_w * np.sqrt(0.5 * (cov[:, -2, -2] + cov[:, -1, -1]))
+        inside = inside0 & keep
+        power = (inside * shadow.reshape(n, -1) ** 2).sum(axis=1)
         misfit = np.sqrt((inside * res**2).sum(axis=1) / power)
-        noise = rms * np.sqrt(inside.sum(axis=1) / power)
-    bad = ~(amp > 0) | (mask.sum(axis=1) < 3 * 9) | ~((template.reshape(n, -1) * mask).sum(axis=1) > 0)
-    shift[bad], sigma[bad], misfit[bad] = np.nan, np.inf, np.inf
-    return ShadowFit(shift, amp, sigma, misfit, noise)
+        expected = noise * np.sqrt(inside.sum(axis=1) / power)
+        kept = inside.sum(axis=1) / inside0.sum(axis=1)
+    bad = ~(amp > 0) | (keep.sum(axis=1) < 3 * n_par) | ~(inside0.sum(axis=1) > 0) | ~np.isfinite(sigma)
+    shift[bad], sigma[bad], misfit[bad], kept[bad] = np.nan, np.inf, np.inf, 0.0
+    return ShadowFit(shift, amp, sigma, misfit, expected, kept, rss)
 
 
-def render_sphere_windows(
-    geom: ConeBeamGeometry, centres_mm, radius_mm: float, win: Windows, offsets_rc=TEMPLATE_OFFSETS, view: int = 0
-) -> np.ndarray:
-    """Exact line integrals (chord lengths, mm) of each sphere alone over its window.
+def _weighted_lsq(design: np.ndarray, target: np.ndarray, weight: np.ndarray):
+    """Batched weighted least squares with unit-RMS column scaling.
 
-    Sphere ``i`` is rendered in window ``i`` only: ``2 sqrt(R^2 - d^2)`` for each pixel's ray, ``d``
-    the ray's distance to the centre, sampled at the pixel coordinates shifted by each of
-    ``offsets_rc`` ``(K, 2)``. Returns ``(K, N, S, S)``.
+    Args:
+        design: ``(N, P, Q)``; target: ``(N, P)``; weight: ``(N, P)`` (0 leaves a pixel out).
+
+    Returns:
+        ``(coef (N, Q), residual (N, P), gram (N, Q, Q))``, ``gram`` in the columns' own units
+        (its inverse is the coefficients' covariance per unit residual variance).
+    """
+    _n, _, q = design.shape
+    w = np.asarray(weight, dtype=np.float64)
+    # Columns scaled to unit RMS (B^2 reaches 10^3 mm^2, the constant is 1).
+    rms = np.sqrt((design**2 * (w > 0)[..., None]).sum(axis=1) / np.maximum((w > 0).sum(axis=1), 1)[:, None])
+    sc = np.where(rms > 0, 1.0 / np.where(rms > 0, rms, 1.0), 0.0)  # (N, Q)
+    d = design * sc[:, None, :]
+    xw_t = (d * w[..., None]).transpose(0, 2, 1)  # (N, Q, P)
+    gram = xw_t @ d  # (N, Q, Q)
+    # A whisker of ridge keeps a window with an empty column (no body, no shadow) solvable.
+    gram = gram + np.trace(gram, axis1=1, axis2=2)[:, None, None] * (1e-10 * np.eye(q))
+    coef = np.linalg.solve(gram, xw_t @ target[..., None])[..., 0]  # (N, Q) scaled
+    res = target - (d @ coef[..., None])[..., 0]
+    return coef * sc, res, gram / (sc[:, :, None] * sc[:, None, :] + (sc[:, :, None] * sc[:, None, :] == 0))
+
+
+def window_rays(geom: ConeBeamGeometry, win: Windows, offsets_rc=TEMPLATE_OFFSETS, view: int = 0):
+    """Source ``(3,)`` and unit ray directions ``(K, N, S, S, 3)`` through the window pixels.
+
+    Pixel coordinates are shifted by each of ``offsets_rc`` ``(K, 2)`` ``(row, col)``.
     """
     rows, cols = geom.det_shape
     s, d0, u, v = geom.src[view], geom.det[view], geom.u[view], geom.v[view]
-    c = np.asarray(centres_mm, dtype=np.float64).reshape(-1, 3)
     off = np.asarray(offsets_rc, dtype=np.float64).reshape(-1, 2)
     pr = win.rows[None] + off[:, 0, None, None] - (rows - 1) / 2.0  # (K, N, S)
     pc = win.cols[None] + off[:, 1, None, None] - (cols - 1) / 2.0
-    w = c - s  # (N, 3) source to centre
-    # Ray through a pixel: e = (d0 - s) + pr v + pc u; d^2 = |w|^2 - (e.w)^2 / |e|^2, all by dot products.
-    e0, ev, eu = w @ (d0 - s), w @ v, w @ u  # (N,) each
-    ew = e0[:, None, None] + pr[..., :, None] * ev[:, None, None] + pc[..., None, :] * eu[:, None, None]
-    a0, vv, uu, uv = (d0 - s) @ (d0 - s), v @ v, u @ u, u @ v
-    av, au = (d0 - s) @ v, (d0 - s) @ u
-    pr2, pc2 = pr[..., :, None], pc[..., None, :]
-    ee = a0 + pr2**2 * vv + pc2**2 * uu + 2 * (pr2 * av + pc2 * au + pr2 * pc2 * uv)  # (K, N, S, S)
-    d2 = np.einsum("nk,nk->n", w, w)[:, None, None] - ew**2 / ee
-    return 2.0 * np.sqrt(np.clip(radius_mm**2 - d2, 0.0, None))
+    ray = (d0 - s) + pr[..., :, None, None] * v + pc[..., None, :, None] * u  # (K, N, S, S, 3)
+    ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
+    return s, ray
+
+
+def render_windows(
+    geom: ConeBeamGeometry, centres_mm, radius_mm: float, win: Windows, body=(), blur_px=0.0, view: int = 0
+):
+    """Exact line integrals (chord lengths, mm) over the windows, optionally blurred.
+
+    Args:
+        geom: the view's geometry at the current pose estimate (raw pixels).
+        centres_mm: ``(N, 3)`` the windows' spheres: sphere ``i`` is rendered in window ``i`` only,
+            ``2 sqrt(R^2 - d^2)`` per ray at distance ``d`` from its centre, at the pixel offsets
+            :data:`TEMPLATE_OFFSETS` (for the exact sub-pixel derivatives the shift rests on).
+        radius_mm: the spheres' radius.
+        win: the windows.
+        body: ``((material, shapes), ...)`` of :func:`ctgym.calibration.chords.holder_body`: each
+            material's summed chords through its shapes, over every window, with its derivatives
+            along rows and columns by central differences on the pixel grid.
+        blur_px: standard deviation of a Gaussian point-spread function applied to both (the
+            system's blur: focal spot, detector, or a simulation's voxels), raw pixels, or a
+            sequence of them (rendered once, blurred for each); rendered on windows padded by
+            ``3 blur_px`` so the borders are right.
+
+    Returns:
+        ``(spheres (5, N, S, S), body (M, 3, N, S, S))`` -- the body as value, d/d row, d/d col --
+        or a list of such pairs when ``blur_px`` is a sequence.
+    """
+    blurs = [float(blur_px)] if np.ndim(blur_px) == 0 else [float(b) for b in blur_px]
+    pad = int(np.ceil(3.0 * max(blurs))) + 1  # + 1: the body's central differences
+    ext = np.arange(-pad, 0)  # consecutive pixel indices, extended on both sides
+    rows = np.concatenate([win.rows[:, :1] + ext, win.rows, win.rows[:, -1:] - ext[::-1]], axis=1)
+    cols = np.concatenate([win.cols[:, :1] + ext, win.cols, win.cols[:, -1:] - ext[::-1]], axis=1)
+    big = win._replace(rows=rows, cols=cols)
+    src, ray = window_rays(geom, big, TEMPLATE_OFFSETS, view)  # (5, N, S', S', 3)
+    w = np.asarray(centres_mm, dtype=np.float64).reshape(-1, 3) - src  # (N, 3) source to centre
+    along = np.einsum("knijc,nc->knij", ray, w)
+    d2 = np.einsum("nc,nc->n", w, w)[None, :, None, None] - along**2
+    spheres = 2.0 * np.sqrt(np.clip(radius_mm**2 - d2, 0.0, None))  # (5, N, S', S')
+    if len(body):
+        body_img = np.stack([sum(ray_chords(shape, src, ray[0]) for shape in shapes) for _, shapes in body])
+    else:
+        body_img = np.zeros((0,) + spheres.shape[1:])  # (M, N, S', S')
+    inner = (Ellipsis, slice(pad, -pad), slice(pad, -pad))
+    out = []
+    for b in blurs:
+        sp = gaussian_filter(spheres, b, mode="nearest", truncate=3.0, axes=(-2, -1)) if b > 0 else spheres
+        bd = body_img
+        if b > 0 and len(bd):
+            bd = gaussian_filter(bd, b, mode="nearest", truncate=3.0, axes=(-2, -1))
+        d_row = 0.5 * (np.roll(bd, -1, axis=-2) - np.roll(bd, 1, axis=-2))
+        d_col = 0.5 * (np.roll(bd, -1, axis=-1) - np.roll(bd, 1, axis=-1))
+        out.append((sp[inner], np.stack([bd, d_row, d_col], axis=1)[inner]))
+    return out[0] if np.ndim(blur_px) == 0 else out

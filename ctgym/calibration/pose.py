@@ -28,14 +28,16 @@ import cv2
 import numpy as np
 
 from ctgym.calibration.camera import camera_for, project_points, shadow_ellipses
+from ctgym.calibration.chords import holder_body
 from ctgym.calibration.detect import (
     detect_blobs,
     extract,
     fit_shadows,
     make_windows,
     match_blobs,
-    render_sphere_windows,
+    render_windows,
 )
+from ctgym.calibration.fusion import fuse, project
 from ctgym.config import CalibrationConfig
 from ctgym.errors import CalibrationError, GeometryError
 from ctgym.geometry import ConeBeamGeometry, ScannerSetup, rotation_angle_deg
@@ -44,6 +46,9 @@ __all__ = ["CalibratedPose", "SphereHolder", "calibrate", "calibrated_or_command
 
 _OUTLIER_SIGMAS = 5.0
 """A sphere whose residual exceeds this many standard errors of its centre is an outlier."""
+
+_OUTLIER_SCATTER = 3.0
+"""... nor this many times the median residual of the spheres."""
 
 _OUTLIER_FLOOR = 0.25
 """... or this fraction of ``max_reprojection_px``, whichever is larger (model errors, not noise)."""
@@ -54,6 +59,13 @@ _AMPLITUDE_RANGE = (0.6, 1.5)
 _MAX_SHAPE_MISFIT = 0.25
 """Largest RMS misfit, beyond noise, of a shadow to the exact sphere image, relative to the
 shadow's RMS: beam hardening makes ~0.05, a sphere a quarter hidden several times that."""
+
+_MIN_KEPT = 0.75
+"""Smallest fraction of a shadow's pixels the fit must explain (see ``fit_shadows``)."""
+
+_BLUR_CANDIDATES_PX = (0.0, 1.0, 2.0)
+_FIRST_BLUR_PX = 1.0
+"""Point-spread widths (std, raw pixels) tried by ``_estimate_blur``."""
 
 _CONVERGED_PX = 1e-4
 _CONVERGED_SIGMAS = 0.1
@@ -127,6 +139,64 @@ def _residuals(cam, obj, img_rc, rvec, tvec) -> np.ndarray:
     return np.linalg.norm(cam.to_image_points(img_rc) - proj.reshape(-1, 2), axis=1)
 
 
+def _estimate_blur(img, geom, centres, radius, win, body) -> float:
+    """The Gaussian point-spread function (std, raw pixels) that best explains the shadows.
+
+    Real scanners blur (focal spot, detector), and a simulation on voxels blurs by about half a
+    voxel; a sharp template against a blurred shadow misreads the rims and the body's edges. The
+    fit's first-pass residual summed over the spheres is evaluated on ``_BLUR_CANDIDATES_PX`` and
+    a parabola through the best three gives the estimate.
+    """
+    values = extract(img, win)
+    cand = np.asarray(_BLUR_CANDIDATES_PX)
+    renders = render_windows(geom, centres, radius, win, body, blur_px=cand)
+    rss = np.array([np.nansum(fit_shadows(values, sp, win, bd, passes=0).rss) for sp, bd in renders])
+    k = int(np.argmin(rss))
+    if 0 < k < len(cand) - 1:
+        y0, y1, y2 = rss[k - 1 : k + 2]
+        curv = y0 - 2 * y1 + y2
+        if curv > 0:
+            return float(np.clip(cand[k] + 0.5 * (y0 - y2) / curv * (cand[1] - cand[0]), cand[0], cand[-1]))
+    return float(cand[k])
+
+
+def _outlier_limit(res: np.ndarray, sigma: np.ndarray, floor: float) -> np.ndarray:
+    """Per sphere, the residual (px) beyond which it is an outlier: ``_OUTLIER_SIGMAS`` of its
+    standard error, but never below ``floor`` nor ``_OUTLIER_SCATTER`` times the median residual
+    (errors the standard errors do not know of -- a simulation's voxels -- are common to all)."""
+    return np.maximum(np.maximum(_OUTLIER_SIGMAS * sigma, floor), _OUTLIER_SCATTER * float(np.median(res)))
+
+
+def _birge(res: np.ndarray, sigma: np.ndarray, n: int) -> float:
+    """How much larger the centres' errors are than their standard errors claim: the square root
+    of chi^2 per degree of freedom of the image-only fit (``2n - 6``), at least 1."""
+    dof = 2 * n - 6
+    if dof <= 0 or not np.all(np.isfinite(sigma)):
+        return 1.0
+    return float(max(1.0, np.sqrt(np.sum((res / sigma) ** 2) / dof)))
+
+
+def _judge(fit, used: np.ndarray, reasons: dict[int, str]) -> np.ndarray:
+    """Which fitted shadows cannot be trusted (``(K,)`` bool); their reasons go into ``reasons``."""
+    amp_ref = float(np.median(fit.amplitude))
+    shape = np.sqrt(np.maximum(fit.misfit**2 - fit.noise**2, 0.0))
+    bad = ~np.all(np.isfinite(fit.shift_rc), axis=1)
+    for k, i in enumerate(used):
+        if bad[k]:
+            reasons[int(i)] = "no shadow in its window"
+        elif not (_AMPLITUDE_RANGE[0] * amp_ref <= fit.amplitude[k] <= _AMPLITUDE_RANGE[1] * amp_ref):
+            reasons[int(i)] = f"its shadow is {fit.amplitude[k] / amp_ref:.2f}x as dark as the others' (partly hidden)"
+            bad[k] = True
+        elif fit.kept[k] < _MIN_KEPT:
+            reasons[int(i)] = (f"only {fit.kept[k]:.0%} of its shadow fits a sphere on the holder body "
+                               "(partly hidden, or crossed by another structure)")
+            bad[k] = True
+        elif shape[k] > _MAX_SHAPE_MISFIT:
+            reasons[int(i)] = f"its shadow does not have a sphere's shape (misfit {shape[k]:.2f}; partly hidden)"
+            bad[k] = True
+    return bad
+
+
 def calibrate(
     image,
     sample: SphereHolder,
@@ -156,6 +226,7 @@ def calibrate(
     img = _as_image(image, scanner)
     centres = np.asarray(sample.sphere_centres_mm, dtype=np.float64).reshape(-1, 3)
     radius = float(sample.sphere_radius_mm)
+    body = holder_body(sample)
     r_cmd = np.asarray(rotation_cmd, dtype=np.float64).reshape(3, 3)
     t_cmd = np.asarray(translation_cmd_mm, dtype=np.float64).reshape(3)
     cam = camera_for(scanner, 1)
@@ -212,73 +283,71 @@ def calibrate(
     if len(used) < need:
         fail(f"only {len(used)} of {n} spheres usable, need min_spheres={need}")
 
-    blob_rc = blobs.centre_rc[single[match[np.isin(cand, used)]]]
-    rvec, tvec = cam.pose_to_opencv(r_cmd, t_cmd)
-    rvec, tvec = _solve(cam, centres[used], blob_rc, rvec, tvec)
-    obs, sigma = blob_rc, np.full(len(used), np.inf)
+    prior = (np.radians(cfg.prior_deg), cfg.prior_mm) if cfg.prior_deg and cfg.prior_mm else (None, None)
+    rot, trans = r_cmd, t_cmd  # the commanded pose puts every shadow within about a pixel
+    rvec, tvec = cam.pose_to_opencv(rot, trans)
     floor = _OUTLIER_FLOOR * cfg.max_reprojection_px
-    for _ in range(cfg.refine_iterations):
-        rot, trans = cam.pose_from_opencv(rvec, tvec)
+    step = 1.0  # how far the templates may sit off the shadows
+    blur = _FIRST_BLUR_PX
+    obs = sigma = None
+    for it in range(cfg.refine_iterations):
         geom = scanner.geometry(rot, trans, binning=1)
         proj_all = project_points(geom, centres)[0]
         proj = proj_all[used]
         # The fit leaves out every other shadow; a window's own is its template.
         win = make_windows(proj, fit_radius[used], proj_all, a_major + 1.5)
-        fit = fit_shadows(extract(img, win), render_sphere_windows(geom, centres[used], radius, win), win)
-        amp_ref = float(np.median(fit.amplitude))
-        shape = np.sqrt(np.maximum(fit.misfit**2 - fit.noise**2, 0.0))
-        bad = ~np.all(np.isfinite(fit.shift_rc), axis=1)
-        for k, i in enumerate(used):
-            if bad[k]:
-                reasons[i] = "no shadow in its window"
-            elif not (_AMPLITUDE_RANGE[0] * amp_ref <= fit.amplitude[k] <= _AMPLITUDE_RANGE[1] * amp_ref):
-                reasons[i] = f"its shadow is {fit.amplitude[k] / amp_ref:.2f}x as dark as the others' (partly hidden)"
-                bad[k] = True
-            elif shape[k] > _MAX_SHAPE_MISFIT:
-                reasons[i] = f"its shadow does not have a sphere's shape (misfit {shape[k]:.2f}; partly hidden)"
-                bad[k] = True
-        new_obs = proj + fit.shift_rc
-        if bad.any():
-            keep = ~bad
-            used, new_obs, proj, sig = used[keep], new_obs[keep], proj[keep], fit.sigma_px[keep]
-            obs = obs[keep]
-            if len(used) < need:
-                fail(f"only {len(used)} of {n} spheres usable, need min_spheres={need}")
-        else:
-            sig = fit.sigma_px
-        moved = float(np.abs(new_obs - obs).max())
-        obs, sigma = new_obs, sig
+        # The first round, still about a pixel off, uses a smooth template (it captures better
+        # and misalignment would pass for blur); the second, close to the pose, measures the blur.
+        if it == 1:
+            blur = _estimate_blur(img, geom, centres[used], radius, win, body)
+        spheres, body_chords = render_windows(geom, centres[used], radius, win, body, blur_px=blur)
+        fit = fit_shadows(extract(img, win), spheres, win, body_chords, slack_px=min(step, 1.0))
+        keep = ~_judge(fit, used, reasons)
+        used, proj, obs, sigma = used[keep], proj[keep], proj[keep] + fit.shift_rc[keep], fit.sigma_px[keep]
+        if len(used) < need:
+            fail(f"only {len(used)} of {n} spheres usable, need min_spheres={need}")
+        # The image alone (OpenCV), for the consistency of the spheres among themselves.
         rvec, tvec = _solve(cam, centres[used], obs, rvec, tvec)
         while True:
             res = _residuals(cam, centres[used], obs, rvec, tvec)
-            score = res / np.maximum(_OUTLIER_SIGMAS * sigma, floor)
+            score = res / _outlier_limit(res, sigma, floor)
             worst = int(np.argmax(score))
             if score[worst] <= 1.0 or len(used) <= need:
                 break
             reasons[int(used[worst])] = f"outlier: residual {res[worst]:.3f} px after the pose fit"
             keep = np.arange(len(used)) != worst
-            used, obs, sigma = used[keep], obs[keep], sigma[keep]
+            used, proj, obs, sigma = used[keep], proj[keep], obs[keep], sigma[keep]
             rvec, tvec = _solve(cam, centres[used], obs, rvec, tvec)
-            moved = np.inf
-        if moved < max(_CONVERGED_PX, _CONVERGED_SIGMAS * float(np.median(sigma))):
+        # Then with the arm's pose as a prior; the spheres' errors scaled up if their scatter says so.
+        r_img, t_img = cam.pose_from_opencv(rvec, tvec)
+        sig_eff = sigma * _birge(res, sigma, len(used))
+        rot, trans, _ = fuse(cam, centres[used], obs, sig_eff, r_img, t_img, r_cmd, t_cmd, *prior)
+        # How far the new pose moves the shadows: the templates' misalignment in the next round.
+        step = float(np.abs(project(cam, centres[used], rot, trans) - proj).max())
+        if step < max(_CONVERGED_PX, _CONVERGED_SIGMAS * float(np.median(sigma))):
             break
+    if obs is None:  # no refinement asked for: the blob centres, as detected
+        obs, sigma = blobs.centre_rc[single[match[np.isin(cand, used)]]], np.full(len(used), np.inf)
+        rvec, tvec = _solve(cam, centres[used], obs, rvec, tvec)
+        rot, trans = cam.pose_from_opencv(rvec, tvec)
 
     res = _residuals(cam, centres[used], obs, rvec, tvec)
-    score = res / np.maximum(_OUTLIER_SIGMAS * sigma, floor)
+    score = res / _outlier_limit(res, sigma, floor)
     if np.any(score > 1.0):
         worst = int(np.argmax(score))
         limit = res[worst] / score[worst]
         fail(f"sphere {used[worst]} misses its reprojection by {res[worst]:.3f} px (limit {limit:.3f} px) and with"
              f" {len(used)} spheres left, min_spheres={need}, none can be spared to find the culprit")
-    rms = float(np.sqrt(np.mean(res**2)))
-    if rms > cfg.max_reprojection_px:
-        fail(f"RMS reprojection error {rms:.3f} px over {len(used)} spheres exceeds max_reprojection_px="
+    rms_img = float(np.sqrt(np.mean(res**2)))
+    if rms_img > cfg.max_reprojection_px:
+        fail(f"RMS reprojection error {rms_img:.3f} px over {len(used)} spheres exceeds max_reprojection_px="
              f"{cfg.max_reprojection_px}")
-    rot, trans = cam.pose_from_opencv(rvec, tvec)
-    d_deg, d_mm = rotation_angle_deg(r_cmd, rot), float(np.linalg.norm(trans - t_cmd))
+    r_img, t_img = cam.pose_from_opencv(rvec, tvec)
+    d_deg, d_mm = rotation_angle_deg(r_cmd, r_img), float(np.linalg.norm(t_img - t_cmd))
     if d_deg > cfg.max_correction_deg or d_mm > cfg.max_correction_mm:
-        fail(f"the calibrated pose is {d_deg:.3f} deg and {d_mm:.3f} mm from the commanded one, beyond "
+        fail(f"the spheres put the pose {d_deg:.3f} deg and {d_mm:.3f} mm from the commanded one, beyond "
              f"max_correction_deg={cfg.max_correction_deg} / max_correction_mm={cfg.max_correction_mm}")
+    rms = float(np.sqrt(np.mean(np.sum((project(cam, centres[used], rot, trans) - obs) ** 2, axis=1))))
     return CalibratedPose(rot, trans, scanner.geometry(rot, trans), rms, len(used), tuple(int(i) for i in used))
 
 

@@ -1,0 +1,121 @@
+"""The sample pose from the spheres *and* the arm: a Gaussian fusion of image and commanded pose.
+
+The arm's reported pose is a measurement too, with the error of ``RobotConfig.pose_error_*``
+(about 0.1 deg and 0.2 mm per axis). Where the spheres pin the pose down better than that (most
+rotations, the translation across the beam) the image wins; where they do not (the translation
+along the beam, which only the magnification reveals, or a view with few usable spheres) the
+arm's pose keeps the estimate from wandering. :func:`fuse` minimises
+
+    sum_i |proj_i(pose) - obs_i|^2 / s_i^2  +  |w|^2 / s_rot^2  +  |t - t_cmd|^2 / s_t^2
+
+by Gauss-Newton, ``w`` the rotation vector (lab frame) from the commanded rotation, starting
+from the image-only pose of ``cv2.solvePnP``. Local parametrisation of a pose: ``R' = exp([w]) R``,
+``t' = t + d`` (lab frame, radians and mm).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from ctgym.calibration.camera import PinholeCamera
+
+__all__ = ["fuse", "pose_jacobian", "project", "rotation_vector"]
+
+
+def rotation_vector(rotation) -> np.ndarray:
+    """The axis-angle vector ``(3,)`` (radians) of a rotation matrix."""
+    rvec, _ = cv2.Rodrigues(np.asarray(rotation, dtype=np.float64))
+    return rvec.reshape(3)
+
+
+def _exp(w) -> np.ndarray:
+    r, _ = cv2.Rodrigues(np.asarray(w, dtype=np.float64).reshape(3, 1))
+    return r
+
+
+def project(cam: PinholeCamera, points_mm, rotation, translation_mm) -> np.ndarray:
+    """Detector ``(row, col)`` ``(N, 2)`` of sample-frame points for the pose ``(R, t)``."""
+    rvec, tvec = cam.pose_to_opencv(rotation, translation_mm)
+    pts, _ = cv2.projectPoints(np.ascontiguousarray(points_mm, dtype=np.float64), rvec, tvec, cam.matrix, None)
+    return cam.to_pixels(pts.reshape(-1, 2))
+
+
+def _project_many(cam: PinholeCamera, points_mm, rotations, translations) -> np.ndarray:
+    """``(K, N, 2)`` detector ``(row, col)`` for ``K`` poses at once (NumPy, same model as OpenCV's)."""
+    p = np.einsum("kij,nj->kni", rotations, np.asarray(points_mm, dtype=np.float64)) + translations[:, None, :]
+    c = np.einsum("ij,knj->kni", cam.rotation, p - cam.source_mm)  # camera frame
+    xy = np.einsum("ij,knj->kni", cam.matrix[:2, :2], c[..., :2] / c[..., 2:3]) + cam.matrix[:2, 2]
+    col = (cam.det_shape[1] - 1) - xy[..., 0] if cam.flip_cols else xy[..., 0]
+    return np.stack([xy[..., 1], col], axis=-1)
+
+
+def _skew_exp(w: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``(K, 3, 3)`` of rotation vectors ``(K, 3)`` (Rodrigues, vectorised)."""
+    theta = np.linalg.norm(w, axis=1)[:, None, None]
+    k = np.zeros((len(w), 3, 3))
+    k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    k = k - k.transpose(0, 2, 1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        a = np.where(theta > 1e-12, np.sin(theta) / theta, 1.0)
+        b = np.where(theta > 1e-12, (1 - np.cos(theta)) / theta**2, 0.5)
+    return np.eye(3) + a * k + b * (k @ k)
+
+
+def pose_jacobian(cam: PinholeCamera, points_mm, rotation, translation_mm) -> np.ndarray:
+    """``(2N, 6)`` derivative of the projections (rows, then columns interleaved per point) with
+    respect to ``(w, d)``: a small lab-frame rotation (radians) and translation (mm)."""
+    steps = np.r_[np.full(3, 1e-6), np.full(3, 1e-4)]
+    e = np.concatenate([np.diag(steps), -np.diag(steps)])  # (12, 6): +step then -step
+    rots = _skew_exp(e[:, :3]) @ np.asarray(rotation, dtype=np.float64)
+    trans = np.asarray(translation_mm, dtype=np.float64).reshape(3) + e[:, 3:]
+    proj = _project_many(cam, points_mm, rots, trans)  # (12, N, 2)
+    return ((proj[:6] - proj[6:]) / (2 * steps[:, None, None])).reshape(6, -1).T
+
+
+def fuse(
+    cam: PinholeCamera,
+    points_mm,
+    obs_rc,
+    sigma_px,
+    rotation,
+    translation_mm,
+    rotation_cmd,
+    translation_cmd_mm,
+    prior_rad: float | None,
+    prior_mm: float | None,
+    iterations: int = 3,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The maximum a-posteriori pose and its ``(6, 6)`` covariance (``w`` rad, ``d`` mm).
+
+    Args:
+        cam: the view's camera.
+        points_mm: ``(N, 3)`` sphere centres, sample frame.
+        obs_rc: ``(N, 2)`` measured centres, pixels.
+        sigma_px: ``(N,)`` their standard errors per axis, pixels.
+        rotation, translation_mm: the starting pose (the image-only solution).
+        rotation_cmd, translation_cmd_mm: the commanded pose, the prior's mean.
+        prior_rad, prior_mm: the prior's standard deviations per axis; ``None`` for no prior
+            (then this only refines the image-only pose and returns its covariance).
+        iterations: Gauss-Newton steps.
+    """
+    obs = np.asarray(obs_rc, dtype=np.float64).reshape(-1)
+    wts = np.repeat(1.0 / np.asarray(sigma_px, dtype=np.float64) ** 2, 2)  # (2N,)
+    prec = np.zeros((6, 6))
+    if prior_rad is not None and prior_mm is not None:
+        prec = np.diag(np.r_[np.full(3, prior_rad**-2.0), np.full(3, prior_mm**-2.0)])
+    rot = np.asarray(rotation, dtype=np.float64)
+    trans = np.asarray(translation_mm, dtype=np.float64).reshape(3)
+    r_cmd = np.asarray(rotation_cmd, dtype=np.float64)
+    t_cmd = np.asarray(translation_cmd_mm, dtype=np.float64).reshape(3)
+    hess = np.eye(6)
+    for _ in range(iterations):
+        jac = pose_jacobian(cam, points_mm, rot, trans)
+        res = project(cam, points_mm, rot, trans).reshape(-1) - obs  # (2N,)
+        prior_res = np.r_[rotation_vector(rot @ r_cmd.T), trans - t_cmd]  # the pose minus the prior mean
+        hess = jac.T @ (wts[:, None] * jac) + prec
+        step = -np.linalg.solve(hess, jac.T @ (wts * res) + prec @ prior_res)
+        rot, trans = _exp(step[:3]) @ rot, trans + step[3:]
+        if np.abs(step).max() < 1e-9:
+            break
+    return rot, trans, np.linalg.inv(hess)
