@@ -136,7 +136,7 @@ class CalibrationConfig(_Section):
     max_correction_deg: float = Field(2.0, gt=0, description="reject a calibrated rotation this far from the commanded")
     max_correction_mm: float = Field(5.0, gt=0, description="reject a calibrated translation this far from the commanded")
     prior_deg: float | None = Field(
-        0.1, gt=0, description="std of the commanded rotation's error (as robot.pose_error_deg); None: image only"
+        0.1, gt=0, description="std of the commanded rotation's error angle (as robot.pose_error_deg); None: image only"
     )
     prior_mm: float | None = Field(
         0.2, gt=0, description="std of the commanded translation's error (as robot.pose_error_mm); None: image only"

@@ -65,6 +65,8 @@ _MIN_KEPT = 0.75
 
 _BLUR_CANDIDATES_PX = (0.0, 1.0, 2.0)
 _FIRST_BLUR_PX = 1.0
+_BLOB_SIGMA_PX = 1.0
+"""Standard error assumed for a blob's centre (detection, before any sub-pixel fit), pixels."""
 """Point-spread widths (std, raw pixels) tried by ``_estimate_blur``."""
 
 _CONVERGED_PX = 1e-4
@@ -259,32 +261,37 @@ def calibrate(
                 reasons.setdefault(i, msg.format(j, dist, clear))
                 reasons.setdefault(j, msg.format(i, dist, clear))
 
-    # Only the spheres still in the running set the threshold: overlapping pairs peak higher.
-    cand = np.array([i for i in range(n) if i not in reasons], dtype=int)
-    blobs = detect_blobs(img, float(np.median(a_major)), pred[cand], n_reference=need)
-    for i, lab in zip(cand, blobs.label_at):
-        if lab >= 0 and not blobs.single[lab]:
-            reasons[i] = (
-                f"its blob is not one sphere's shadow (area {blobs.area_ratio[lab]:.2f}x, axis ratio "
-                f"{blobs.axis_ratio[lab]:.2f}): merged with another structure or partly hidden"
-            )
-    cand = np.array([i for i in range(n) if i not in reasons], dtype=int)
-    single = np.flatnonzero(blobs.single)
-    match = match_blobs(pred[cand], blobs.centre_rc[single], gate)
-    for i, m in zip(cand, match):
-        if m < 0:
-            reasons[i] = f"no sphere shadow within {gate:.1f} px of its predicted centre (hidden or missing)"
-    used = np.array([i for i in cand if i not in reasons], dtype=int)
-
     def fail(problem: str):
         why = "; ".join(f"sphere {i}: {reasons[i]}" for i in sorted(reasons))
         raise CalibrationError(f"{problem}" + (f" ({why})" if why else ""))
 
+    # Only the spheres still in the running set the threshold: overlapping pairs peak higher.
+    cand = np.array([i for i in range(n) if i not in reasons], dtype=int)
+    if len(cand) < need:
+        fail(f"only {len(cand)} of {n} spheres usable, need min_spheres={need}")
+    blobs = detect_blobs(img, float(np.median(a_major)), pred[cand], n_reference=need)
+    # Every blob may be a sphere's: one merged with the body's rim or the sample is judged by the
+    # shadow fit, which knows the body (merges of two spheres were excluded above).
+    match = match_blobs(pred[cand], blobs.centre_rc, gate)
+    for i, m in zip(cand, match):
+        if m < 0:
+            reasons[i] = f"no sphere shadow within {gate:.1f} px of its predicted centre (hidden or missing)"
+    used = np.array([i for i in cand if i not in reasons], dtype=int)
     if len(used) < need:
         fail(f"only {len(used)} of {n} spheres usable, need min_spheres={need}")
 
-    prior = (np.radians(cfg.prior_deg), cfg.prior_mm) if cfg.prior_deg and cfg.prior_mm else (None, None)
-    rot, trans = r_cmd, t_cmd  # the commanded pose puts every shadow within about a pixel
+    # The arm's rotation error is an angle of std prior_deg about a random axis (RobotConfig), so
+    # prior_deg / sqrt(3) per axis; its translation error is prior_mm per axis.
+    prior = (np.radians(cfg.prior_deg) / np.sqrt(3.0), cfg.prior_mm) if cfg.prior_deg and cfg.prior_mm else (None, None)
+    # Start from the commanded pose pulled towards the blobs (good to a pixel or so each): with a
+    # sound arm that changes little, with a poor one it brings the shadows into the fit's range.
+    # (Without a prior a few blobs on edges could drag the start away: then the commanded pose.)
+    matched = match[np.isin(cand, used)]
+    blob_rc = blobs.centre_rc[matched]
+    blob_sigma = np.where(blobs.single[matched], _BLOB_SIGMA_PX, 3.0 * _BLOB_SIGMA_PX)  # merged: less trusted
+    rot, trans = r_cmd, t_cmd
+    if prior[0] is not None:
+        rot, trans, _ = fuse(cam, centres[used], blob_rc, blob_sigma, r_cmd, t_cmd, r_cmd, t_cmd, *prior)
     rvec, tvec = cam.pose_to_opencv(rot, trans)
     floor = _OUTLIER_FLOOR * cfg.max_reprojection_px
     step = 1.0  # how far the templates may sit off the shadows
@@ -327,7 +334,7 @@ def calibrate(
         if step < max(_CONVERGED_PX, _CONVERGED_SIGMAS * float(np.median(sigma))):
             break
     if obs is None:  # no refinement asked for: the blob centres, as detected
-        obs, sigma = blobs.centre_rc[single[match[np.isin(cand, used)]]], np.full(len(used), np.inf)
+        obs, sigma = blob_rc, np.full(len(used), np.inf)
         rvec, tvec = _solve(cam, centres[used], obs, rvec, tvec)
         rot, trans = cam.pose_from_opencv(rvec, tvec)
 
