@@ -135,6 +135,9 @@ class CalibrationConfig(_Section):
     )
     max_correction_deg: float = Field(2.0, gt=0, description="reject a calibrated rotation this far from the commanded")
     max_correction_mm: float = Field(5.0, gt=0, description="reject a calibrated translation this far from the commanded")
+    model_error_px: float = Field(
+        0.05, ge=0, description="systematic error of a sphere centre beyond its noise (raw px), in the fusion's weights"
+    )
     prior_deg: float | None = Field(
         0.1, gt=0, description="std of the commanded rotation's error angle (as robot.pose_error_deg); None: image only"
     )

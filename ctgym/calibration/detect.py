@@ -453,7 +453,8 @@ def window_rays(geom: ConeBeamGeometry, win: Windows, offsets_rc=TEMPLATE_OFFSET
 
 
 def render_windows(
-    geom: ConeBeamGeometry, centres_mm, radius_mm: float, win: Windows, body=(), blur_px=0.0, view: int = 0
+    geom: ConeBeamGeometry, centres_mm, radius_mm: float, win: Windows, body=(), blur_px=0.0, view: int = 0,
+    others_mm=None,
 ):
     """Exact line integrals (chord lengths, mm) over the windows, optionally blurred.
 
@@ -467,10 +468,14 @@ def render_windows(
         body: ``((material, shapes), ...)`` of :func:`ctgym.calibration.chords.holder_body`: each
             material's summed chords through its shapes, over every window, with its derivatives
             along rows and columns by central differences on the pixel grid.
-        blur_px: standard deviation of a Gaussian point-spread function applied to both (the
+        blur_px: standard deviation of a Gaussian point-spread function applied to all (the
             system's blur: focal spot, detector, or a simulation's voxels), raw pixels, or a
             sequence of them (rendered once, blurred for each); rendered on windows padded by
             ``3 blur_px`` so the borders are right.
+        others_mm: ``(K, 3)`` every other calibration sphere (all of the holder's may be given:
+            a window's own sphere, at distance 0, is left out): their summed chords in each
+            window are added to the body, as one more "material", so a neighbour's shadow
+            reaching into a window is explained.
 
     Returns:
         ``(spheres (5, N, S, S), body (M, 3, N, S, S))`` -- the body as value, d/d row, d/d col --
@@ -487,10 +492,15 @@ def render_windows(
     along = np.einsum("knijc,nc->knij", ray, w)
     d2 = np.einsum("nc,nc->n", w, w)[None, :, None, None] - along**2
     spheres = 2.0 * np.sqrt(np.clip(radius_mm**2 - d2, 0.0, None))  # (5, N, S', S')
-    if len(body):
-        body_img = np.stack([sum(ray_chords(shape, src, ray[0]) for shape in shapes) for _, shapes in body])
-    else:
-        body_img = np.zeros((0,) + spheres.shape[1:])  # (M, N, S', S')
+    mats = [sum(ray_chords(shape, src, ray[0]) for shape in shapes) for _, shapes in body]
+    if others_mm is not None and len(others_mm):
+        o = np.asarray(others_mm, dtype=np.float64).reshape(-1, 3) - src  # (K, 3)
+        own = np.linalg.norm(o[None, :, :] - w[:, None, :], axis=2) < 1e-9  # (N, K)
+        al = np.einsum("nijc,kc->nkij", ray[0], o)
+        dd = np.einsum("kc,kc->k", o, o)[None, :, None, None] - al**2
+        chords = 2.0 * np.sqrt(np.clip(radius_mm**2 - dd, 0.0, None)) * ~own[:, :, None, None]  # (N, K, S', S')
+        mats.append(chords.sum(axis=1))
+    body_img = np.stack(mats) if mats else np.zeros((0,) + spheres.shape[1:])  # (M, N, S', S')
     inner = (Ellipsis, slice(pad, -pad), slice(pad, -pad))
     out = []
     for b in blurs:

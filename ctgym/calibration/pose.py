@@ -141,7 +141,7 @@ def _residuals(cam, obj, img_rc, rvec, tvec) -> np.ndarray:
     return np.linalg.norm(cam.to_image_points(img_rc) - proj.reshape(-1, 2), axis=1)
 
 
-def _estimate_blur(img, geom, centres, radius, win, body) -> float:
+def _estimate_blur(img, geom, centres, radius, win, body, others) -> float:
     """The Gaussian point-spread function (std, raw pixels) that best explains the shadows.
 
     Real scanners blur (focal spot, detector), and a simulation on voxels blurs by about half a
@@ -151,7 +151,7 @@ def _estimate_blur(img, geom, centres, radius, win, body) -> float:
     """
     values = extract(img, win)
     cand = np.asarray(_BLUR_CANDIDATES_PX)
-    renders = render_windows(geom, centres, radius, win, body, blur_px=cand)
+    renders = render_windows(geom, centres, radius, win, body, blur_px=cand, others_mm=others)
     rss = np.array([np.nansum(fit_shadows(values, sp, win, bd, passes=0).rss) for sp, bd in renders])
     k = int(np.argmin(rss))
     if 0 < k < len(cand) - 1:
@@ -253,9 +253,10 @@ def calibrate(
     for i in range(n):
         for j in range(i + 1, n):
             dist = float(np.linalg.norm(pred[i] - pred[j]))
-            # Neither shadow may reach into the other's centroid disc. The commanded pose's error
-            # moves neighbouring shadows together (the translation error cancels), so 1 px will do.
-            clear = max(disc[i] + a_major[j], disc[j] + a_major[i]) + 1.0
+            # The shadows must not touch (a neighbour's shadow reaching into a fit window is in
+            # the fit's model). The commanded pose's error moves neighbouring shadows together
+            # (the translation error cancels), so 1 px of margin will do.
+            clear = a_major[i] + a_major[j] + 1.0
             if dist < clear:
                 msg = "its shadow overlaps sphere {} ({:.1f} px apart, need {:.1f})"
                 reasons.setdefault(i, msg.format(j, dist, clear))
@@ -301,13 +302,13 @@ def calibrate(
         geom = scanner.geometry(rot, trans, binning=1)
         proj_all = project_points(geom, centres)[0]
         proj = proj_all[used]
-        # The fit leaves out every other shadow; a window's own is its template.
-        win = make_windows(proj, fit_radius[used], proj_all, a_major + 1.5)
+        # A window's own shadow is its template; the other spheres' shadows are in its background.
+        win = make_windows(proj, fit_radius[used])
         # The first round, still about a pixel off, uses a smooth template (it captures better
         # and misalignment would pass for blur); the second, close to the pose, measures the blur.
         if it == 1:
-            blur = _estimate_blur(img, geom, centres[used], radius, win, body)
-        spheres, body_chords = render_windows(geom, centres[used], radius, win, body, blur_px=blur)
+            blur = _estimate_blur(img, geom, centres[used], radius, win, body, centres)
+        spheres, body_chords = render_windows(geom, centres[used], radius, win, body, blur_px=blur, others_mm=centres)
         fit = fit_shadows(extract(img, win), spheres, win, body_chords, slack_px=min(step, 1.0))
         keep = ~_judge(fit, used, reasons)
         used, proj, obs, sigma = used[keep], proj[keep], proj[keep] + fit.shift_rc[keep], fit.sigma_px[keep]
@@ -327,7 +328,7 @@ def calibrate(
             rvec, tvec = _solve(cam, centres[used], obs, rvec, tvec)
         # Then with the arm's pose as a prior; the spheres' errors scaled up if their scatter says so.
         r_img, t_img = cam.pose_from_opencv(rvec, tvec)
-        sig_eff = sigma * _birge(res, sigma, len(used))
+        sig_eff = np.hypot(sigma * _birge(res, sigma, len(used)), cfg.model_error_px)
         rot, trans, _ = fuse(cam, centres[used], obs, sig_eff, r_img, t_img, r_cmd, t_cmd, *prior)
         # How far the new pose moves the shadows: the templates' misalignment in the next round.
         step = float(np.abs(project(cam, centres[used], rot, trans) - proj).max())

@@ -101,7 +101,9 @@ def pose_pair(rng, direction=None, err_deg=0.1, err_mm=0.2):
 
 @pytest.fixture(scope="session")
 def cfg():
-    return load_config("fast")
+    """The fast config; analytic images have no model error, so none is assumed (the default
+    0.05 px is what a voxelised simulation needs, and would let the prior pull exact images)."""
+    return load_config("fast", {"calibration.model_error_px": 0.0})
 
 
 @pytest.fixture(scope="session")
