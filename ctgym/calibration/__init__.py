@@ -2,7 +2,10 @@
 
 ``calibrate(image, sample, scanner, rotation_cmd, translation_cmd_mm, cfg) -> CalibratedPose``
 (:mod:`ctgym.calibration.pose`), built on the pinhole model of a cone-beam view
-(:mod:`ctgym.calibration.camera`) and OpenCV sphere detection (:mod:`ctgym.calibration.detect`).
+(:mod:`ctgym.calibration.camera`), OpenCV sphere detection and model-based shadow fits
+(:mod:`ctgym.calibration.detect`), exact chords of the holder's primitives
+(:mod:`ctgym.calibration.chords`) and the fusion with the commanded pose
+(:mod:`ctgym.calibration.fusion`). ``calibrated_or_commanded`` makes ``cfg.enabled`` explicit.
 """
 
 from ctgym.calibration.camera import PinholeCamera, camera_for, project_points, shadow_ellipses

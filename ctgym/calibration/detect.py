@@ -77,7 +77,9 @@ class Blobs(NamedTuple):
     label_at: np.ndarray
 
 
-def detect_blobs(image: np.ndarray, shadow_radius_px: float, query_rc, *, n_reference: int) -> Blobs:
+def detect_blobs(
+    image: np.ndarray, shadow_radius_px: float, query_rc, *, n_reference: int, search_px: float | None = None
+) -> Blobs:
     """Find compact bright blobs of about a sphere shadow's size (OpenCV).
 
     Args:
@@ -88,6 +90,8 @@ def detect_blobs(image: np.ndarray, shadow_radius_px: float, query_rc, *, n_refe
         n_reference: the threshold is ``_THRESHOLD`` times the ``n_reference``-th highest of those
             peaks, i.e. relative to the spheres themselves, whatever their material and the
             spectrum (if fewer than ``n_reference`` spheres show, the calibration fails anyway).
+        search_px: how far from a query point its peak is looked for (full-resolution pixels;
+            the matching gate), default half the shadow radius.
     """
     query = np.asarray(query_rc, dtype=np.float64).reshape(-1, 2)
     factor = max(1, int(shadow_radius_px // _DETECT_RADIUS_PX))
@@ -105,10 +109,10 @@ def detect_blobs(image: np.ndarray, shadow_radius_px: float, query_rc, *, n_refe
     a = shadow_radius_px / factor  # shadow radius at the working scale
     response = blob_response(img, a)  # (h, w)
 
-    # Working-scale coordinates of the query points and the top-hat peak near each.
+    # Working-scale coordinates of the query points and the response peak near each.
     q = (query + 0.5) / factor - 0.5
     h, w = response.shape
-    r_near = max(1, int(np.ceil(0.5 * a)))
+    r_near = max(1, int(np.ceil((0.5 * shadow_radius_px if search_px is None else search_px) / factor)))
     peaks = np.zeros(len(q))
     for i, (r, c) in enumerate(np.rint(q).astype(int)):
         r0, r1, c0, c1 = max(r - r_near, 0), min(r + r_near + 1, h), max(c - r_near, 0), min(c + r_near + 1, w)

@@ -1,24 +1,33 @@
 """Calibrating one image: the sample pose from the holder's spheres, and its geometry.
 
-:func:`calibrate` takes the raw-resolution ``-log`` image of one view, the holder model (sphere
-centres in the sample frame and their radius), the scanner and the commanded pose, and returns
+:func:`calibrate` takes the raw-resolution ``-log`` image of one view, the sample (the holder's
+sphere centres and radius, and its body parts), the scanner and the commanded pose, and returns
 the pose that the spheres' shadows say the sample really had:
 
 1. predict every sphere's shadow from the commanded pose (exact cone-tangent ellipses); spheres
    whose shadows would leave the detector or touch another's are not usable;
-2. detect blobs (OpenCV top-hat, threshold, moments) and assign them to the predictions
-   (Hungarian, gated); a blob that is not one sphere's shadow (merged, cut) makes that sphere
-   unusable, an extra blob is never assigned, a missing one leaves its sphere out;
-3. ``cv2.solvePnP`` (iterative, seeded with the commanded pose) and ``cv2.solvePnPRefineLM`` on
-   the blob centres, then, ``refine_iterations`` times: fit each shadow in a window with the exact
-   image of its sphere at the current pose plus a quadratic background, which gives how far the
-   measured shadow lies from the predicted one (the cone-beam offset of a shadow's centre from the
-   projected sphere centre is in the template, not in the estimate); drop spheres whose shadows
-   are too faint or misshapen (partly hidden), re-solve, drop residual outliers;
-4. refuse (``CalibrationError``, saying why) with fewer than ``min_spheres`` usable spheres, an
-   RMS reprojection error above ``max_reprojection_px``, or a correction beyond
-   ``max_correction_deg`` / ``max_correction_mm`` -- never return a wrong geometry silently.
+2. detect blobs (OpenCV: determinant-of-Hessian response, threshold, components, moments) and
+   assign them to the predictions (Hungarian, gated): an extra blob is never assigned, a missing
+   one leaves its sphere out;
+3. start from the commanded pose, pulled towards the blob centres (a Gaussian fusion, below);
+   then ``refine_iterations`` times: fit each shadow in a window with the exact image of its
+   sphere at the current pose (:func:`ctgym.calibration.detect.fit_shadows`: the cone-beam offset
+   of a shadow's centre from the projected sphere centre is in the template, not in the estimate;
+   the holder's body, the neighbouring spheres, beam hardening and the system's blur, estimated
+   once, are in the model), refuse spheres whose shadows are faint, misshapen or crossed by
+   something unknown (partly hidden), solve the pose from the image alone with ``cv2.solvePnP``
+   (iterative, seeded) and ``cv2.solvePnPRefineLM``, drop residual outliers, and fuse that
+   with the commanded pose as a prior (:mod:`ctgym.calibration.fusion`: the arm's encoders are a
+   measurement too; the image wins where it is sharper -- rotation, translation across the beam
+   -- the arm where the image is weak, along the beam);
+4. refuse (``CalibrationError``, saying why) with fewer than ``min_spheres`` usable spheres, a
+   sphere that misses its reprojection when none can be spared, an RMS reprojection error above
+   ``max_reprojection_px``, or an image-only pose beyond ``max_correction_deg`` /
+   ``max_correction_mm`` from the commanded one -- never return a wrong geometry silently.
+
+Pixel figures are raw (unbinned) detector pixels; the returned geometry has the scanner's binning.
 """
+
 
 from __future__ import annotations
 
@@ -270,7 +279,7 @@ def calibrate(
     cand = np.array([i for i in range(n) if i not in reasons], dtype=int)
     if len(cand) < need:
         fail(f"only {len(cand)} of {n} spheres usable, need min_spheres={need}")
-    blobs = detect_blobs(img, float(np.median(a_major)), pred[cand], n_reference=need)
+    blobs = detect_blobs(img, float(np.median(a_major)), pred[cand], n_reference=need, search_px=gate)
     # Every blob may be a sphere's: one merged with the body's rim or the sample is judged by the
     # shadow fit, which knows the body (merges of two spheres were excluded above).
     match = match_blobs(pred[cand], blobs.centre_rc, gate)
