@@ -20,7 +20,7 @@ Usage::
     PYTHONPATH=$PWD python scripts/bench_calibration.py --trials 100 --json
     PYTHONPATH=$PWD python scripts/bench_calibration.py --trials 40 --pose-error-deg 0.5 --pose-error-mm 1.0
 
-``--pose-error-*`` set both the robot's pose error and the calibration's prior.
+``--pose-error-*`` set the robot's pose error, the calibration's prior and its matching gate.
 """
 
 from __future__ import annotations
@@ -61,7 +61,9 @@ def run(config="fast", trials=100, sample="paper-1", seed=0, recon=True, pose_er
     if pose_error is not None:
         deg, mm = pose_error
         overrides.update({"robot.pose_error_deg": deg, "robot.pose_error_mm": mm,
-                          "calibration.prior_deg": deg, "calibration.prior_mm": mm})
+                          "calibration.prior_deg": deg, "calibration.prior_mm": mm,
+                          # the matching gate must hold the arm's error (4 sigma across the beam)
+                          "calibration.gate_mm": max(1.5, 4.0 * mm)})
     if not prior:
         overrides.update({"calibration.prior_deg": None, "calibration.prior_mm": None})
     cfg = load_config(config, overrides)

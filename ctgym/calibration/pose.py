@@ -25,7 +25,9 @@ the pose that the spheres' shadows say the sample really had:
    ``max_reprojection_px``, or an image-only pose beyond ``max_correction_deg`` /
    ``max_correction_mm`` from the commanded one -- never return a wrong geometry silently.
 
-Pixel figures are raw (unbinned) detector pixels; the returned geometry has the scanner's binning.
+Pixel figures of the config and the result are raw (unbinned) detector pixels; the work is done
+where a shadow is about 20 pixels in radius at most (raw pixels of the fast scale, 7 px; the raw
+image binned 3 x 3 at the paper's scale, 67 / 3 px). The returned geometry has the scanner's binning.
 """
 
 
@@ -35,6 +37,7 @@ from typing import NamedTuple, Protocol
 
 import cv2
 import numpy as np
+from threadpoolctl import ThreadpoolController
 
 from ctgym.calibration.camera import camera_for, project_points, shadow_ellipses
 from ctgym.calibration.chords import holder_body
@@ -52,6 +55,8 @@ from ctgym.errors import CalibrationError, GeometryError
 from ctgym.geometry import ConeBeamGeometry, ScannerSetup, rotation_angle_deg
 
 __all__ = ["CalibratedPose", "SphereHolder", "calibrate", "calibrated_or_commanded"]
+
+_BLAS = ThreadpoolController()
 
 _OUTLIER_SIGMAS = 5.0
 """A sphere whose residual exceeds this many standard errors of its centre is an outlier."""
@@ -77,6 +82,9 @@ _FIRST_BLUR_PX = 1.0
 _BLOB_SIGMA_PX = 1.0
 """Standard error assumed for a blob's centre (detection, before any sub-pixel fit), pixels."""
 """Point-spread widths (std, raw pixels) tried by ``_estimate_blur``."""
+
+_WORK_RADIUS_PX = 20.0
+"""Shadow radius (pixels) of the working resolution: raw images with larger shadows are binned."""
 
 _CONVERGED_PX = 1e-4
 _CONVERGED_SIGMAS = 0.1
@@ -178,6 +186,15 @@ def _outlier_limit(res: np.ndarray, sigma: np.ndarray, floor: float) -> np.ndarr
     return np.maximum(np.maximum(_OUTLIER_SIGMAS * sigma, floor), _OUTLIER_SCATTER * float(np.median(res)))
 
 
+def _working_binning(scanner: ScannerSetup, shadow_radius_raw_px: float) -> int:
+    """The largest ``b`` dividing the detector with shadows still ``_WORK_RADIUS_PX`` across."""
+    best = 1
+    for b in range(2, int(shadow_radius_raw_px / _WORK_RADIUS_PX) + 1):
+        if scanner.det_rows % b == 0 and scanner.det_cols % b == 0:
+            best = b
+    return best
+
+
 def _birge(res: np.ndarray, sigma: np.ndarray, n: int) -> float:
     """How much larger the centres' errors are than their standard errors claim: the square root
     of chi^2 per degree of freedom of the image-only fit (``2n - 6``), at least 1."""
@@ -235,21 +252,37 @@ def calibrate(
         GeometryError: the image does not have the raw detector shape.
     """
     img = _as_image(image, scanner)
+    # Its matrices are small: BLAS threads only contend (on a shared machine a threaded gemm of
+    # 8 x 18 x 5000 took seconds instead of milliseconds). One thread for the whole calibration.
+    with _BLAS.limit(limits=1, user_api="blas"):
+        return _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg)
+
+
+def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg) -> CalibratedPose:
     centres = np.asarray(sample.sphere_centres_mm, dtype=np.float64).reshape(-1, 3)
     radius = float(sample.sphere_radius_mm)
     body = holder_body(sample)
     r_cmd = np.asarray(rotation_cmd, dtype=np.float64).reshape(3, 3)
     t_cmd = np.asarray(translation_cmd_mm, dtype=np.float64).reshape(3)
-    cam = camera_for(scanner, 1)
-    rows, cols = img.shape
     n = len(centres)
     need = cfg.min_spheres
 
-    geom_cmd = scanner.geometry(r_cmd, t_cmd, binning=1)
+    # Work where a shadow is about _WORK_RADIUS_PX across: the raw pixels of a small detector, the
+    # raw image binned b x b for a fine one (a 67 px shadow holds little more position than a
+    # 22 px one of 9 times the photons, and costs 9 times the pixels). Pixel figures below are working pixels; raw ones are scaled.
+    _, raw_axes, _ = shadow_ellipses(scanner.geometry(r_cmd, t_cmd, binning=1), centres, radius)
+    b = _working_binning(scanner, float(np.median(raw_axes[:, 0])))
+    if b > 1:
+        img = img.reshape(img.shape[0] // b, b, img.shape[1] // b, b).mean(axis=(1, 3))
+    cam = camera_for(scanner, b)
+    rows, cols = img.shape
+    unit = "px" if b == 1 else f"px ({b}x{b}-binned)"
+
+    geom_cmd = scanner.geometry(r_cmd, t_cmd, binning=b)
     pred = project_points(geom_cmd, centres)[0]  # (N, 2)
     _, axes, _ = shadow_ellipses(geom_cmd, centres, radius)
     a_major = axes[:, 0]
-    gate = cfg.gate_mm * scanner.magnification / scanner.pixel_mm
+    gate = cfg.gate_mm * scanner.magnification / (scanner.pixel_mm * b)
     disc = a_major + max(1.5, 0.1 * float(np.median(a_major)))  # each shadow with room for the pose error, px
     fit_radius = disc + max(3.0, 0.5 * float(np.median(a_major)))  # and a ring of background around it
 
@@ -285,7 +318,7 @@ def calibrate(
     match = match_blobs(pred[cand], blobs.centre_rc, gate)
     for i, m in zip(cand, match):
         if m < 0:
-            reasons[i] = f"no sphere shadow within {gate:.1f} px of its predicted centre (hidden or missing)"
+            reasons[i] = f"no sphere shadow within {gate:.1f} {unit} of its predicted centre (hidden or missing)"
     used = np.array([i for i in cand if i not in reasons], dtype=int)
     if len(used) < need:
         fail(f"only {len(used)} of {n} spheres usable, need min_spheres={need}")
@@ -303,12 +336,12 @@ def calibrate(
     if prior[0] is not None:
         rot, trans, _ = fuse(cam, centres[used], blob_rc, blob_sigma, r_cmd, t_cmd, r_cmd, t_cmd, *prior)
     rvec, tvec = cam.pose_to_opencv(rot, trans)
-    floor = _OUTLIER_FLOOR * cfg.max_reprojection_px
+    floor = _OUTLIER_FLOOR * cfg.max_reprojection_px / b
     step = 1.0  # how far the templates may sit off the shadows
     blur = _FIRST_BLUR_PX
     obs = sigma = None
     for it in range(cfg.refine_iterations):
-        geom = scanner.geometry(rot, trans, binning=1)
+        geom = scanner.geometry(rot, trans, binning=b)
         proj_all = project_points(geom, centres)[0]
         proj = proj_all[used]
         # A window's own shadow is its template; the other spheres' shadows are in its background.
@@ -337,7 +370,7 @@ def calibrate(
             rvec, tvec = _solve(cam, centres[used], obs, rvec, tvec)
         # Then with the arm's pose as a prior; the spheres' errors scaled up if their scatter says so.
         r_img, t_img = cam.pose_from_opencv(rvec, tvec)
-        sig_eff = np.hypot(sigma * _birge(res, sigma, len(used)), cfg.model_error_px)
+        sig_eff = np.hypot(sigma * _birge(res, sigma, len(used)), cfg.model_error_px / b)
         rot, trans, _ = fuse(cam, centres[used], obs, sig_eff, r_img, t_img, r_cmd, t_cmd, *prior)
         # How far the new pose moves the shadows: the templates' misalignment in the next round.
         step = float(np.abs(project(cam, centres[used], rot, trans) - proj).max())
@@ -353,18 +386,19 @@ def calibrate(
     if np.any(score > 1.0):
         worst = int(np.argmax(score))
         limit = res[worst] / score[worst]
-        fail(f"sphere {used[worst]} misses its reprojection by {res[worst]:.3f} px (limit {limit:.3f} px) and with"
-             f" {len(used)} spheres left, min_spheres={need}, none can be spared to find the culprit")
-    rms_img = float(np.sqrt(np.mean(res**2)))
+        fail(f"sphere {used[worst]} misses its reprojection by {res[worst] * b:.3f} raw px (limit "
+             f"{limit * b:.3f}) and with {len(used)} spheres left, min_spheres={need}, none can be spared to find "
+             "the culprit")
+    rms_img = float(np.sqrt(np.mean(res**2))) * b
     if rms_img > cfg.max_reprojection_px:
-        fail(f"RMS reprojection error {rms_img:.3f} px over {len(used)} spheres exceeds max_reprojection_px="
+        fail(f"RMS reprojection error {rms_img:.3f} raw px over {len(used)} spheres exceeds max_reprojection_px="
              f"{cfg.max_reprojection_px}")
     r_img, t_img = cam.pose_from_opencv(rvec, tvec)
     d_deg, d_mm = rotation_angle_deg(r_cmd, r_img), float(np.linalg.norm(t_img - t_cmd))
     if d_deg > cfg.max_correction_deg or d_mm > cfg.max_correction_mm:
         fail(f"the spheres put the pose {d_deg:.3f} deg and {d_mm:.3f} mm from the commanded one, beyond "
              f"max_correction_deg={cfg.max_correction_deg} / max_correction_mm={cfg.max_correction_mm}")
-    rms = float(np.sqrt(np.mean(np.sum((project(cam, centres[used], rot, trans) - obs) ** 2, axis=1))))
+    rms = float(np.sqrt(np.mean(np.sum((project(cam, centres[used], rot, trans) - obs) ** 2, axis=1)))) * b
     return CalibratedPose(rot, trans, scanner.geometry(rot, trans), rms, len(used), tuple(int(i) for i in used))
 
 
