@@ -178,3 +178,21 @@ def test_inputs_torch_and_determinism(scanner, holder, cfg, oracle):
         calibrate(img[::4, ::4], holder, scanner, r_cmd, t_cmd, cfg.calibration)
     with pytest.raises(CalibrationError, match="spheres usable"):
         calibrate(np.zeros_like(img), holder, scanner, r_cmd, t_cmd, cfg.calibration)
+
+
+def test_fine_detector_works_binned_and_stays_exact(holder, cfg, oracle):
+    """Shadows ~48 raw px in radius: the calibration works on the image binned 2 x 2 and still
+    reports raw pixels, and the pose stays exact."""
+    from ctgym.calibration.pose import _working_binning
+    from ctgym.geometry import ScannerSetup
+
+    fine = ScannerSetup(300.0, 1200.0, 1536, 1536, 0.2109375, binning=8)
+    assert _working_binning(fine, 47.4) == 2
+    assert _working_binning(cfg.scanner.setup(), 6.7) == 1
+    rng = np.random.default_rng(21)
+    r_cmd, t_cmd, r_real, t_real = oracle.pose_pair(rng, CLEAR_VIEWS[0])
+    img = oracle.render(fine.geometry(r_real, t_real, binning=1), holder)
+    res = calibrate(img, holder, fine, r_cmd, t_cmd, cfg.calibration)
+    rot_err, tr_err = errors(res, r_real, t_real)
+    assert rot_err < 0.005 and tr_err < 0.005
+    assert res.geometry.det_shape == (192, 192) and res.reprojection_px < 0.02
