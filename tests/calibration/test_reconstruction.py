@@ -1,7 +1,6 @@
 """The point of calibrating: a reconstruction with the calibrated geometry beats the commanded one."""
 
 import numpy as np
-import pytest
 import torch
 
 from ctgym.calibration import calibrate
@@ -13,7 +12,6 @@ from ctgym.geometry import ConeBeamGeometry, rotation_from_direction, rotation_m
 from ctgym.samples import get_sample
 
 
-@pytest.mark.slow  # about 75 s of CPU: 24 simulated raw views and two reconstructions
 def test_calibrated_reconstruction_beats_commanded():
     """Paper sample 1 from 24 well-spread views (Fibonacci directions), with an arm whose poses
     are off by 0.5 deg and 1 mm: simulated with the physics (noise, beam hardening, the finer
