@@ -172,7 +172,8 @@ def test_async_vector_env_with_masks():
 
     from agents.train import make_env_fn
 
-    vec = AsyncVectorEnv([make_env_fn("tiny", "paper-1", seed=i) for i in range(2)])
+    # "spawn": a forked child of a process whose torch/OpenMP threads are running can deadlock.
+    vec = AsyncVectorEnv([make_env_fn("tiny", "paper-1", seed=i) for i in range(2)], context="spawn")
     obs, _ = vec.reset(seed=[0, 1])
     for _ in range(2):
         masks = obs["action_mask"] > 0.5
