@@ -4,7 +4,7 @@
 (:mod:`ctgym.calibration.pose`), built on the pinhole model of a cone-beam view
 (:mod:`ctgym.calibration.camera`), OpenCV sphere detection and model-based shadow fits
 (:mod:`ctgym.calibration.detect`), exact chords of the holder's primitives
-(:mod:`ctgym.calibration.chords`) and the fusion with the commanded pose
+(:mod:`ctgym.samples.chords`) and the fusion with the commanded pose
 (:mod:`ctgym.calibration.fusion`). ``calibrated_or_commanded`` makes ``cfg.enabled`` explicit.
 """
 

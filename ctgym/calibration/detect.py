@@ -26,7 +26,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter
 from scipy.optimize import linear_sum_assignment
 
-from ctgym.calibration.chords import ray_chords
+from ctgym.samples.chords import ray_chords
 from ctgym.geometry import ConeBeamGeometry
 
 __all__ = [
@@ -469,7 +469,7 @@ def render_windows(
             :data:`TEMPLATE_OFFSETS` (for the exact sub-pixel derivatives the shift rests on).
         radius_mm: the spheres' radius.
         win: the windows.
-        body: ``((material, shapes), ...)`` of :func:`ctgym.calibration.chords.holder_body`: each
+        body: ``((material, shapes), ...)`` of :func:`ctgym.samples.chords.holder_body`: each
             material's summed chords through its shapes, over every window, with its derivatives
             along rows and columns by central differences on the pixel grid.
         blur_px: standard deviation of a Gaussian point-spread function applied to all (the

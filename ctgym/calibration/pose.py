@@ -40,7 +40,7 @@ import numpy as np
 from threadpoolctl import ThreadpoolController
 
 from ctgym.calibration.camera import camera_for, project_points, shadow_ellipses
-from ctgym.calibration.chords import holder_body
+from ctgym.samples.chords import holder_body
 from ctgym.calibration.detect import (
     detect_blobs,
     extract,

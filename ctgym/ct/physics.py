@@ -80,7 +80,9 @@ from ctgym.config import Config, PhysicsConfig
 from ctgym.ct.projector import forward_project
 from ctgym.errors import ConfigError, GeometryError
 from ctgym.geometry import ConeBeamGeometry, VolumeGeometry
+from ctgym.samples.chords import ray_chords
 from ctgym.samples.materials import get_material, mu_per_mm
+from ctgym.samples.shapes import Cylinder
 
 if TYPE_CHECKING:  # pragma: no cover
     from ctgym.samples.sample import Sample
@@ -520,6 +522,53 @@ def material_paths(
     return tuple(names), torch.stack(paths)  # (M, V, rows, cols)
 
 
+def _outside_grid_paths(sample: Sample, grid: VolumeGeometry, geom: ConeBeamGeometry) -> dict[str, np.ndarray]:
+    """Exact path lengths ``(V, rows, cols)`` through the parts of unbounded holder parts (the
+    stem) that lie below the simulation grid, per material.
+
+    The stem runs from the holder down to the gripper, out of the simulated cube; its part
+    outside the grid is rendered analytically (``ctgym.samples.chords``), so the detector sees
+    the whole rod, as the calibration's shadow model assumes.
+    """
+    z_low = -grid.extent_mm[0] / 2.0
+    out: dict[str, np.ndarray] = {}
+    for part in sample.holder.parts:
+        shape = part.shape
+        if part.bounded or type(shape).__name__ != "Cylinder" or abs(abs(shape.axis[2]) - 1.0) > 1e-12:
+            continue
+        lo = shape.centre_mm[2] - shape.length_mm / 2.0
+        hi = min(shape.centre_mm[2] + shape.length_mm / 2.0, z_low)
+        if hi <= lo:
+            continue
+        below = Cylinder((shape.centre_mm[0], shape.centre_mm[1], (lo + hi) / 2.0), shape.radius_mm, hi - lo)
+        rows, cols = geom.det_shape
+        c = np.arange(cols) - (cols - 1) / 2.0
+        r = np.arange(rows) - (rows - 1) / 2.0
+        acc = np.zeros((geom.n_views, rows, cols))
+        for k in range(geom.n_views):
+            pix = geom.det[k] + c[None, :, None] * geom.u[k] + r[:, None, None] * geom.v[k]  # (rows, cols, 3)
+            d = pix - geom.src[k]
+            d /= np.linalg.norm(d, axis=-1, keepdims=True)
+            acc[k] = ray_chords(below, geom.src[k], d)
+        out[part.material] = out.get(part.material, 0.0) + acc
+    return out
+
+
+def _add_outside_grid_paths(sample, grid, geom, names, paths):
+    extra = _outside_grid_paths(sample, grid, geom)
+    if not extra:
+        return names, paths
+    names = list(names)
+    for material, lengths in extra.items():
+        t = torch.as_tensor(lengths, dtype=paths.dtype, device=paths.device)
+        if material in names:
+            paths[names.index(material)] += t
+        else:
+            names.append(material)
+            paths = torch.cat([paths, t[None]])
+    return tuple(names), paths
+
+
 def _photons_for(geom: ConeBeamGeometry, config: Config) -> float:
     """Unattenuated photons of one pixel of ``geom``: ``photons_per_pixel`` scaled by its area."""
     area = float(np.linalg.norm(geom.u[0]) * np.linalg.norm(geom.v[0]))
@@ -555,6 +604,7 @@ def simulate(
     dev = torch.device(device if device is not None else config.device)
     grid = simulation_geometry(config)
     names, paths = material_paths(sample, grid, geom, config.physics, dev)
+    names, paths = _add_outside_grid_paths(sample, grid, geom, names, paths)
     return measure_from_paths(paths, names, config.physics, rng, photons_per_pixel=_photons_for(geom, config), device=dev)
 
 

@@ -7,13 +7,16 @@ mm, ``z`` up, origin at the isocentre):
   face, ``top_z_mm = -18``, centred on the ``z`` axis. Placing the top 18 mm below the
   isocentre lets the 60 mm tall paper sample 1 (top at ``z = 42``) and the holder fit the
   50 mm bounding radius together (sample 1 reaches 46.3 mm, the disc rim 45.3 mm).
-* **Stem**: POM rod of radius 5 mm along ``-z`` from the disc down to ``grip_z_mm = -150``,
-  where the gripper fingers hold it (the robot config's ``flange_to_sample_mm`` = 103.4 mm of
-  hand + 150 mm). It must be that long so the hand and fingers stay out of the X-ray cone
+* **Stem**: POM rod of radius 5 mm along ``-z`` from the disc down to ``STEM_END_Z_MM = -95``,
+  continued by an extension rod to ``grip_z_mm = -150``, where the gripper fingers hold it (the
+  robot config's ``flange_to_sample_mm`` = 103.4 mm of hand + 150 mm). The extension is part of
+  the robot's collision model but not of the X-ray model (a simplification: it lies 45 mm or
+  more below the field of view). It must be that long so the hand and fingers stay out of the X-ray cone
   (half-width about 54 mm at the isocentre) for most viewing directions: with a 95 mm stem the
   arm reached 63 % of the directions, with 150 mm 80 % (Nside 8), near the paper's 82 %. The stem
-  leaves the 100 mm reconstruction cube at ``z = -50``; like the rod of a real holder, it is
-  truncated by the field of view and is excluded from ``bounding_radius_mm``.
+  leaves the 100 mm reconstruction cube at ``z = -50``: the simulation renders its part below
+  the cube exactly (``ctgym.ct.physics``), so images show the whole POM rod as the calibration's
+  shadow model assumes; it is excluded from ``bounding_radius_mm``.
 * **Calibration spheres**: 8 aluminium balls of radius 2.5 mm embedded in the disc, on two
   rings at different heights and radii with irregular azimuths and every sphere at its own
   height, so that no four of them are coplanar and no two views look alike: on radius 26 mm
@@ -39,10 +42,12 @@ from ctgym.errors import SampleError
 from ctgym.samples.sample import Part
 from ctgym.samples.shapes import Cylinder, Sphere
 
-__all__ = ["GRIP_Z_MM", "HOLDER_TOP_Z_MM", "Holder", "standard_holder"]
+__all__ = ["GRIP_Z_MM", "HOLDER_TOP_Z_MM", "STEM_END_Z_MM", "Holder", "standard_holder"]
 
 HOLDER_TOP_Z_MM = -18.0
 """``z`` of the face samples rest on, mm."""
+STEM_END_Z_MM = -95.0
+"""``z`` where the POM stem of the X-ray model ends, mm."""
 GRIP_Z_MM = -150.0
 """``z`` of the stem end held by the gripper, mm. The stem is this long so that the hand stays
 out of the beam for most directions (see ``ctgym.robot.reachability``)."""
@@ -100,7 +105,7 @@ class Holder:
 def standard_holder() -> Holder:
     """The holder every built-in, random and imported sample is mounted on (see module docstring)."""
     disc_len = HOLDER_TOP_Z_MM - _DISC_BOTTOM_Z_MM
-    stem_len = _DISC_BOTTOM_Z_MM - GRIP_Z_MM
+    stem_len = _DISC_BOTTOM_Z_MM - STEM_END_Z_MM
     centres = []
     for radius, spheres in _RINGS:
         for az_deg, z in spheres:
@@ -109,7 +114,7 @@ def standard_holder() -> Holder:
     parts = (
         Part(Cylinder((0.0, 0.0, _DISC_BOTTOM_Z_MM + disc_len / 2), _DISC_RADIUS_MM, disc_len), "pom", "holder"),
         Part(
-            Cylinder((0.0, 0.0, GRIP_Z_MM + stem_len / 2), _STEM_RADIUS_MM, stem_len), "pom", "holder", bounded=False
+            Cylinder((0.0, 0.0, STEM_END_Z_MM + stem_len / 2), _STEM_RADIUS_MM, stem_len), "pom", "holder", bounded=False
         ),
     ) + tuple(Part(Sphere(c, _SPHERE_RADIUS_MM), "aluminium", "holder") for c in centres)
     return Holder(

@@ -5,7 +5,7 @@ import pytest
 from scipy.ndimage import gaussian_filter
 
 from ctgym.calibration import detect_blobs, match_blobs, project_points, shadow_ellipses
-from ctgym.calibration.chords import holder_body
+from ctgym.samples.chords import holder_body
 from ctgym.calibration.detect import blob_response, extract, fit_shadows, make_windows, render_windows, window_noise
 from ctgym.geometry import rotation_from_direction
 

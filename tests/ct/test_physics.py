@@ -151,6 +151,8 @@ def test_binning_equals_binned_line_integral():
     lut = torch.tensor([0.0] + [float(mu_per_mm(n, 45.0)) for n in sample.materials[1:]])
     mu_vol = lut[lab]  # (nz, ny, nx) attenuation of slab and holder
     line = forward_project(mu_vol, grid, geom_raw).double()  # (1, 256, 256)
+    for name, lengths in ph._outside_grid_paths(sample, grid, geom_raw).items():  # the stem below the grid
+        line += float(mu_per_mm(name, 45.0)) * torch.as_tensor(lengths)
     b = scanner.binning
     ref = -torch.log(torch.exp(-line).reshape(1, 64, b, 64, b).mean(dim=(2, 4)))
     torch.testing.assert_close(binned.projections.double(), ref, rtol=1e-5, atol=1e-5)

@@ -45,7 +45,7 @@ def test_grip_and_stem():
     stem = [p for p in h.parts if not p.bounded]
     assert len(stem) == 1
     lo, _hi = stem[0].shape.bounds()
-    assert lo[2] == pytest.approx(-150.0) and stem[0].material == "pom"
+    assert lo[2] == pytest.approx(-95.0) and stem[0].material == "pom"
     assert all(p.material == "pom" for p in h.parts[:2])
     assert all(p.material == "aluminium" for p in h.parts[2:])
 

@@ -1,4 +1,5 @@
-"""Exact chord lengths of rays through the holder's primitives, for calibration templates.
+"""Exact chord lengths of rays through the analytic primitives (calibration templates, and the
+holder stem outside the simulation grid).
 
 The calibration fits each sphere's shadow together with the known holder body around it (a POM
 disc and stem whose faces and rim cross many shadows' windows). Both are rendered here

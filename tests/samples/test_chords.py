@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from ctgym.calibration.chords import holder_body, ray_chords, supports
+from ctgym.samples.chords import holder_body, ray_chords, supports
 from ctgym.geometry import rotation_from_direction
 from ctgym.samples import Box, Cylinder, Sphere, get_sample, standard_holder
 
