@@ -30,7 +30,9 @@ bounded by processing rays in chunks of at most ``max_samples`` (slice, ray) poi
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
+from threading import Lock
 
 import numpy as np
 import torch
@@ -39,7 +41,7 @@ import torch.nn.functional as F
 from ctgym.errors import GeometryError
 from ctgym.geometry import ConeBeamGeometry, VolumeGeometry
 
-__all__ = ["Projector", "back_project", "default_max_samples", "forward_project"]
+__all__ = ["Projector", "back_project", "clear_plan_cache", "default_max_samples", "forward_project"]
 
 # Dominant axis a (index into (x, y, z)) -> (permutation of the (z, y, x) volume into
 # (n_a, H, W), xyz index of the H axis, xyz index of the W axis).
@@ -74,6 +76,100 @@ _PLAN_BYTES_PER_RAY = 28
 # Rays are bucketed by their first and last slice in the volume, each in this many bins.
 _N_BINS = 4
 _EPS = 1e-3  # slices; ranges are widened by this much (samples beyond them are zero anyway)
+
+
+# Per-view plans (the ray table of :meth:`Projector._ray_table`) are cached for views of at most
+# this many rays (reconstruction-sized detectors, planned again and again as a pool of views
+# grows), up to this many bytes per device kind, least recently used first out.
+_VIEW_CACHE_MAX_RAYS = 1 << 14
+_VIEW_CACHE_BYTES = {"cpu": 256 << 20, "cuda": 1 << 30}
+
+
+class _ViewPlanCache:
+    """A byte-bounded LRU of per-view ray tables, keyed by (grid, device, the view's exact geometry)."""
+
+    def __init__(self):
+        self.data: OrderedDict = OrderedDict()
+        self.nbytes: dict[str, int] = {"cpu": 0, "cuda": 0}
+        self.lock = Lock()
+
+    @staticmethod
+    def _kind(key) -> str:
+        return "cuda" if key[2].startswith("cuda") else "cpu"
+
+    def get(self, key):
+        with self.lock:
+            hit = self.data.get(key)
+            if hit is not None:
+                self.data.move_to_end(key)
+            return hit
+
+    def put(self, key, table) -> None:
+        size = 0 if table is None else sum(t.numel() * t.element_size() for t in table)
+        kind = self._kind(key)
+        with self.lock:
+            if key in self.data:
+                return
+            self.data[key] = table if table is not None else _EMPTY_VIEW
+            self.nbytes[kind] += size
+            for k in list(self.data):
+                if self.nbytes[kind] <= _VIEW_CACHE_BYTES[kind]:
+                    break
+                if self._kind(k) == kind:
+                    old = self.data.pop(k)
+                    self.nbytes[kind] -= 0 if old is _EMPTY_VIEW else sum(t.numel() * t.element_size() for t in old)
+
+    def clear(self) -> None:
+        with self.lock:
+            self.data.clear()
+            self.nbytes = {"cpu": 0, "cuda": 0}
+
+
+_EMPTY_VIEW = ()  # a cached view none of whose rays meets the volume
+_VIEW_PLANS = _ViewPlanCache()
+
+
+def clear_plan_cache() -> None:
+    """Forget the cached per-view plans (they are only a speed-up; results never depend on them)."""
+    _VIEW_PLANS.clear()
+
+
+def _view_key(vol_geom: VolumeGeometry, device: torch.device, geom: ConeBeamGeometry, i: int) -> tuple:
+    """Cache key of view ``i``: the grid, the device and the view's exact float64 geometry."""
+    vec = np.concatenate([geom.src[i], geom.det[i], geom.u[i], geom.v[i]]).astype(np.float64).tobytes()
+    return (vol_geom.shape, vol_geom.voxel_size, str(device), tuple(geom.det_shape), vec)
+
+
+def _split_views(table: tuple | None, n_views: int, n_px: int) -> list:
+    """Cut a ray table of ``n_views`` views into per-view tables (ray indices local to the view)."""
+    if table is None:
+        return [_EMPTY_VIEW] * n_views
+    view = torch.div(table[0], n_px, rounding_mode="floor")
+    counts = torch.bincount(view, minlength=n_views).tolist()
+    parts = [torch.split(t, counts) for t in table]
+    out = []
+    for j in range(n_views):
+        if counts[j] == 0:
+            out.append(_EMPTY_VIEW)
+            continue
+        fields = [p[j].clone() for p in parts]  # own storage: the cache must not pin the whole block
+        fields[0] = fields[0] - j * n_px
+        out.append(tuple(fields))
+    return out
+
+
+def _join_views(tables: list, n_px: int) -> tuple | None:
+    """The ray table of consecutive views from their per-view tables (inverse of :func:`_split_views`)."""
+    present = [(j, t) for j, t in enumerate(tables) if t is not _EMPTY_VIEW and t is not None]
+    if not present:
+        return None
+    fields = []
+    for f in range(len(present[0][1])):
+        if f == 0:
+            fields.append(torch.cat([t[0] + j * n_px for j, t in present]))
+        else:
+            fields.append(torch.cat([t[f] for _, t in present]))
+    return tuple(fields)
 
 
 @dataclass(frozen=True)
@@ -176,21 +272,25 @@ class Projector:
         plans = self._plans if self._plans is not None else [self._plan_block(lo, hi) for lo, hi in self._blocks]
         return [c for plan in plans for c in plan]
 
-    def _plan_block(self, v_lo: int, v_hi: int) -> list[_Chunk]:
-        """Plan the rays of views ``v_lo .. v_hi - 1`` (float64 on the device, stored float32).
+    def _ray_table(self, views: np.ndarray) -> tuple | None:
+        """Per-ray set-up of the views ``views`` (indices into the geometry), in one vectorised pass.
 
-        All rays of the block are handled in one vectorised pass; they are then sorted by
-        (dominant axis, slice bucket) once, so that every chunk is a contiguous slice.
+        Returns ``None`` if no ray meets the volume, else the tuple of :data:`_TABLE_FIELDS`
+        for the rays that do, in ray order: ``ray`` (int64 flat index into
+        ``(len(views), rows, cols)``), ``axis`` (int64), and float64 ``k_in``, ``k_out`` (first
+        and last slice met), ``base_w``, ``base_h`` (normalised in-slice point at slice 0),
+        ``slope_w``, ``slope_h`` (its change per slice), ``step`` (mm), ``t_lo``, ``t_hi``
+        (slices between source and pixel), and bool ``needs_mask``.
         """
         g, vg, dev = self.geom, self.vol_geom, self.device
         f64 = {"dtype": torch.float64, "device": dev}
         rows, cols = g.det_shape
-        n_rays = (v_hi - v_lo) * rows * cols
+        n_rays = len(views) * rows * cols
         if n_rays == 0:
-            return []
+            return None
         # Every per-ray quantity is kept as separate contiguous (N,) components: PyTorch's
         # elementwise kernels are many times slower on (N, 3) arrays with broadcast columns.
-        src, det, u, v = (torch.tensor(getattr(g, n)[v_lo:v_hi], **f64) for n in ("src", "det", "u", "v"))
+        src, det, u, v = (torch.tensor(getattr(g, n)[views], **f64) for n in ("src", "det", "u", "v"))
         cc = (torch.arange(cols, **f64) - (cols - 1) / 2.0)[None, None, :]  # (1, 1, cols)
         rr = (torch.arange(rows, **f64) - (rows - 1) / 2.0)[None, :, None]  # (1, rows, 1)
         d_xyz, s_xyz = [], []
@@ -248,31 +348,66 @@ class Projector:
         k_out = torch.minimum(torch.floor(torch.minimum(hi, t_hi) + _EPS), n_a - 1.0)
         keep = torch.nonzero(k_in <= k_out).view(-1)
         if keep.numel() == 0:
+            return None
+        return (keep, a[keep], k_in[keep], k_out[keep], base_w[keep], base_h[keep], slope_w[keep], slope_h[keep],
+                step[keep], t_lo[keep], t_hi[keep], needs_mask[keep])
+
+    def _plan_block(self, v_lo: int, v_hi: int) -> list[_Chunk]:
+        """Plan the rays of views ``v_lo .. v_hi - 1`` (float64 on the device, stored float32).
+
+        The per-ray geometry (:meth:`_ray_table`) of views small enough is taken from the
+        module's per-view cache where an identical view was planned before on the same grid;
+        the others are computed in one vectorised pass. The rays that meet the volume are then
+        sorted by (dominant axis, slice bucket) once, so that every chunk is a contiguous slice.
+        """
+        g, vg, dev = self.geom, self.vol_geom, self.device
+        rows, cols = g.det_shape
+        n_px = rows * cols
+        if v_hi <= v_lo or n_px == 0:
             return []
+        views = np.arange(v_lo, v_hi)
+        if n_px <= _VIEW_CACHE_MAX_RAYS:
+            keys = [_view_key(vg, dev, g, i) for i in views]
+            tables = [_VIEW_PLANS.get(k) for k in keys]
+            missing = [j for j, t in enumerate(tables) if t is None]
+            if missing:
+                new = self._ray_table(views[missing])
+                for j, t in zip(missing, _split_views(new, len(missing), n_px)):
+                    tables[j] = t
+                    _VIEW_PLANS.put(keys[j], t)
+            table = _join_views(tables, n_px)
+        else:
+            table = self._ray_table(views)
+        if table is None:
+            return []
+        keep, a, k_in, k_out, base_w, base_h, slope_w, slope_h, step, t_lo, t_hi, needs_mask = table
+        f64 = {"dtype": torch.float64, "device": dev}
+        n_a = torch.tensor([vg.shape[_ZYX[i]] for i in range(3)], **f64)[a]
+
         # Sort the rays that meet the volume by (axis, first-slice bin, last-slice bin).
         width = n_a / _N_BINS
         key = (a * _N_BINS + torch.floor(k_in / width).long()) * _N_BINS + torch.floor(k_out / width).long()
         # Small integer keys sort an order of magnitude faster than float64 ones on CPU.
-        key, order = torch.sort(key[keep].to(torch.uint8 if 3 * _N_BINS**2 <= 256 else torch.int16), stable=True)
+        key, order = torch.sort(key.to(torch.uint8 if 3 * _N_BINS**2 <= 256 else torch.int16), stable=True)
         keep = keep[order]
         _, counts = torch.unique_consecutive(key, return_counts=True)
         starts = torch.cumsum(counts, 0) - counts
         seg = torch.repeat_interleave(torch.arange(counts.numel(), device=dev), counts)  # (K,) bucket of each ray
-        k_in, k_out = k_in[keep], k_out[keep]
+        k_in, k_out = k_in[order], k_out[order]
         k0 = torch.full((counts.numel(),), float("inf"), **f64).scatter_reduce(0, seg, k_in, "amin")
         k1_b = torch.full((counts.numel(),), -1.0, **f64).scatter_reduce(0, seg, k_out, "amax")
         k0_ray = k0[seg]
-        sw, sh = slope_w[keep], slope_h[keep]
+        sw, sh = slope_w[order], slope_h[order]
         # (K, 2) as (W, H), referred to the bucket's first slice.
-        base_k = torch.stack([base_w[keep] + k0_ray * sw, base_h[keep] + k0_ray * sh], 1).float()
+        base_k = torch.stack([base_w[order] + k0_ray * sw, base_h[order] + k0_ray * sh], 1).float()
         slope_k = torch.stack([sw, sh], 1).float()
-        step_k = step[keep].float()
+        step_k = step[order].float()
         rays_k = keep + v_lo * rows * cols
-        mask_k = needs_mask[keep]
+        mask_k = needs_mask[order]
         any_mask = bool(mask_k.any())
         if any_mask:
-            t_k = torch.stack([t_lo[keep] - k0_ray, t_hi[keep] - k0_ray], 1).float()  # (K, 2)
-        a_k = a[keep]
+            t_k = torch.stack([t_lo[order] - k0_ray, t_hi[order] - k0_ray], 1).float()  # (K, 2)
+        a_k = a[order]
 
         # Chunk boundaries: each bucket split so that a chunk has at most max_samples points.
         parts = []  # (start, stop, axis, k0, n_k)
@@ -332,25 +467,45 @@ class Projector:
         if x.device != self.device and not (x.device.type == self.device.type == "cuda" and self.device.index is None):
             raise GeometryError(f"{what} is on {x.device}, the projector on {self.device}")
 
+    def _channels(self, x: torch.Tensor, shape: tuple, what: str) -> int | None:
+        """Check ``x`` as ``shape`` or ``(C, *shape)``; the number of channels, or None for the former."""
+        if isinstance(x, torch.Tensor) and x.ndim == len(shape) + 1:
+            self.check_tensor(x, (x.shape[0], *shape), what)
+            return int(x.shape[0])
+        self.check_tensor(x, shape, what)
+        return None
+
     def forward(self, volume: torch.Tensor) -> torch.Tensor:
-        """Line integrals ``A x``: ``(nz, ny, nx)`` float32 -> ``(V, rows, cols)`` float32."""
-        self.check_tensor(volume, self.vol_geom.shape, "volume")
-        out = torch.zeros(int(np.prod(self.proj_shape)), dtype=torch.float32, device=volume.device)  # (V*rows*cols,)
+        """Line integrals ``A x``: ``(nz, ny, nx)`` float32 -> ``(V, rows, cols)`` float32.
+
+        A leading channel dimension is projected channel by channel in the same pass (the
+        sampling grids are shared): ``(C, nz, ny, nx) -> (C, V, rows, cols)``.
+        """
+        n_c = self._channels(volume, self.vol_geom.shape, "volume")
+        vols = volume.unsqueeze(0) if n_c is None else volume  # (C, nz, ny, nx)
+        c = vols.shape[0]
+        out = torch.zeros((c, int(np.prod(self.proj_shape))), dtype=torch.float32, device=volume.device)  # (C, V*rows*cols)
         with torch.no_grad():
             slices: dict[int, torch.Tensor] = {}
             for chunk, grid in self._iter_chunks():
-                if chunk.axis not in slices:  # (n_a, 1, H, W), the slices along the dominant axis
-                    slices[chunk.axis] = volume.permute(_AXIS_LAYOUT[chunk.axis][0]).contiguous().unsqueeze(1)
-                vol_k = slices[chunk.axis][chunk.k0:chunk.k0 + chunk.n_k]  # (n_k, 1, H, W)
+                if chunk.axis not in slices:  # (n_a, C, H, W), the slices along the dominant axis
+                    perm = tuple(1 + i for i in _AXIS_LAYOUT[chunk.axis][0])
+                    slices[chunk.axis] = vols.permute(perm[0], 0, *perm[1:]).contiguous()
+                vol_k = slices[chunk.axis][chunk.k0:chunk.k0 + chunk.n_k]  # (n_k, C, H, W)
                 samples = F.grid_sample(vol_k, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-                # (n_k, 1, R, 1) -> (R,)
-                out[chunk.rays] = samples.sum(dim=0).view(-1) * chunk.step
-        return out.view(self.proj_shape)
+                # (n_k, C, R, 1) -> (C, R)
+                out[:, chunk.rays] = samples.sum(dim=0).view(c, -1) * chunk.step
+        out = out.view(c, *self.proj_shape)
+        return out[0] if n_c is None else out
 
     def adjoint(self, projections: torch.Tensor) -> torch.Tensor:
-        """The exact transpose ``A^T y``: ``(V, rows, cols)`` float32 -> ``(nz, ny, nx)`` float32."""
-        self.check_tensor(projections, self.proj_shape, "projections")
-        flat = projections.reshape(-1)
+        """The exact transpose ``A^T y``: ``(V, rows, cols)`` float32 -> ``(nz, ny, nx)`` float32.
+
+        With a leading channel dimension, ``(C, V, rows, cols) -> (C, nz, ny, nx)``.
+        """
+        n_c = self._channels(projections, self.proj_shape, "projections")
+        c = 1 if n_c is None else n_c
+        flat = projections.reshape(c, -1)
         acc: dict[int, torch.Tensor] = {}
         zero = torch.zeros((), dtype=torch.float32, device=projections.device)
         with torch.no_grad():
@@ -358,18 +513,18 @@ class Projector:
                 perm, _, _ = _AXIS_LAYOUT[chunk.axis]
                 shape_a = tuple(self.vol_geom.shape[i] for i in perm)  # (n_a, H, W)
                 if chunk.axis not in acc:
-                    acc[chunk.axis] = torch.zeros((shape_a[0], 1, *shape_a[1:]), dtype=torch.float32,
+                    acc[chunk.axis] = torch.zeros((shape_a[0], c, *shape_a[1:]), dtype=torch.float32,
                                                   device=projections.device)
-                weights = flat[chunk.rays] * chunk.step  # (R,)
-                grad_out = weights.view(1, 1, -1, 1).expand(chunk.n_k, 1, weights.numel(), 1)
-                dummy = zero.expand(chunk.n_k, 1, *shape_a[1:])
+                weights = flat[:, chunk.rays] * chunk.step  # (C, R)
+                grad_out = weights.view(1, c, -1, 1).expand(chunk.n_k, c, weights.shape[1], 1)
+                dummy = zero.expand(chunk.n_k, c, *shape_a[1:])
                 # Transpose of grid_sample w.r.t. its input (bilinear=0, zeros=0, align_corners=False).
                 grad_in, _ = torch.ops.aten.grid_sampler_2d_backward(grad_out, dummy, grid, 0, 0, False, [True, False])
                 acc[chunk.axis][chunk.k0:chunk.k0 + chunk.n_k] += grad_in
-            out = torch.zeros(self.vol_geom.shape, dtype=torch.float32, device=projections.device)  # (nz, ny, nx)
-            for a, vol_a in acc.items():
-                out += vol_a.squeeze(1).permute(_AXIS_UNPERMUTE[a])
-        return out
+            out = torch.zeros((c, *self.vol_geom.shape), dtype=torch.float32, device=projections.device)  # (C, nz, ny, nx)
+            for a, vol_a in acc.items():  # (n_a, C, H, W) -> (C, n_a, H, W) -> (C, z, y, x)
+                out += vol_a.transpose(0, 1).permute(0, *(1 + i for i in _AXIS_UNPERMUTE[a]))
+        return out[0] if n_c is None else out
 
     __call__ = forward
 

@@ -251,3 +251,46 @@ def _adjoint_mismatch_cuda(vol_geom, geom):
     lhs = (forward_project(x, vol_geom, geom).double() * y.double()).sum()
     rhs = (x.double() * back_project(y, vol_geom, geom).double()).sum()
     return abs(lhs - rhs).item() / abs(lhs).item()
+
+
+def test_channels_project_like_single_volumes_and_stay_adjoint():
+    """(C, nz, ny, nx) -> (C, V, rows, cols): each channel as alone, and <Ax, y> = <x, A^T y> over channels."""
+    vol_geom = VolumeGeometry((20, 24, 28), (1.1, 0.9, 1.0))
+    geom = _views(DIRECTIONS)
+    op = Projector(vol_geom, geom)
+    g = torch.Generator().manual_seed(11)
+    x = torch.randn((3, *vol_geom.shape), generator=g)
+    y = torch.randn((3, geom.n_views, *geom.det_shape), generator=g)
+    ax, aty = op.forward(x), op.adjoint(y)
+    assert ax.shape == (3, geom.n_views, *geom.det_shape) and aty.shape == (3, *vol_geom.shape)
+    for c in range(3):
+        torch.testing.assert_close(ax[c], op.forward(x[c]), rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(aty[c], op.adjoint(y[c]), rtol=1e-5, atol=1e-5)
+    lhs = (ax.double() * y.double()).sum().item()
+    rhs = (x.double() * aty.double()).sum().item()
+    assert abs(lhs - rhs) / max(abs(lhs), abs(rhs)) <= 1e-4
+    with pytest.raises(GeometryError, match="shape"):
+        op.forward(torch.ones(2, 20, 24, 27))
+    with pytest.raises(GeometryError, match="shape"):
+        op.adjoint(torch.ones(2, geom.n_views, 24, 31))
+
+
+def test_cached_view_plans_give_the_same_operator():
+    """Views planned before (the per-view plan cache) and new ones, mixed: the operator of a fresh plan."""
+    from ctgym.ct import projector
+
+    vol_geom = VolumeGeometry((18, 20, 22), 1.0)
+    geom = _views(DIRECTIONS)
+    g = torch.Generator().manual_seed(12)
+    x = torch.rand(vol_geom.shape, generator=g)
+    y = torch.rand((geom.n_views, *geom.det_shape), generator=g)
+    projector.clear_plan_cache()
+    fresh_f, fresh_b = Projector(vol_geom, geom).forward(x), Projector(vol_geom, geom).adjoint(y)
+    projector.clear_plan_cache()
+    Projector(vol_geom, geom[[0, 2, 5]])  # some views cached, the others planned with them
+    assert len(projector._VIEW_PLANS.data) == 3
+    mixed = Projector(vol_geom, geom)
+    assert len(projector._VIEW_PLANS.data) == geom.n_views
+    assert torch.equal(mixed.forward(x), fresh_f)
+    assert torch.equal(mixed.adjoint(y), fresh_b)
+    projector.clear_plan_cache()
