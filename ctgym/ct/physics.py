@@ -77,7 +77,7 @@ import torch
 import torch.nn.functional as F
 
 from ctgym.config import Config, PhysicsConfig
-from ctgym.ct.projector import forward_project
+from ctgym.ct.projector import Projector
 from ctgym.errors import ConfigError, GeometryError
 from ctgym.geometry import ConeBeamGeometry, VolumeGeometry
 from ctgym.samples.materials import get_material, mu_per_mm
@@ -114,6 +114,7 @@ _K_FRACTION_AT_100KVP = 0.07
 _E_MIN_KEV = 1.0
 _SLAB_VOXELS = 1 << 27  # voxels of one projected crop (512 MB as float32)
 _FRACTION_CACHE_BYTES = 1 << 29
+_LSE_ELEMENTS = 1 << 23  # (energy, pixel) exponents held at once (64 MB in float64)
 
 
 @dataclass(frozen=True, eq=False)
@@ -322,17 +323,19 @@ def measure_from_paths(
         line = torch.einsum("m,mvrc->vrc", mu[:, 0], lengths) if materials else torch.zeros(shape, dtype=work, device=dev)
         proj = line  # (V, rows, cols), exactly sum_m mu_m L_m
     else:
-        # -log sum_E w_E exp(-sum_m mu_mE L_m), a streaming log-sum-exp over energies
-        log_w = torch.as_tensor(np.log(spec.weights), dtype=work, device=dev)
-        run_max = torch.full(shape, -torch.inf, dtype=work, device=dev)
-        run_sum = torch.zeros(shape, dtype=work, device=dev)
-        for e in range(spec.energies_kev.size):
-            a = log_w[e] - (torch.einsum("m,mvrc->vrc", mu[:, e], lengths) if materials else 0.0)
-            a = torch.as_tensor(a, dtype=work, device=dev).expand(shape)
-            new_max = torch.maximum(run_max, a)
-            run_sum = run_sum * torch.exp(run_max - new_max) + torch.exp(a - new_max)
-            run_max = new_max
-        proj = -(run_max + torch.log(run_sum))  # (V, rows, cols)
+        # -log sum_E w_E exp(-sum_m mu_mE L_m): the exponents of all energies as one (E, M) x (M, P)
+        # product, then a stable log-sum-exp over E, in pixel blocks of bounded memory. Pixels no
+        # material crosses all get the same value, that of a zero path, computed once.
+        log_w = torch.as_tensor(np.log(spec.weights), dtype=work, device=dev)  # (E,)
+        flat_l = lengths.reshape(len(materials), -1)  # (M, P)
+        proj = (-torch.logsumexp(log_w, dim=0)).expand(flat_l.shape[1]).clone()  # (P,)
+        hit = torch.nonzero((flat_l != 0).any(dim=0)).view(-1) if materials else torch.zeros(0, dtype=torch.int64, device=dev)
+        block = max(1, _LSE_ELEMENTS // log_w.numel())
+        for lo in range(0, hit.numel(), block):
+            idx = hit[lo:lo + block]
+            a = log_w[:, None] - mu.T @ flat_l[:, idx]  # (E, p)
+            proj[idx] = -torch.logsumexp(a, dim=0)
+        proj = proj.view(shape)  # (V, rows, cols)
     if not physics_cfg.noise:
         return Measurement(proj.to(torch.float32), (n0 * torch.exp(-proj)).to(torch.float32), n0)
     if rng is None:
@@ -427,46 +430,53 @@ def _index_span(axis: np.ndarray, lo: float, hi: float, half: float) -> tuple[in
 
 
 def _crops(sample: Sample, vol_geom: VolumeGeometry, physics_cfg: PhysicsConfig, device: torch.device):
-    """Per non-air material: ``(name, [(fraction slab, slab grid, centre offset xyz mm, (k, j, i) start)])``.
+    """The non-air materials' fraction slabs: ``(names, [(fractions, slab grid, centre offset xyz mm, (k, j, i) start)])``.
 
-    A material's crop is the union of the bounding boxes of its parts (a conservative box:
-    voxels of other materials inside it simply get fraction 0), cut into z-slabs of at most
-    ``_SLAB_VOXELS`` voxels.
+    One crop holds all materials: the union of the bounding boxes of every non-air part (a
+    conservative box: voxels of other materials inside it simply get fraction 0), cut into
+    z-slabs of at most ``_SLAB_VOXELS`` voxels per material, each slab a ``(M, nz', ny', nx')``
+    stack of the fractions in the order of ``names`` (materials with no voxel are left out).
     """
     f = antialias_factor(vol_geom, physics_cfg)
     labels = _device_labels(sample, vol_geom.refined(f), device)
     axes = [vol_geom.axis_mm(a) for a in ("x", "y", "z")]
     halves = [vol_geom.voxel_size[2], vol_geom.voxel_size[1], vol_geom.voxel_size[0]]
-    out = []
-    for m, name in enumerate(sample.materials):
-        if m == 0:
+    ids = [m for m, name in enumerate(sample.materials) if m != 0]
+    boxes = [p.shape.bounds() for p in sample.all_parts if p.material != "air" and p.material in sample.materials]
+    if not ids or not boxes:
+        return (), []
+    lo = np.min([b[0] for b in boxes], axis=0)
+    hi = np.max([b[1] for b in boxes], axis=0)
+    (x0, x1), (y0, y1), (z0, z1) = (_index_span(axes[a], lo[a], hi[a], halves[a] / 2) for a in range(3))
+    if x0 >= x1 or y0 >= y1 or z0 >= z1:
+        return (), []
+    ny, nx = y1 - y0, x1 - x0
+    step = max(1, _SLAB_VOXELS // (ny * nx * len(ids)))
+    slabs, present = [], torch.zeros(len(ids), dtype=torch.bool)
+    for k in range(z0, z1, step):
+        kk = min(k + step, z1)
+        frac = torch.empty((len(ids), kk - k, ny, nx), dtype=torch.float32, device=device)  # (M, nz', ny', nx')
+        block = labels[k * f : kk * f, y0 * f : y1 * f, x0 * f : x1 * f]
+        for c, m in enumerate(ids):
+            one = (block == m).to(torch.float32)
+            frac[c] = F.avg_pool3d(one[None, None], kernel_size=f)[0, 0] if f > 1 else one
+        here = frac.reshape(len(ids), -1).any(dim=1).cpu()
+        if not bool(here.any()):
             continue
-        boxes = [p.shape.bounds() for p in sample.all_parts if p.material == name]
-        lo = np.min([b[0] for b in boxes], axis=0)
-        hi = np.max([b[1] for b in boxes], axis=0)
-        (x0, x1), (y0, y1), (z0, z1) = (_index_span(axes[a], lo[a], hi[a], halves[a] / 2) for a in range(3))
-        if x0 >= x1 or y0 >= y1 or z0 >= z1:
-            continue
-        ny, nx = y1 - y0, x1 - x0
-        step = max(1, _SLAB_VOXELS // (ny * nx))
-        slabs = []
-        for k in range(z0, z1, step):
-            kk = min(k + step, z1)
-            frac = (labels[k * f : kk * f, y0 * f : y1 * f, x0 * f : x1 * f] == m).to(torch.float32)
-            if f > 1:
-                frac = F.avg_pool3d(frac[None, None], kernel_size=f)[0, 0]  # (kk-k, ny, nx)
-            if not bool(frac.any()):
-                continue
-            slab = VolumeGeometry((kk - k, ny, nx), vol_geom.voxel_size)
-            offset = np.array([
-                axes[0][x0] + axes[0][x1 - 1],
-                axes[1][y0] + axes[1][y1 - 1],
-                axes[2][k] + axes[2][kk - 1],
-            ]) / 2
-            slabs.append((frac, slab, offset, (k, y0, x0)))
-        if slabs:
-            out.append((name, slabs))
-    return out
+        present |= here
+        slab = VolumeGeometry((kk - k, ny, nx), vol_geom.voxel_size)
+        offset = np.array([
+            axes[0][x0] + axes[0][x1 - 1],
+            axes[1][y0] + axes[1][y1 - 1],
+            axes[2][k] + axes[2][kk - 1],
+        ]) / 2
+        slabs.append((frac, slab, offset, (k, y0, x0)))
+    keep = torch.nonzero(present).view(-1).tolist()
+    if not keep:
+        return (), []
+    if len(keep) < len(ids):
+        slabs = [(frac[keep].contiguous(), slab, offset, start) for frac, slab, offset, start in slabs]
+    return tuple(sample.materials[ids[c]] for c in keep), slabs
 
 
 def material_fractions(
@@ -474,13 +484,11 @@ def material_fractions(
 ) -> dict[str, torch.Tensor]:
     """Per non-air material, the ``(nz, ny, nx)`` float32 fraction of each voxel it occupies."""
     dev = torch.device(device)
-    out = {}
-    for name, slabs in _crops(sample, vol_geom, physics_cfg, dev):
-        vol = torch.zeros(vol_geom.shape, dtype=torch.float32, device=dev)  # (nz, ny, nx)
-        for frac, _, _, (k, j, i) in slabs:
-            vol[k : k + frac.shape[0], j : j + frac.shape[1], i : i + frac.shape[2]] = frac
-        out[name] = vol
-    return out
+    names, slabs = _crops(sample, vol_geom, physics_cfg, dev)
+    vol = torch.zeros((len(names), *vol_geom.shape), dtype=torch.float32, device=dev)  # (M, nz, ny, nx)
+    for frac, _, _, (k, j, i) in slabs:
+        vol[:, k : k + frac.shape[1], j : j + frac.shape[2], i : i + frac.shape[3]] = frac
+    return {name: vol[c] for c, name in enumerate(names)}
 
 
 def _shifted(geom: ConeBeamGeometry, offset_xyz: np.ndarray) -> ConeBeamGeometry:
@@ -505,19 +513,14 @@ def material_paths(
     crops = _FRACTIONS.get(key)
     if crops is None:
         crops = _crops(sample, vol_geom, physics_cfg, dev)
-        nbytes = sum(c[0].numel() * 4 for _, slabs in crops for c in slabs)
+        nbytes = sum(c[0].numel() * 4 for c in crops[1])
         if nbytes <= _FRACTION_CACHE_BYTES:
             _FRACTIONS.put(key, crops)
-    names, paths = [], []
-    for name, slabs in crops:
-        acc = torch.zeros((geom.n_views, *geom.det_shape), dtype=torch.float32, device=dev)  # (V, rows, cols)
-        for frac, slab, offset, _ in slabs:
-            acc += forward_project(frac, slab, _shifted(geom, offset))
-        names.append(name)
-        paths.append(acc)
-    if not paths:
-        return (), torch.zeros((0, geom.n_views, *geom.det_shape), dtype=torch.float32, device=dev)
-    return tuple(names), torch.stack(paths)  # (M, V, rows, cols)
+    names, slabs = crops
+    paths = torch.zeros((len(names), geom.n_views, *geom.det_shape), dtype=torch.float32, device=dev)  # (M, V, rows, cols)
+    for frac, slab, offset, _ in slabs:  # every material of a slab in one pass: one plan, shared grids
+        paths += Projector(slab, _shifted(geom, offset), dev).forward(frac)
+    return tuple(names), paths
 
 
 def _photons_for(geom: ConeBeamGeometry, config: Config) -> float:
