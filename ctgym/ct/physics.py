@@ -66,10 +66,8 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections import OrderedDict
 from dataclasses import dataclass
 from functools import lru_cache
-from threading import Lock
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -82,6 +80,7 @@ from ctgym.errors import ConfigError, GeometryError
 from ctgym.geometry import ConeBeamGeometry, VolumeGeometry
 from ctgym.samples.chords import ray_chords
 from ctgym.samples.materials import get_material, mu_per_mm
+from ctgym.samples.sample import LRUCache
 from ctgym.samples.shapes import Cylinder
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -385,29 +384,8 @@ def simulation_geometry(config: Config) -> VolumeGeometry:
     return config.recon.final_geometry().refined(config.physics.supersample)
 
 
-class _DeviceLRU:
-    def __init__(self, maxsize: int):
-        self.maxsize = maxsize
-        self.data: OrderedDict = OrderedDict()
-        self.lock = Lock()
-
-    def get(self, key):
-        with self.lock:
-            if key in self.data:
-                self.data.move_to_end(key)
-                return self.data[key]
-        return None
-
-    def put(self, key, value):
-        with self.lock:
-            self.data[key] = value
-            self.data.move_to_end(key)
-            while len(self.data) > self.maxsize:
-                self.data.popitem(last=False)
-
-
-_LABELS_ON_DEVICE = _DeviceLRU(2)
-_FRACTIONS = _DeviceLRU(4)
+_LABELS_ON_DEVICE = LRUCache(2)
+_FRACTIONS = LRUCache(4)
 
 
 def _device_labels(sample: Sample, grid: VolumeGeometry, device: torch.device) -> torch.Tensor:

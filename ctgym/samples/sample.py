@@ -75,8 +75,8 @@ class Part:
             raise SampleError(f"a part's role must be 'sample' or 'holder', got {self.role!r}")
 
 
-class _LRU:
-    """A tiny thread-safe LRU of computed grids."""
+class LRUCache:
+    """A tiny thread-safe LRU of computed grids (also used by ``ctgym.ct.physics``)."""
 
     def __init__(self, maxsize: int):
         self.maxsize = maxsize
@@ -102,7 +102,7 @@ class _LRU:
             self._data.clear()
 
 
-_GRID_CACHE = _LRU(maxsize=6)
+_GRID_CACHE = LRUCache(maxsize=6)
 
 
 def clear_grid_cache() -> None:

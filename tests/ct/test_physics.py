@@ -190,12 +190,12 @@ def test_cropped_slab_projection_equals_full_grid(monkeypatch):
     for name, p in zip(names, paths):
         torch.testing.assert_close(p, forward_project(fr[name], grid, geom), rtol=1e-4, atol=1e-4)
     # tiny slabs: the same paths
-    ph._FRACTIONS.data.clear()
+    ph._FRACTIONS.clear()
     monkeypatch.setattr(ph, "_SLAB_VOXELS", 2000)
     names2, paths2 = ph.material_paths(sample, grid, geom, cfg.physics)
     assert names2 == names
     torch.testing.assert_close(paths2, paths, rtol=1e-4, atol=1e-4)
-    ph._FRACTIONS.data.clear()
+    ph._FRACTIONS.clear()
 
 
 def test_fractions_keep_sub_voxel_plates():
