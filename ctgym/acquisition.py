@@ -30,7 +30,7 @@ from ctgym.calibration import calibrate
 from ctgym.errors import CalibrationError
 from ctgym.config import Config
 from ctgym.ct.physics import Measurement, bin_measurement, ground_truth_volume, simulate
-from ctgym.ct.reconstruct import reconstruct
+from ctgym.ct.reconstruct import IncrementalCG, reconstruct
 from ctgym.ct.score import l0_scores
 from ctgym.ct.segment import segment, segmentation_regions
 from ctgym.geometry import ConeBeamGeometry, VolumeGeometry
@@ -82,10 +82,12 @@ class StepResult(NamedTuple):
 class _Pool:
     items: list[Acquired] = field(default_factory=list)
 
-    def stack(self, kind: str) -> tuple[torch.Tensor, torch.Tensor, ConeBeamGeometry]:
-        images = torch.stack([getattr(a, f"{kind}_image") for a in self.items])  # (N, rows, cols)
-        weights = torch.stack([getattr(a, f"{kind}_weight") for a in self.items])
-        geom = ConeBeamGeometry.concatenate([getattr(a, f"{kind}_geom") for a in self.items])
+    def stack(self, kind: str, start: int = 0) -> tuple[torch.Tensor, torch.Tensor, ConeBeamGeometry]:
+        """Images, weights ``(N, rows, cols)`` and geometry of ``items[start:]``."""
+        items = self.items[start:]
+        images = torch.stack([getattr(a, f"{kind}_image") for a in items])  # (N, rows, cols)
+        weights = torch.stack([getattr(a, f"{kind}_weight") for a in items])
+        geom = ConeBeamGeometry.concatenate([getattr(a, f"{kind}_geom") for a in items])
         return images, weights, geom
 
 
@@ -124,6 +126,7 @@ class AcquisitionSession:
         self.records: list[PoseRecord] = []
         self.pool = _Pool()
         self.volume: torch.Tensor | None = None  # (nz, ny, nx) loop reconstruction
+        self._recon: IncrementalCG | None = None  # its solver state (method "cg")
         self.q = np.asarray(self.robot.home_q, dtype=np.float64)
         self.measurement_time_s = 0.0
         self._cache = measurement_cache
@@ -254,12 +257,19 @@ class AcquisitionSession:
         return StepResult(rec.outcome, rec, quality)
 
     def _update_reconstruction(self, iterations: int) -> None:
-        images, weights, geom = self.pool.stack("loop")
+        """Warm-started iterations on the whole pool; CG carries its state, so each update only
+        projects the new images before the iterations (see ``IncrementalCG``)."""
         rc = self.config.recon
-        self.volume = reconstruct(
-            images, self.loop_vol, geom, iterations=iterations, method=rc.method, tikhonov=rc.tikhonov,
-            weights=weights if rc.weighted else None, x0=self.volume,
-        )
+        if rc.method != "cg":
+            images, weights, geom = self.pool.stack("loop")
+            self.volume = reconstruct(images, self.loop_vol, geom, iterations=iterations, method=rc.method,
+                                      tikhonov=rc.tikhonov, weights=weights if rc.weighted else None, x0=self.volume)
+            return
+        if self._recon is None:
+            self._recon = IncrementalCG(self.loop_vol, self.device, tikhonov=rc.tikhonov)
+        images, weights, geom = self.pool.stack("loop", start=self._recon.n_views)
+        self._recon.add_views(images, geom, weights if rc.weighted else None)
+        self.volume = self._recon.solve(iterations).clone()
 
     def _rescore(self) -> None:
         """Segment the loop reconstruction and re-score every acquired pose in one projection."""

@@ -29,6 +29,7 @@ exactly zero.
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import torch
 
@@ -36,7 +37,7 @@ from ctgym.ct.projector import Projector
 from ctgym.errors import ConfigError, GeometryError
 from ctgym.geometry import ConeBeamGeometry, VolumeGeometry
 
-__all__ = ["METHODS", "cg", "reconstruct", "sirt", "tikhonov_scale"]
+__all__ = ["METHODS", "IncrementalCG", "cg", "reconstruct", "sirt", "tikhonov_scale"]
 
 METHODS = ("cg", "sirt")
 """The reconstruction methods :func:`reconstruct` accepts."""
@@ -52,7 +53,7 @@ def _dot(a: torch.Tensor, b: torch.Tensor) -> float:
     return float(torch.dot(a.reshape(-1).double(), b.reshape(-1).double()))
 
 
-def _projector(projections, vol_geom, geom, projector: Projector | None) -> Projector:
+def _projector(projections, vol_geom, geom, projector: Projector | None, check: bool = True) -> Projector:
     if not isinstance(projections, torch.Tensor):
         raise GeometryError(f"projections must be a torch.Tensor, got {type(projections).__name__}")
     if projector is None:
@@ -60,7 +61,8 @@ def _projector(projections, vol_geom, geom, projector: Projector | None) -> Proj
         projector.keep_grids(_GRID_BYTES["cuda" if projections.device.type == "cuda" else "cpu"])
     elif projector.vol_geom != vol_geom or projector.geom != geom:
         raise GeometryError("projector was built for another volume or cone-beam geometry")
-    projector.check_tensor(projections, projector.proj_shape, "projections")
+    if check:
+        projector.check_tensor(projections, projector.proj_shape, "projections")
     return projector
 
 
@@ -93,6 +95,163 @@ def tikhonov_scale(op: Projector, weights: torch.Tensor | None = None) -> float:
     return _dot(a1, wa1) / op.vol_geom.n_voxels
 
 
+class IncrementalCG:
+    """CGLS on ``min ||A x - b||_W^2 + lam ||x||^2`` over a set of views that grows.
+
+    The acquisition loop adds one view at a time and runs a few warm-started CG iterations
+    after each. A fresh :func:`cg` call would project every view four more times per update
+    just to set up (the start residual ``b - A x0``, its back projection, ``A 1`` for
+    ``lam`` and ``A^T W b`` for the stopping rule); this object carries those along instead
+    -- the residual ``r = b - A x`` per view, ``g = A^T W r``, ``A^T W b`` and the terms of
+    ``tikhonov_scale`` -- so :meth:`add_views` projects only the new views, and each
+    :meth:`solve` iteration costs one forward and one back projection of all views, as in
+    :func:`cg`. Each :meth:`solve` restarts CG from the current ``x`` (``lam`` changes as views
+    arrive), which is exactly what ``cg(..., x0=x)`` on all views does; only float32 rounding
+    of the carried residual differs.
+
+    Views are kept in groups of at most ``group_views`` (each with its own :class:`Projector`
+    and, within the memory bound, kept sampling grids), so adding a view re-plans one small
+    group, not the whole set.
+
+    Args:
+        vol_geom: the grid of ``x``.
+        device: torch device of the state; inputs must be on it.
+        tikhonov: ``lam`` relative to the mean row sum of ``A^T W A`` (>= 0).
+        x0: ``(nz, ny, nx)`` float32 start (copied); None for zeros.
+        group_views: views per group.
+    """
+
+    def __init__(
+        self,
+        vol_geom: VolumeGeometry,
+        device: torch.device | str = "cpu",
+        *,
+        tikhonov: float = 1e-2,
+        x0: torch.Tensor | None = None,
+        group_views: int = 16,
+    ):
+        if not tikhonov >= 0:
+            raise ConfigError(f"tikhonov must be >= 0, got {tikhonov!r}")
+        if int(group_views) != group_views or group_views < 1:
+            raise ConfigError(f"group_views must be a positive integer, got {group_views!r}")
+        self.vol_geom = vol_geom
+        self.device = torch.device(device)
+        self.tikhonov = float(tikhonov)
+        self.group_views = int(group_views)
+        self._groups: list[_Group] = []
+        self._zero_start = x0 is None
+        if x0 is None:
+            self.x = torch.zeros(vol_geom.shape, dtype=torch.float32, device=self.device)  # (nz, ny, nx)
+        else:
+            if not isinstance(x0, torch.Tensor) or tuple(x0.shape) != tuple(vol_geom.shape) or x0.dtype != torch.float32:
+                raise GeometryError(f"x0 must be a float32 tensor of shape {tuple(vol_geom.shape)}")
+            self.x = x0.to(self.device).clone()
+        self._g = torch.zeros_like(self.x)  # A^T W r
+        self._ref = torch.zeros_like(self.x)  # A^T W b
+        self._scale_sum = 0.0  # (A 1)^T W (A 1)
+
+    @property
+    def n_views(self) -> int:
+        return sum(grp.op.geom.n_views for grp in self._groups)
+
+    @property
+    def lam(self) -> float:
+        """``tikhonov * tikhonov_scale`` of the views so far."""
+        return self.tikhonov * self._scale_sum / self.vol_geom.n_voxels if self.tikhonov > 0 else 0.0
+
+    def add_views(
+        self,
+        projections: torch.Tensor,
+        geom: ConeBeamGeometry,
+        weights: torch.Tensor | None = None,
+        projector: Projector | None = None,
+    ) -> None:
+        """Add ``V`` views: ``projections`` ``(V, rows, cols)`` float32, their ``geom`` and ``W``.
+
+        ``projector``: a :class:`Projector` of exactly these views to use (it then forms a group
+        of its own). Costs two forward and two back projections of the new views (one fewer of
+        each when ``x`` is still the zero start, one forward fewer without Tikhonov).
+        """
+        op_new = _projector(projections, self.vol_geom, geom, projector)
+        if op_new.device != self.device:
+            raise GeometryError(f"projections are on {op_new.device}, the reconstruction on {self.device}")
+        w = _weights(weights, op_new)
+        wb = projections if w is None else w * projections
+        if self.tikhonov > 0:
+            a1 = op_new.forward(torch.ones(self.vol_geom.shape, dtype=torch.float32, device=self.device))
+            self._scale_sum += _dot(a1, a1 if w is None else w * a1)
+        atb = op_new.adjoint(wb)
+        self._ref += atb
+        if self._zero_start:  # r = b, so A^T W r = A^T W b
+            r = projections.clone()
+            self._g += atb
+        else:
+            r = projections - op_new.forward(self.x)
+            self._g += op_new.adjoint(r if w is None else w * r)
+        last = self._groups[-1] if self._groups else None
+        if (projector is None and last is not None and not last.sealed
+                and last.op.geom.det_shape == geom.det_shape
+                and last.op.geom.n_views + geom.n_views <= self.group_views):
+            merged = ConeBeamGeometry.concatenate([last.op.geom, geom])
+            w_all = None if (last.w is None and w is None) else torch.cat([
+                last.w if last.w is not None else torch.ones_like(last.r), w if w is not None else torch.ones_like(r)])
+            self._groups[-1] = _Group(_projector(projections, self.vol_geom, merged, None, check=False),
+                                      torch.cat([last.r, r]), w_all, sealed=False)
+        else:
+            self._groups.append(_Group(op_new, r, w, sealed=projector is not None or geom.n_views >= self.group_views))
+
+    def solve(self, iterations: int, *, tol: float = 1e-6, callback: Callback | None = None) -> torch.Tensor:
+        """Run at most ``iterations`` CG iterations from the current ``x``; returns the live ``x``.
+
+        The stopping rule and ``callback`` are those of :func:`cg`.
+        """
+        n_iter = _iterations(iterations)
+        if not self._groups:
+            raise GeometryError("no views to reconstruct from: add_views first")
+        lam = self.lam
+        x = self.x
+        s = self._g - lam * x if lam else self._g.clone()
+        gamma = _dot(s, s)
+        stop = (tol * tol) * _dot(self._ref, self._ref) if tol > 0 else 0.0
+        p = s.clone()
+        for k in range(1, n_iter + 1):
+            if gamma <= stop or gamma == 0.0:
+                break
+            qs = [grp.op.forward(p) for grp in self._groups]  # (V_g, rows, cols) each
+            delta = sum(_dot(q, grp.weighted(q)) for q, grp in zip(qs, self._groups)) + lam * _dot(p, p)
+            if delta <= 0.0:
+                break
+            alpha = gamma / delta
+            x.add_(p, alpha=alpha)
+            g = torch.zeros_like(x)
+            for q, grp in zip(qs, self._groups):
+                grp.r.sub_(q, alpha=alpha)
+                g += grp.op.adjoint(grp.weighted(grp.r))
+            self._g = g
+            s = g - lam * x if lam else g.clone()
+            gamma_new = _dot(s, s)
+            p.mul_(gamma_new / gamma).add_(s)
+            gamma = gamma_new
+            if callback is not None:
+                data = sum(_dot(grp.r, grp.weighted(grp.r)) for grp in self._groups)
+                callback(k, x, (data + lam * _dot(x, x)) ** 0.5)
+        self._zero_start = self._zero_start and not bool(x.any())
+        return x
+
+
+@dataclass
+class _Group:
+    """Views of an :class:`IncrementalCG` that share one projector."""
+
+    op: Projector
+    r: torch.Tensor  # (V_g, rows, cols) residual b - A x
+    w: torch.Tensor | None  # (V_g, rows, cols) weights, None for 1
+    sealed: bool  # takes no more views
+
+    def weighted(self, y: torch.Tensor) -> torch.Tensor:
+        return y if self.w is None else self.w * y
+
+
 def cg(
     projections: torch.Tensor,
     vol_geom: VolumeGeometry,
@@ -108,6 +267,8 @@ def cg(
     projector: Projector | None = None,
 ) -> torch.Tensor:
     """CG (CGLS) on ``min ||A x - b||_W^2 + lam ||x||^2``, ``lam = tikhonov * tikhonov_scale``.
+
+    One :class:`IncrementalCG` with all views at once.
 
     Args:
         projections: ``(V, rows, cols)`` float32 line integrals ``b``.
@@ -129,44 +290,11 @@ def cg(
         ``(nz, ny, nx)`` float32 volume on the projections' device.
     """
     op = _projector(projections, vol_geom, geom, projector)
-    n_iter = _iterations(iterations)
-    if not tikhonov >= 0:
-        raise ConfigError(f"tikhonov must be >= 0, got {tikhonov!r}")
-    w = _weights(weights, op)
-    x = _start(x0, op, projections.device)
-    lam = float(tikhonov) * tikhonov_scale(op, w) if tikhonov > 0 else 0.0
-
-    def weighted(r):
-        return r if w is None else w * r
-
-    r = projections - op.forward(x) if x0 is not None else projections.clone()  # (V, rows, cols)
-    s = op.adjoint(weighted(r))  # (nz, ny, nx)
-    if lam:
-        s.sub_(x, alpha=lam)
-    gamma = _dot(s, s)
-    stop = 0.0
-    if tol > 0:  # relative to ||A^T W b||, which a warm start costs one more back projection
-        ref = op.adjoint(weighted(projections)) if x0 is not None else s
-        stop = (tol * tol) * _dot(ref, ref)
-    p = s.clone()
-    for k in range(1, n_iter + 1):
-        if gamma <= stop or gamma == 0.0:
-            break
-        q = op.forward(p)  # (V, rows, cols)
-        delta = _dot(q, weighted(q)) + lam * _dot(p, p)
-        if delta <= 0.0:
-            break
-        alpha = gamma / delta
-        x.add_(p, alpha=alpha)
-        r.sub_(q, alpha=alpha)
-        s = op.adjoint(weighted(r))
-        if lam:
-            s.sub_(x, alpha=lam)
-        gamma_new = _dot(s, s)
-        p.mul_(gamma_new / gamma).add_(s)
-        gamma = gamma_new
-        if callback is not None:
-            callback(k, x, (_dot(r, weighted(r)) + lam * _dot(x, x)) ** 0.5)
+    if x0 is not None:
+        op.check_tensor(x0, op.vol_geom.shape, "x0")
+    state = IncrementalCG(vol_geom, projections.device, tikhonov=tikhonov, x0=x0, group_views=geom.n_views)
+    state.add_views(projections, geom, weights, projector=op)
+    x = state.solve(iterations, tol=tol, callback=callback)
     if nonneg:
         x.clamp_(min=0)
     return x

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from ctgym.ct.projector import Projector, back_project, forward_project
-from ctgym.ct.reconstruct import cg, reconstruct, sirt, tikhonov_scale
+from ctgym.ct.reconstruct import IncrementalCG, cg, reconstruct, sirt, tikhonov_scale
 from ctgym.errors import ConfigError, GeometryError
 from ctgym.geometry import ScannerSetup, VolumeGeometry, rotation_from_direction
 
@@ -196,3 +196,32 @@ def test_cpu_and_cuda_reconstructions_agree(problem, method):
     lhs = (forward_project(xr, VOL, GEOM).double() * y.double()).sum()
     rhs = (xr.double() * back_project(y, VOL, GEOM).double()).sum()
     assert abs(lhs - rhs).item() <= 1e-4 * abs(lhs).item()
+
+
+def test_incremental_cg_matches_warm_started_cg_on_the_growing_view_set(problem):
+    """Views added one at a time, a few iterations each (the acquisition loop): the carried
+    residual, gradient, lam and stopping reference give what a fresh warm-started ``cg`` on all
+    views so far gives, while groups of views are merged and sealed along the way."""
+    truth, b, op = problem
+    w = torch.linspace(0.5, 1.5, b.numel()).reshape(b.shape)
+    state = IncrementalCG(VOL, tikhonov=1e-2, group_views=4)
+    state.add_views(b[:40], GEOM[:40], w[:40])
+    x_ref = cg(b[:40], VOL, GEOM[:40], iterations=5, tikhonov=1e-2, weights=w[:40])
+    assert _rel(state.solve(5).clone(), x_ref) < 1e-5
+    for n in range(41, 50):
+        state.add_views(b[n - 1 : n], GEOM[n - 1 : n], w[n - 1 : n])
+        x_ref = cg(b[:n], VOL, GEOM[:n], iterations=2, tikhonov=1e-2, weights=w[:n], x0=x_ref)
+        assert _rel(state.solve(2).clone(), x_ref) < 1e-4, n
+    assert state.n_views == 49
+    assert state.lam == pytest.approx(1e-2 * tikhonov_scale(Projector(VOL, GEOM[:49]), w[:49]), rel=1e-5)
+
+
+def test_incremental_cg_refuses_an_empty_solve_and_mismatched_views(problem):
+    _, b, _ = problem
+    state = IncrementalCG(VOL)
+    with pytest.raises(GeometryError, match="add_views"):
+        state.solve(3)
+    with pytest.raises(GeometryError, match="shape"):
+        state.add_views(b[:2, :10], GEOM[:2])
+    with pytest.raises(ConfigError, match="group_views"):
+        IncrementalCG(VOL, group_views=0)
