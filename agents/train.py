@@ -9,6 +9,7 @@ alike.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -21,11 +22,21 @@ from agents.features import SphereConvExtractor
 __all__ = ["MaskedAgent", "make_env_fn", "make_vec_env", "train"]
 
 
-def make_env_fn(config="fast", sample="random", seed: int = 0, **env_kwargs: Any) -> Callable[[], gym.Env]:
-    """A picklable factory of one ``ctgym/RoboticCT-v0`` (for ``SubprocVecEnv``)."""
+def make_env_fn(config="fast", sample="random", seed: int = 0, torch_threads: int | None = None,
+                **env_kwargs: Any) -> Callable[[], gym.Env]:
+    """A picklable factory of one ``ctgym/RoboticCT-v0`` (for ``SubprocVecEnv``).
+
+    ``torch_threads``: set the torch CPU threads of the process that builds the env (a
+    subprocess worker); None leaves them.
+    """
 
     def _make() -> gym.Env:
         import ctgym  # noqa: F401  (registers the id in the subprocess)
+
+        if torch_threads is not None:
+            import torch
+
+            torch.set_num_threads(torch_threads)
 
         env = gym.make("ctgym/RoboticCT-v0", config=config, sample=sample, **env_kwargs)
         env.reset(seed=seed)
@@ -35,11 +46,20 @@ def make_env_fn(config="fast", sample="random", seed: int = 0, **env_kwargs: Any
 
 
 def make_vec_env(n_envs: int = 1, *, subprocess: bool = False, config="fast", sample="random", seed: int = 0,
-                 **env_kwargs: Any):
-    """``n_envs`` environments seeded ``seed, seed+1, ...`` in a Dummy- or SubprocVecEnv."""
+                 torch_threads: int | None = None, **env_kwargs: Any):
+    """``n_envs`` environments seeded ``seed, seed+1, ...`` in a Dummy- or SubprocVecEnv.
+
+    Subprocess workers share the machine's cores: each gets ``torch_threads`` torch threads,
+    by default ``cores // n_envs`` (at least 1), since every worker starting a thread per core
+    oversubscribes the machine and runs several times slower.
+    """
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-    fns = [make_env_fn(config, sample, seed + i, **env_kwargs) for i in range(n_envs)]
+    if subprocess and torch_threads is None:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        torch_threads = max(1, cores // n_envs)
+    fns = [make_env_fn(config, sample, seed + i, torch_threads if subprocess else None, **env_kwargs)
+           for i in range(n_envs)]
     return SubprocVecEnv(fns, start_method="spawn") if subprocess else DummyVecEnv(fns)
 
 

@@ -1,5 +1,5 @@
 # CPU scale for tests, CI and the README's main job: 64x64 detector, 32^3 loop and 48^3 final
-# reconstructions of a 100 mm cube, Nside 3 scout sphere and Nside 8 loop sphere.
+# reconstructions of a 100 mm cube (loop images binned to 32x32), Nside 3 scout sphere and Nside 8 loop sphere.
 name: fast
 device: cpu
 scanner:
@@ -12,8 +12,11 @@ scanner:
 recon:
   extent_mm: 100.0
   loop_shape: 32
-  loop_binning: 1
-  loop_iterations: 4
+  # The loop grid's voxels are 3.1 mm: its images are binned once more to 32 x 32 rays of 3.4 mm
+  # at the isocentre (rays as far apart as voxels; 64 x 64 rays cost 3.5x the time and gave the
+  # same episode quality), and each new image gets 2 warm-started CG iterations on the whole pool.
+  loop_binning: 2
+  loop_iterations: 2
   final_shape: 48
   iterations: 30
 physics:

@@ -12,19 +12,18 @@
 
 from __future__ import annotations
 
-from collections import OrderedDict
-
 import numpy as np
 import torch
 from scipy import ndimage
 from skimage.metrics import structural_similarity
 
 from ctgym.geometry import VolumeGeometry
+from ctgym.samples.sample import LRUCache
 
 __all__ = ["profile_sharpness", "quality_masks", "reconstruction_quality"]
 
 
-_MASKS: OrderedDict = OrderedDict()  # (repr(sample), grid, margin, shell) -> masks; a small LRU
+_MASKS = LRUCache(16)  # (sample.key, grid, margin, shell) -> masks
 
 
 def _masks(sample, vol_geom: VolumeGeometry, margin_mm: float, shell_mm: float):
@@ -41,14 +40,13 @@ def _masks(sample, vol_geom: VolumeGeometry, margin_mm: float, shell_mm: float):
 
 def quality_masks(sample, vol_geom: VolumeGeometry, margin_mm: float = 4.0, shell_mm: float = 6.0):
     """``(region, shell)`` boolean ``(nz, ny, nx)`` masks used by ``reconstruction_quality``."""
-    key = (repr(sample), vol_geom, float(margin_mm), float(shell_mm))
-    if key in _MASKS:
-        _MASKS.move_to_end(key)
-    else:
-        _MASKS[key] = _masks(sample, vol_geom, float(margin_mm), float(shell_mm))
-        if len(_MASKS) > 16:
-            _MASKS.popitem(last=False)
-    return _MASKS[key]
+    # The content hash, not repr(sample): the repr of every part took 20 ms a call.
+    key = (sample.key, vol_geom, float(margin_mm), float(shell_mm))
+    masks = _MASKS.get(key)
+    if masks is None:
+        masks = _masks(sample, vol_geom, float(margin_mm), float(shell_mm))
+        _MASKS.put(key, masks)
+    return masks
 
 
 def _rmse(diff: np.ndarray, mask: np.ndarray) -> float:

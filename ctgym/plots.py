@@ -82,15 +82,23 @@ def slices_figure(volume, path: Path, title: str = "") -> None:
     _save(fig, path)
 
 
-def episode_frame(session) -> np.ndarray:
-    """``(H, W, 3)`` uint8: the score map with acquired poses beside a slice of the loop reconstruction."""
-    fig, (ax_map, ax_slice) = plt.subplots(1, 2, figsize=(8, 3.2), gridspec_kw={"width_ratios": [2, 1]})
+def episode_frame(session, robot_view: np.ndarray | None = None) -> np.ndarray:
+    """``(H, W, 3)`` uint8: the score map with acquired poses beside a slice of the loop
+    reconstruction, and ``robot_view`` ``(h, w, 3)`` uint8 (the cell, rendered) beside them if given."""
+    ratios = [2, 1] + ([1.3] if robot_view is not None else [])
+    fig, axes = plt.subplots(1, len(ratios), figsize=(8 + 3.5 * (robot_view is not None), 3.2),
+                             gridspec_kw={"width_ratios": ratios})
+    ax_map, ax_slice = axes[0], axes[1]
     _draw_map(ax_map, session, f"{session.n_acquired} images")
     if session.volume is not None:
         vol = session.volume.detach().cpu().numpy()
         ax_slice.imshow(vol[:, :, vol.shape[2] // 2], cmap="gray", origin="lower")
     ax_slice.set_title("loop reconstruction, YZ", fontsize=9)
     ax_slice.axis("off")
+    if robot_view is not None:
+        axes[2].imshow(robot_view)
+        axes[2].set_title("robot", fontsize=9)
+        axes[2].axis("off")
     fig.canvas.draw()
     frame = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
     plt.close(fig)

@@ -1,86 +1,113 @@
-"""Environment steps per second at the fast scale, one env and vectorised, cache warm.
+"""Environment steps per second, one env and vectorised, with the measurement cache warm.
 
-    python scripts/bench_env.py --config fast [--steps 40] [--n-envs 2] [--json]
+    python scripts/bench_env.py --config fast [--steps 30] [--n-envs 2] [--json]
 
-The measurement cache is warmed by a first episode with the same seed on a fixed sample, so the
-timed episode re-uses the simulated and calibrated images (as training on a fixed sample does);
-what remains per step is the motion plan, the reconstruction update, segmentation, re-scoring
-and the observation.
+Each env (a ``SubprocVecEnv`` worker for the vectorised figure) plays a warm-up episode with a
+fixed seed on a fixed sample and then the same episode again, timed: the second one re-uses the
+simulated and calibrated images, as training on a fixed sample does. What remains per step is
+the motion plan (IK and path), the reconstruction update, segmentation, re-scoring, the quality
+term of the reward and the observation.
+
+Figures (steps/s count env steps; the vectorised ones all envs' steps):
+
+* ``steps_per_s``, ``steps_per_s_vec``: ``step`` calls only -- ``--steps`` is kept below an
+  episode's length so that no episode ends (and auto-resets) inside the timed loop;
+* ``reset_s``, ``reset_s_vec``: one ``reset`` (the scout scan: about a hundred poses planned,
+  a 30-iteration reconstruction), timed on its own;
+* ``episode_steps_per_s``, ``episode_steps_per_s_vec``: the rate over reset plus steps, what
+  training with episodes of ``--steps`` steps would see.
+
+Torch threads: the single env gets every core; each of ``--n-envs`` workers gets
+``cores // n_envs`` (``agents.train.make_vec_env``), so the two figures use the same cores.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import numpy as np
 import torch
 
 
-def _rollout(env, seed: int, steps: int) -> int:
-    env.reset(seed=seed)
-    rng = np.random.default_rng(seed)
-    done = 0
-    for _ in range(steps):
-        mask = env.unwrapped.action_masks()
-        _, _, terminated, truncated, _ = env.step(int(rng.choice(np.flatnonzero(mask))))
-        done += 1
-        if terminated or truncated:
-            break
-    return done
+def _single(config: str, sample: str, steps: int) -> dict:
+    import gymnasium as gym
+
+    import ctgym  # noqa: F401
+
+    env = gym.make("ctgym/RoboticCT-v0", config=config, sample=sample)
+
+    def episode() -> tuple[float, float, int]:
+        t0 = time.perf_counter()
+        env.reset(seed=0)
+        t1 = time.perf_counter()
+        rng = np.random.default_rng(0)
+        n = 0
+        for _ in range(steps):
+            mask = env.unwrapped.action_masks()
+            _, _, terminated, truncated, _ = env.step(int(rng.choice(np.flatnonzero(mask))))
+            n += 1
+            if terminated or truncated:
+                break
+        return t1 - t0, time.perf_counter() - t1, n
+
+    episode()  # warm the caches
+    reset_s, steps_s, n = episode()
+    env.close()
+    return {"steps_per_s": n / steps_s, "reset_s": reset_s, "episode_steps_per_s": n / (reset_s + steps_s),
+            "steps_timed": n}
+
+
+def _vectorised(config: str, sample: str, steps: int, n_envs: int) -> dict:
+    from agents.train import make_vec_env
+
+    vec = make_vec_env(n_envs, subprocess=True, config=config, sample=sample, seed=0)
+
+    def episode() -> tuple[float, float, int]:
+        vec.seed(0)
+        t0 = time.perf_counter()
+        vec.reset()
+        t1 = time.perf_counter()
+        rng = np.random.default_rng(0)  # the same actions in both rounds: the second hits the cache
+        n = 0
+        for _ in range(steps):
+            masks = np.stack(vec.env_method("action_masks"))
+            actions = np.array([rng.choice(np.flatnonzero(m)) for m in masks])
+            _, _, dones, _ = vec.step(actions)
+            n += n_envs
+            if dones.any():
+                raise RuntimeError(f"an episode ended within {steps} steps (auto-reset in the timed loop): "
+                                   "lower --steps")
+        return t1 - t0, time.perf_counter() - t1, n
+
+    episode()
+    reset_s, steps_s, n = episode()
+    vec.close()
+    return {"steps_per_s_vec": n / steps_s, "reset_s_vec": reset_s,
+            "episode_steps_per_s_vec": n / (reset_s + steps_s)}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default="fast")
     parser.add_argument("--sample", default="paper-1")
-    parser.add_argument("--steps", type=int, default=40)
+    parser.add_argument("--steps", type=int, default=30, help="timed steps per env (below an episode's length)")
     parser.add_argument("--n-envs", type=int, default=2)
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
-    torch.set_num_threads(1 if args.n_envs > 1 else 2)
-
-    import gymnasium as gym
-
-    import ctgym  # noqa: F401
-
-    env = gym.make("ctgym/RoboticCT-v0", config=args.config, sample=args.sample)
-    _rollout(env, 0, args.steps)  # warm the cache
-    t = time.perf_counter()
-    n = _rollout(env, 0, args.steps)
-    steps_per_s = n / (time.perf_counter() - t)
-    env.close()
-
-    from agents.train import make_vec_env
-
-    vec = make_vec_env(args.n_envs, subprocess=True, config=args.config, sample=args.sample, seed=0)
-
-    def vec_steps(k: int) -> int:
-        vec.seed(0)
-        vec.reset()
-        rng = np.random.default_rng(0)  # the same actions in both rounds: the second hits the cache
-        count = 0
-        for _ in range(k):
-            masks = np.stack(vec.env_method("action_masks"))
-            actions = np.array([rng.choice(np.flatnonzero(m)) for m in masks])
-            vec.step(actions)
-            count += args.n_envs
-        return count
-
-    vec_steps(args.steps)  # warm the caches
-    t = time.perf_counter()
-    n_vec = vec_steps(args.steps)
-    steps_per_s_vec = n_vec / (time.perf_counter() - t)
-    vec.close()
-    result = {"config": args.config, "steps_per_s": steps_per_s, "steps_per_s_vec": steps_per_s_vec,
-              "n_envs": args.n_envs}
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    torch.set_num_threads(cores)
+    result = {"config": args.config, "cores": cores, "n_envs": args.n_envs}
+    result.update(_single(args.config, args.sample, args.steps))
+    result.update(_vectorised(args.config, args.sample, args.steps, args.n_envs))
     if args.json:
         print(json.dumps(result))
         return
-    print(f"{'figure':<20}{'value':>10}")
+    print(f"{'figure':<26}{'value':>10}")
     for k, v in result.items():
-        print(f"{k:<20}{v:>10.2f}" if isinstance(v, float) else f"{k:<20}{v!s:>10}")
+        print(f"{k:<26}{v:>10.2f}" if isinstance(v, float) else f"{k:<26}{v!s:>10}")
 
 
 if __name__ == "__main__":

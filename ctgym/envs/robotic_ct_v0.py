@@ -10,7 +10,7 @@ from gymnasium import spaces
 
 from ctgym.acquisition import AcquisitionSession
 from ctgym.config import Config, load_config
-from ctgym.errors import CtGymError
+from ctgym.errors import CtGymError, RobotError
 from ctgym.observation import build_observation, observation_space
 from ctgym.robot import RobotCell
 from ctgym.samples import Sample, get_sample, random_sample
@@ -78,7 +78,7 @@ class RoboticCTEnv(gym.Env):
     | --- | --- | --- |
     | ``config`` | ``"fast"`` | built-in name, YAML path or ``Config`` |
     | ``sample`` | ``"random"`` | ``"paper-1"``, ``"paper-2"``, ``"random"`` (new procedural sample each episode), a path, or a ``Sample``; ``reset(options={"sample": ...})`` overrides per episode |
-    | ``render_mode`` | ``None`` | ``"rgb_array"``: score map with acquired poses beside a slice of the reconstruction |
+    | ``render_mode`` | ``None`` | ``"rgb_array"``: score map with acquired poses beside a slice of the reconstruction and, where MuJoCo has OpenGL (``MUJOCO_GL=egl`` or ``osmesa``), the robot at its current configuration |
     | ``overrides`` | ``None`` | dotted config overrides, e.g. ``{"physics.noise": False}`` |
     | ``budget``, ``reward``, ``motion_cost_per_s``, ``invalid_action``, ``invalid_penalty``, ``max_invalid_in_row``, ``coarse_recon_obs``, ``scout_nside``, ``loop_nside``, ``r_deg``, ``s``, ``device`` | config | shorthands for those config keys |
 
@@ -125,6 +125,7 @@ class RoboticCTEnv(gym.Env):
         self.session: AcquisitionSession | None = None
         self._quality = 0.0
         self._invalid_in_row = 0
+        self._robot_view_ok = True
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -141,7 +142,7 @@ class RoboticCTEnv(gym.Env):
             sample = random_sample(self.np_random)
         if self._robot is None:
             self._robot = RobotCell(self.config)
-        cache = self._caches.setdefault(repr(sample), {}) if sample is self._fixed_sample else None
+        cache = self._caches.setdefault(sample.key, {}) if sample is self._fixed_sample else None
         self.session = AcquisitionSession(self.config, sample, self.np_random, robot=self._robot,
                                           measurement_cache=cache)
         self.session.scout()
@@ -197,7 +198,13 @@ class RoboticCTEnv(gym.Env):
             return None
         from ctgym.plots import episode_frame
 
-        return episode_frame(self.session)
+        robot_view = None
+        if self._robot_view_ok:
+            try:
+                robot_view = self._robot.render(self.session.q, width=320, height=240)
+            except RobotError:  # no OpenGL backend (set MUJOCO_GL=egl or osmesa): the frame goes without
+                self._robot_view_ok = False
+        return episode_frame(self.session, robot_view)
 
     # ------------------------------------------------------------------ helpers
     def final_quality(self) -> float:

@@ -157,6 +157,39 @@ def test_render_rgb_array():
     assert frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype == np.uint8
 
 
+_ROBOT_FRAME = """
+import numpy as np
+from ctgym.envs.robotic_ct_v0 import RoboticCTEnv
+from ctgym.errors import RobotError
+e = RoboticCTEnv(config="tiny", sample="paper-1", render_mode="rgb_array")
+e.reset(seed=0)
+try:
+    e._robot.render(width=32, height=24)
+except RobotError:
+    print("no-gl")
+else:
+    with_robot = e.render()
+    e._robot_view_ok = False
+    without = e.render()
+    print(with_robot.shape[1], without.shape[1], with_robot.shape[0] == without.shape[0])
+"""
+
+
+def test_render_adds_the_robot_view_where_opengl_works():
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, MUJOCO_GL="egl")  # MuJoCo picks its GL backend at import: a fresh process
+    out = subprocess.run([sys.executable, "-c", _ROBOT_FRAME], env=env, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    last = out.stdout.split()
+    if last[-1] == "no-gl":
+        pytest.skip("no EGL here: MuJoCo cannot render the robot")
+    wide, narrow, same_height = last
+    assert int(wide) > int(narrow) and same_height == "True"
+
+
 def test_pickle_round_trip():
     e = RoboticCTEnv(**TINY)
     e.reset(seed=0)
