@@ -386,6 +386,8 @@ def simulation_geometry(config: Config) -> VolumeGeometry:
 
 _LABELS_ON_DEVICE = LRUCache(2)
 _FRACTIONS = LRUCache(4)
+_TRUTH = LRUCache(8)
+_TRUTH_CACHE_VOXELS = 1 << 21  # ground truths up to 8 MB are kept
 
 
 def _device_labels(sample: Sample, grid: VolumeGeometry, device: torch.device) -> torch.Tensor:
@@ -599,9 +601,14 @@ def ground_truth_volume(
 
     Each voxel is the mean of ``effective_mu`` over sub-samples of a finer grid (refined by
     at least 2, and so that sub-samples are at most ``antialias_mm`` apart), so partial
-    volumes at edges are right. Holder included.
+    volumes at edges are right. Holder included. Volumes of loop size are kept per sample and
+    grid (every episode on a training sample needs the same one); a fresh copy is returned.
     """
     dev = torch.device(device)
+    key = (sample.key, vol_geom, physics_cfg, str(dev))
+    hit = _TRUTH.get(key)
+    if hit is not None:
+        return hit.clone()
     f = max(2, antialias_factor(vol_geom, physics_cfg))
     fine = vol_geom.refined(f)
     lut = torch.tensor([0.0 if m == "air" else effective_mu(m, physics_cfg) for m in sample.materials],
@@ -613,4 +620,6 @@ def ground_truth_volume(
         kk = min(k + step, vol_geom.shape[0])
         mu = lut[labels[k * f : kk * f].long()]
         out[k:kk] = F.avg_pool3d(mu[None, None], kernel_size=f)[0, 0]
+    if vol_geom.n_voxels <= _TRUTH_CACHE_VOXELS:
+        _TRUTH.put(key, out.clone())
     return out
