@@ -27,12 +27,12 @@ import numpy as np
 import torch
 
 from ctgym.calibration import calibrate
-from ctgym.errors import CalibrationError
 from ctgym.config import Config
 from ctgym.ct.physics import Measurement, bin_measurement, ground_truth_volume, simulate
 from ctgym.ct.reconstruct import IncrementalCG, reconstruct
 from ctgym.ct.score import l0_scores
 from ctgym.ct.segment import segment, segmentation_regions
+from ctgym.errors import CalibrationError
 from ctgym.geometry import ConeBeamGeometry, VolumeGeometry
 from ctgym.metrics import reconstruction_quality
 from ctgym.robot import RobotCell

@@ -202,7 +202,7 @@ def test_incremental_cg_matches_warm_started_cg_on_the_growing_view_set(problem)
     """Views added one at a time, a few iterations each (the acquisition loop): the carried
     residual, gradient, lam and stopping reference give what a fresh warm-started ``cg`` on all
     views so far gives, while groups of views are merged and sealed along the way."""
-    truth, b, op = problem
+    _, b, _ = problem
     w = torch.linspace(0.5, 1.5, b.numel()).reshape(b.shape)
     state = IncrementalCG(VOL, tikhonov=1e-2, group_views=4)
     state.add_views(b[:40], GEOM[:40], w[:40])

@@ -181,7 +181,8 @@ def test_render_adds_the_robot_view_where_opengl_works():
     import sys
 
     env = dict(os.environ, MUJOCO_GL="egl")  # MuJoCo picks its GL backend at import: a fresh process
-    out = subprocess.run([sys.executable, "-c", _ROBOT_FRAME], env=env, capture_output=True, text=True, timeout=600)
+    out = subprocess.run([sys.executable, "-c", _ROBOT_FRAME], env=env, capture_output=True, text=True, timeout=600,
+                         check=False)
     assert out.returncode == 0, out.stderr[-2000:]
     last = out.stdout.split()
     if last[-1] == "no-gl":
