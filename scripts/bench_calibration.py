@@ -19,6 +19,7 @@ Usage::
     PYTHONPATH=$PWD python scripts/bench_calibration.py --config configs/fast.yaml --trials 100
     PYTHONPATH=$PWD python scripts/bench_calibration.py --trials 100 --json
     PYTHONPATH=$PWD python scripts/bench_calibration.py --trials 40 --pose-error-deg 0.5 --pose-error-mm 1.0
+    PYTHONPATH=$PWD python scripts/bench_calibration.py --trials 100 --set physics.noise=false
 
 ``--pose-error-*`` set the robot's pose error, the calibration's prior and its matching gate.
 """
@@ -34,6 +35,7 @@ from collections import Counter
 
 import numpy as np
 import torch
+import yaml
 
 from ctgym.calibration import calibrate
 from ctgym.config import load_config
@@ -56,8 +58,10 @@ def _reason_kinds(message: str) -> list[str]:
     return kinds
 
 
-def run(config="fast", trials=100, sample="paper-1", seed=0, recon=True, pose_error=None, prior=True, log=None):
-    overrides = {}
+def run(config="fast", trials=100, sample="paper-1", seed=0, recon=True, pose_error=None, prior=True, log=None,
+        overrides=None):
+    user = dict(overrides or {})
+    overrides = dict(user)
     if pose_error is not None:
         deg, mm = pose_error
         overrides.update({"robot.pose_error_deg": deg, "robot.pose_error_mm": mm,
@@ -115,7 +119,7 @@ def run(config="fast", trials=100, sample="paper-1", seed=0, recon=True, pose_er
     out = {
         "config": str(config), "sample": sample, "trials": trials, "seed": seed,
         "pose_error_deg": cfg.robot.pose_error_deg, "pose_error_mm": cfg.robot.pose_error_mm,
-        "prior": prior,
+        "prior": prior, "overrides": user,
         "rotation_deg_median": q(rot_err, 50), "rotation_deg_p95": q(rot_err, 95),
         "translation_mm_median": q(tr_err, 50), "translation_mm_p95": q(tr_err, 95),
         "translation_across_beam_mm_median": q(across, 50), "translation_along_beam_mm_median": q(along, 50),
@@ -155,6 +159,8 @@ def main(argv=None) -> int:
     ap.add_argument("--pose-error-deg", type=float, default=None)
     ap.add_argument("--pose-error-mm", type=float, default=None)
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="config override (YAML value), e.g. physics.noise=false or physics.photons_per_pixel=2e5")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     pose_error = None
@@ -162,8 +168,14 @@ def main(argv=None) -> int:
         base = load_config(args.config).robot
         pose_error = (args.pose_error_deg if args.pose_error_deg is not None else base.pose_error_deg,
                       args.pose_error_mm if args.pose_error_mm is not None else base.pose_error_mm)
+    overrides = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep:
+            ap.error(f"--set takes KEY=VALUE, got {item!r}")
+        overrides[key.strip()] = yaml.safe_load(value)
     out = run(args.config, args.trials, args.sample, args.seed, not args.no_recon, pose_error, not args.no_prior,
-              log=None if args.json else sys.stderr)
+              log=None if args.json else sys.stderr, overrides=overrides)
     if args.json:
         print(json.dumps(out, indent=1))
         return 0

@@ -5,10 +5,27 @@ config's final reconstruction grid refined by ``physics.supersample`` (no invers
 forward-projects one volume per material: the fraction of each simulation voxel occupied by
 that material, estimated from sub-samples no more than ``physics.antialias_mm`` apart (so
 the 1 mm plate of paper sample 2 is not lost between the voxel centres of a 1 mm grid; with
-``antialias_mm = 0`` the fraction is 0 or 1 from the voxel centre). Each material volume is
+``antialias_mm = 0`` the fraction is 0 or 1 from the voxel centre). The holder's calibration spheres are
+not voxelised: their path lengths are added analytically (see **Calibration spheres** below).
+Each material volume is
 cropped to the box it occupies and cut into slabs of bounded size before projection: the
 projector is linear and zero outside its grid, so the sum over crops is the projection of the
 whole grid. The result ``L`` is ``(M, V, rows, cols)`` mm.
+
+**Calibration spheres** (``sphere_paths``). The calibration measures the sphere shadows to a
+hundredth of a pixel, finer than a voxelised sphere's shadow is right (on the ``fast`` scale's
+1 mm grid a 2.5 mm sphere is a few dozen voxels, its shadow blurred and biased by about a raw
+pixel). So ``simulate`` leaves each sphere out of the voxelised volumes -- the voxels keep the
+material around it, the holder's POM -- and adds its exact chord ``2 sqrt(R^2 - d^2)`` (``d`` the
+ray's distance from the centre, ``ctgym.samples.chords``) to the sphere's material and subtracts
+it from the host material it displaces. A detector pixel integrates over its area; the model
+averages the *path lengths* of ``SPHERE_SUBPIXELS`` x ``SPHERE_SUBPIXELS`` sub-rays per pixel
+(not the intensities ``exp(-mu L)``): exact for the line integral of a monochromatic beam, and
+an approximation of the detected intensity where the chord changes within a pixel (the rim),
+where it overstates ``-log`` by ``var(mu L) / 2`` over the pixel, i.e. a few 1e-3 at the fast
+scale's rim. Ground truths and reconstruction grids keep the voxelised spheres. A sphere is
+rendered so only where it is whole (no later sample part overrides it) and its host material
+is uniform; others stay voxelised.
 
 **Spectrum** (``tube_spectrum``). No spectrum package is available offline, so a documented
 model is used, sampled in bins of ``energy_bin_kev`` from 1 keV to ``kvp``:
@@ -66,9 +83,8 @@ from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -80,16 +96,15 @@ from ctgym.errors import ConfigError, GeometryError
 from ctgym.geometry import ConeBeamGeometry, VolumeGeometry
 from ctgym.samples.chords import ray_chords
 from ctgym.samples.materials import get_material, mu_per_mm
-from ctgym.samples.sample import LRUCache
-from ctgym.samples.shapes import Cylinder
-
-if TYPE_CHECKING:  # pragma: no cover
-    from ctgym.samples.sample import Sample
+from ctgym.samples.sample import LRUCache, Sample
+from ctgym.samples.shapes import Cylinder, Sphere
 
 __all__ = [
     "COUNT_FLOOR",
     "Measurement",
     "Spectrum",
+    "analytic_holder",
+    "analytic_paths",
     "antialias_factor",
     "attenuation_table",
     "bin_measurement",
@@ -107,6 +122,9 @@ __all__ = [
 
 COUNT_FLOOR = 0.5
 """Counts are clamped to at least this many photons before the log (noisy data only)."""
+
+SPHERE_SUBPIXELS = 4
+"""Sub-rays per pixel side over which a calibration sphere's path lengths are averaged."""
 
 W_K_EDGE_KEV = 69.525
 W_K_LINES_KEV = (59.3, 67.2)
@@ -535,10 +553,8 @@ def _outside_grid_paths(sample: Sample, grid: VolumeGeometry, geom: ConeBeamGeom
     return out
 
 
-def _add_outside_grid_paths(sample, grid, geom, names, paths):
-    extra = _outside_grid_paths(sample, grid, geom)
-    if not extra:
-        return names, paths
+def _add_paths(names, paths, extra: dict[str, np.ndarray]):
+    """``paths`` ``(M, V, rows, cols)`` with ``extra`` per material added (new materials appended)."""
     names = list(names)
     for material, lengths in extra.items():
         t = torch.as_tensor(lengths, dtype=paths.dtype, device=paths.device)
@@ -548,6 +564,119 @@ def _add_outside_grid_paths(sample, grid, geom, names, paths):
             names.append(material)
             paths = torch.cat([paths, t[None]])
     return tuple(names), paths
+
+
+_ANALYTIC = LRUCache(8)
+
+
+def _boxes_overlap(a, b, tol: float = 1e-6) -> bool:
+    """Whether two ``(lo (3,), hi (3,))`` bounding boxes share a volume (touching faces do not)."""
+    return bool(np.all(np.minimum(a[1], b[1]) - np.maximum(a[0], b[0]) > tol))
+
+
+def analytic_holder(sample: Sample) -> tuple[Sample, tuple[tuple[object, str, str | None], ...]]:
+    """The holder parts ``simulate`` renders exactly, and the sample left to voxelise.
+
+    Returns ``(rest, parts)``: ``rest`` is ``sample`` without those parts (its holder keeps its
+    sphere centres, only the parts go), ``parts`` is ``((shape, material, host), ...)`` for
+    :func:`analytic_paths`:
+
+    * a calibration sphere, if it is whole in ``sample`` (its centre and 14 points just inside its
+      surface have its material) and the sample without the spheres has one material there, the
+      ``host`` it displaces;
+    * a body part ``ray_chords`` can render (``Cylinder``, ``Box``; the stem in full, also below
+      the simulation grid) whose bounding box shares no volume with any other part's but the
+      spheres': nothing overrides it and it displaces nothing (``host`` ``None``).
+
+    Others stay voxelised (then a sphere's host is still the voxelised material around it).
+    Cached per sample.
+    """
+    hit = _ANALYTIC.get(sample.key)
+    if hit is not None:
+        return hit
+    holder = sample.holder
+    centres = holder.sphere_centres_mm
+
+    def is_cal(part) -> bool:
+        return (isinstance(part.shape, Sphere) and len(centres) > 0
+                and float(np.min(np.linalg.norm(centres - np.asarray(part.shape.centre_mm), axis=1))) < 1e-9)
+
+    def without(parts_out) -> Sample:
+        h = replace(holder, parts=tuple(p for p in holder.parts if p not in parts_out))
+        return Sample(sample.name, sample.parts, absorber_materials=sample.absorber_materials, holder=h)
+
+    cal = [p for p in holder.parts if is_cal(p)]
+    no_spheres = without(cal) if cal else sample
+    dirs = np.concatenate([np.eye(3), -np.eye(3),
+                           np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T / np.sqrt(3)])
+    chosen: list = []
+    for part in cal:
+        shape = part.shape
+        pts = np.asarray(shape.centre_mm) + np.concatenate([np.zeros((1, 3)), 0.98 * shape.radius_mm * dirs])
+        whole = np.all(sample.labels_at(pts) == sample.label_of(part.material))
+        host = no_spheres.labels_at(pts)
+        if whole and np.all(host == host[0]):
+            chosen.append((part, no_spheres.materials[int(host[0])]))
+    others = [p for p in sample.all_parts if not is_cal(p)]
+    for part in holder.parts:
+        if is_cal(part) or part.material == "air" or type(part.shape).__name__ not in ("Cylinder", "Box"):
+            continue
+        box = part.shape.bounds()
+        if not any(q is not part and _boxes_overlap(box, q.shape.bounds()) for q in others):
+            chosen.append((part, None))
+    out = (without([p for p, _ in chosen]) if chosen else sample,
+           tuple((p.shape, p.material, host) for p, host in chosen))
+    _ANALYTIC.put(sample.key, out)
+    return out
+
+
+_LINEAR_TOL_MM = 1e-4
+"""A pixel whose central path differs from the mean of its corners' by less than this (mm) is
+taken as linear across the pixel (its mean path is the central one); others are sub-sampled."""
+
+
+def analytic_paths(parts, geom: ConeBeamGeometry, subpixels: int = SPHERE_SUBPIXELS) -> dict[str, np.ndarray]:
+    """Path lengths ``(V, rows, cols)`` mm, per material, of exactly rendered parts.
+
+    Args:
+        parts: ``((shape, material, host), ...)`` (:func:`analytic_holder`): each shape's chord
+            (``ctgym.samples.chords.ray_chords``) is added to ``material`` and subtracted from
+            ``host`` (the material it displaces; nothing for ``None`` or ``"air"``).
+        geom: the views.
+        subpixels: a pixel's path is the mean over ``subpixels x subpixels`` sub-rays at the
+            centres of a regular grid over its area (see the module docstring). Pixels where
+            the path is linear (its centre value is the mean of its four corners' to
+            ``_LINEAR_TOL_MM``) take the central value: the same mean, for a fraction of the rays.
+    """
+    rows, cols = geom.det_shape
+    n = int(subpixels)
+    sub = (np.arange(n) + 0.5) / n - 0.5  # (n,) sub-ray offsets, pixels
+    out: dict[str, np.ndarray] = {}
+    for k in range(geom.n_views):
+        s, u, v = geom.src[k], geom.u[k], geom.v[k]
+
+        def rays(r_off, c_off):  # unit rays through pixel coordinates (..., grids of offsets)
+            e = geom.det[k] + c_off[..., None] * u + r_off[..., None] * v - s
+            return e / np.linalg.norm(e, axis=-1, keepdims=True)
+
+        rc = np.arange(rows) - (rows - 1) / 2.0
+        cc = np.arange(cols) - (cols - 1) / 2.0
+        centre = rays(*np.meshgrid(rc, cc, indexing="ij"))  # (rows, cols, 3)
+        corner = rays(*np.meshgrid(np.r_[rc - 0.5, rc[-1] + 0.5], np.r_[cc - 0.5, cc[-1] + 0.5], indexing="ij"))
+        for shape, material, host in parts:
+            lc = ray_chords(shape, s, centre)  # (rows, cols)
+            lk = ray_chords(shape, s, corner)  # (rows + 1, cols + 1)
+            mean4 = 0.25 * (lk[:-1, :-1] + lk[1:, :-1] + lk[:-1, 1:] + lk[1:, 1:])
+            ii, jj = np.nonzero(np.abs(lc - mean4) > _LINEAR_TOL_MM)
+            path = lc.copy()
+            if ii.size:
+                e = rays(rc[ii][:, None, None] + sub[None, :, None], cc[jj][:, None, None] + sub[None, None, :])  # (P, n, n, 3)
+                path[ii, jj] = ray_chords(shape, s, e).mean(axis=(1, 2))
+            for name, sign in ((material, 1.0), (host, -1.0)):
+                if name is None or name == "air":
+                    continue
+                out.setdefault(name, np.zeros((geom.n_views, rows, cols)))[k] += sign * path
+    return out
 
 
 def _photons_for(geom: ConeBeamGeometry, config: Config) -> float:
@@ -566,8 +695,10 @@ def simulate(
 ) -> Measurement:
     """Simulate the detector images of ``sample`` for the views of ``geom``.
 
-    The sample is voxelised on ``simulation_geometry(config)`` (cached per sample and grid),
-    one path-length image per material is projected, and ``measure_from_paths`` applies the
+    The sample but its calibration spheres is voxelised on ``simulation_geometry(config)``
+    (cached per sample and grid), one path-length image per material is projected, the spheres
+    and the stem below the grid are added exactly (:func:`sphere_paths`, averaged over
+    ``SPHERE_SUBPIXELS``^2 sub-rays per pixel), and ``measure_from_paths`` applies the
     spectrum, detector and noise. A pixel of ``geom`` receives ``photons_per_pixel`` scaled by
     its area relative to a binned pixel, so raw images (``scanner.geometry(..., binning=1)``)
     binned with ``bin_measurement(m, scanner.binning)`` give ``photons_per_pixel`` per pixel.
@@ -584,8 +715,10 @@ def simulate(
     """
     dev = torch.device(device if device is not None else config.device)
     grid = simulation_geometry(config)
-    names, paths = material_paths(sample, grid, geom, config.physics, dev)
-    names, paths = _add_outside_grid_paths(sample, grid, geom, names, paths)
+    rest, exact = analytic_holder(sample)
+    names, paths = material_paths(rest, grid, geom, config.physics, dev)
+    names, paths = _add_paths(names, paths, _outside_grid_paths(rest, grid, geom))
+    names, paths = _add_paths(names, paths, analytic_paths(exact, geom))
     return measure_from_paths(paths, names, config.physics, rng, photons_per_pixel=_photons_for(geom, config), device=dev)
 
 
