@@ -135,6 +135,10 @@ class CalibrationConfig(_Section):
     refine_iterations: int = Field(
         4, ge=0, le=20, description="re-centre the windows and re-predict the cone-beam bias this many times"
     )
+    blur_px: float | None = Field(
+        0.0, ge=0, description="the system's blur beyond the pixel area (Gaussian std, raw px) in the shadow "
+        "templates; None: estimated from each image (slower)"
+    )
     max_correction_deg: float = Field(2.0, gt=0, description="reject a calibrated rotation this far from the commanded")
     max_correction_mm: float = Field(5.0, gt=0, description="reject a calibrated translation this far from the commanded")
     model_error_px: float = Field(

@@ -26,8 +26,8 @@ import numpy as np
 from scipy.ndimage import gaussian_filter
 from scipy.optimize import linear_sum_assignment
 
-from ctgym.samples.chords import ray_chords
 from ctgym.geometry import ConeBeamGeometry
+from ctgym.samples.chords import ray_chords
 
 __all__ = [
     "Blobs",
@@ -39,6 +39,8 @@ __all__ = [
     "fit_shadows",
     "make_windows",
     "match_blobs",
+    "render_body",
+    "render_spheres",
     "render_windows",
     "window_noise",
     "window_rays",
@@ -273,8 +275,15 @@ class ShadowFit(NamedTuple):
     rss: np.ndarray
 
 
-_FD_STEP_PX = 0.25
-"""Step of the central differences of the template, pixels."""
+TEMPLATE_SUBPIXELS = 4
+"""A template pixel is the mean of the sphere's chords over ``TEMPLATE_SUBPIXELS`` x
+``TEMPLATE_SUBPIXELS`` sub-rays at the centres of a regular grid over the pixel: a detector pixel
+integrates over its area (the simulation's ``ctgym.ct.physics.SPHERE_SUBPIXELS`` grid), and a
+point-sampled template of the sphere's steep rim misplaces its shadow by about 0.03 px."""
+
+_FD_STEP_PX = 1.0 / TEMPLATE_SUBPIXELS
+"""Step of the central differences of the template, pixels: one sub-ray, so the shifted
+templates are block means of the same fine grid."""
 
 TEMPLATE_OFFSETS = np.array([[0.0, 0.0], [_FD_STEP_PX, 0.0], [-_FD_STEP_PX, 0.0], [0.0, _FD_STEP_PX], [0.0, -_FD_STEP_PX]])
 """``(5, 2)`` pixel-coordinate offsets ``(row, col)`` at which :func:`fit_shadows` wants ``T``."""
@@ -428,17 +437,57 @@ def _weighted_lsq(design: np.ndarray, target: np.ndarray, weight: np.ndarray):
     """
     _n, _, q = design.shape
     w = np.asarray(weight, dtype=np.float64)
-    # Columns scaled to unit RMS (B^2 reaches 10^3 mm^2, the constant is 1).
-    rms = np.sqrt((design**2 * (w > 0)[..., None]).sum(axis=1) / np.maximum((w > 0).sum(axis=1), 1)[:, None])
-    sc = np.where(rms > 0, 1.0 / np.where(rms > 0, rms, 1.0), 0.0)  # (N, Q)
-    d = design * sc[:, None, :]
-    xw_t = (d * w[..., None]).transpose(0, 2, 1)  # (N, Q, P)
-    gram = xw_t @ d  # (N, Q, Q)
+    xw = design * w[..., None]  # (N, P, Q)
+    gram0 = xw.transpose(0, 2, 1) @ design  # (N, Q, Q) in the columns' own units
+    rhs = xw.transpose(0, 2, 1) @ target[..., None]  # (N, Q, 1)
+    # Columns scaled to unit weighted RMS (B^2 reaches 10^3 mm^2, the constant is 1): the Jacobi
+    # scaling of the normal equations, the same as scaling the design's columns.
+    diag = np.einsum("nqq->nq", gram0)
+    sc = np.where(diag > 0, 1.0 / np.sqrt(np.where(diag > 0, diag, 1.0)), 0.0)  # (N, Q)
+    gram = gram0 * sc[:, :, None] * sc[:, None, :]
     # A whisker of ridge keeps a window with an empty column (no body, no shadow) solvable.
     gram = gram + np.trace(gram, axis1=1, axis2=2)[:, None, None] * (1e-10 * np.eye(q))
-    coef = np.linalg.solve(gram, xw_t @ target[..., None])[..., 0]  # (N, Q) scaled
-    res = target - (d @ coef[..., None])[..., 0]
-    return coef * sc, res, gram / (sc[:, :, None] * sc[:, None, :] + (sc[:, :, None] * sc[:, None, :] == 0))
+    coef = np.linalg.solve(gram, sc[..., None] * rhs)[..., 0] * sc  # (N, Q) in the columns' units
+    res = target - (design @ coef[..., None])[..., 0]
+    inv_sc = np.where(sc > 0, 1.0 / np.where(sc > 0, sc, 1.0), 1.0)  # empty columns: a unit diagonal
+    return coef, res, gram * inv_sc[:, :, None] * inv_sc[:, None, :]
+
+
+def _fine_sphere_chords(geom: ConeBeamGeometry, centres_mm, radius_mm: float, rows, cols, n: int, view: int = 0):
+    """Chords ``(N, F, F)`` of sphere ``i`` along window ``i``'s fine grid of sub-rays.
+
+    ``rows``, ``cols``: ``(N, S)`` consecutive pixel indices; the fine grid has ``n`` sub-rays per
+    pixel at offsets ``(k + 0.5) / n - 0.5`` and one more sub-ray before and after, ``F = n S + 2``.
+    The ray through detector point ``det + a u + b v`` runs along ``D + a u + b v`` (``D`` from
+    the source to the detector centre), so the distance of the centre from it is computed from
+    a few separable terms, without building the ``(N, F, F, 3)`` rays.
+    """
+    rows_n, cols_n = geom.det_shape
+    s, d0, u, v = geom.src[view], geom.det[view], geom.u[view], geom.v[view]
+    f = n * rows.shape[1] + 2
+    k = (np.arange(f) - 0.5) / n - 0.5  # (F,) fine offsets from the first pixel's centre
+    a = rows[:, :1] - (rows_n - 1) / 2.0 + k  # (N, F) row coordinate of each fine sample
+    b = cols[:, :1] - (cols_n - 1) / 2.0 + k
+    dd = d0 - s
+    w = np.asarray(centres_mm, dtype=np.float64).reshape(-1, 3) - s  # (N, 3)
+    # e = D + a v + b u: e.w and |e|^2 as sums of row terms, column terms and the a b cross term
+    ew = (w @ dd)[:, None, None] + (a * (w @ v)[:, None])[:, :, None] + (b * (w @ u)[:, None])[:, None, :]
+    ee = (dd @ dd + (2 * (dd @ v) * a + (v @ v) * a * a)[:, :, None] + (2 * (dd @ u) * b + (u @ u) * b * b)[:, None, :]
+          + 2 * (u @ v) * a[:, :, None] * b[:, None, :])
+    d2 = (w * w).sum(axis=1)[:, None, None] - ew * ew / ee
+    return 2.0 * np.sqrt(np.clip(radius_mm**2 - d2, 0.0, None))
+
+
+def _block_means(fine: np.ndarray, n: int, s: int, axis: int, offsets) -> list[np.ndarray]:
+    """Means over blocks of ``n`` fine samples along ``axis`` (``-2`` or ``-1``) for ``s`` pixels,
+    each block moved by ``offset`` fine samples (the fine grid has one spare sample each side)."""
+    c = np.cumsum(fine, axis=axis)
+    c = np.concatenate([np.zeros_like(np.take(c, [0], axis=axis)), c], axis=axis)
+    out = []
+    for o in offsets:
+        start = 1 + o + n * np.arange(s)
+        out.append((np.take(c, start + n, axis=axis) - np.take(c, start, axis=axis)) / n)
+    return out
 
 
 def window_rays(geom: ConeBeamGeometry, win: Windows, offsets_rc=TEMPLATE_OFFSETS, view: int = 0):
@@ -486,33 +535,74 @@ def render_windows(
         or a list of such pairs when ``blur_px`` is a sequence.
     """
     blurs = [float(blur_px)] if np.ndim(blur_px) == 0 else [float(b) for b in blur_px]
-    pad = int(np.ceil(3.0 * max(blurs))) + 1  # + 1: the body's central differences
-    ext = np.arange(-pad, 0)  # consecutive pixel indices, extended on both sides
+    spheres = render_spheres(geom, centres_mm, radius_mm, win, blurs, view)
+    body_img = render_body(geom, win, body, blurs, view, others_mm, centres_mm, radius_mm)
+    out = list(zip(spheres, body_img))
+    return out[0] if np.ndim(blur_px) == 0 else out
+
+
+def _padded(win: Windows, pad: int) -> Windows:
+    """The windows extended by ``pad`` consecutive pixels on every side (rows and cols only)."""
+    ext = np.arange(-pad, 0)
     rows = np.concatenate([win.rows[:, :1] + ext, win.rows, win.rows[:, -1:] - ext[::-1]], axis=1)
     cols = np.concatenate([win.cols[:, :1] + ext, win.cols, win.cols[:, -1:] - ext[::-1]], axis=1)
-    big = win._replace(rows=rows, cols=cols)
-    src, ray = window_rays(geom, big, TEMPLATE_OFFSETS, view)  # (5, N, S', S', 3)
-    w = np.asarray(centres_mm, dtype=np.float64).reshape(-1, 3) - src  # (N, 3) source to centre
-    along = np.einsum("knijc,nc->knij", ray, w)
-    d2 = np.einsum("nc,nc->n", w, w)[None, :, None, None] - along**2
-    spheres = 2.0 * np.sqrt(np.clip(radius_mm**2 - d2, 0.0, None))  # (5, N, S', S')
-    mats = [sum(ray_chords(shape, src, ray[0]) for shape in shapes) for _, shapes in body]
-    if others_mm is not None and len(others_mm):
-        o = np.asarray(others_mm, dtype=np.float64).reshape(-1, 3) - src  # (K, 3)
-        own = np.linalg.norm(o[None, :, :] - w[:, None, :], axis=2) < 1e-9  # (N, K)
-        al = np.einsum("nijc,kc->nkij", ray[0], o)
-        dd = np.einsum("kc,kc->k", o, o)[None, :, None, None] - al**2
-        chords = 2.0 * np.sqrt(np.clip(radius_mm**2 - dd, 0.0, None)) * ~own[:, :, None, None]  # (N, K, S', S')
-        mats.append(chords.sum(axis=1))
-    body_img = np.stack(mats) if mats else np.zeros((0,) + spheres.shape[1:])  # (M, N, S', S')
+    return win._replace(rows=rows, cols=cols)
+
+
+def _pad_for(blurs) -> int:
+    return int(np.ceil(3.0 * max(blurs))) + 1  # + 1: the body's central differences
+
+
+def render_spheres(geom: ConeBeamGeometry, centres_mm, radius_mm: float, win: Windows, blurs=(0.0,), view: int = 0):
+    """Templates ``(5, N, S, S)`` of the windows' own spheres, one per blur of ``blurs`` (a list).
+
+    Pixel means over ``TEMPLATE_SUBPIXELS``^2 sub-rays, at the offsets :data:`TEMPLATE_OFFSETS`
+    (see :func:`render_windows`).
+    """
+    pad = _pad_for(blurs)
+    big = _padded(win, pad)
+    n, sz = TEMPLATE_SUBPIXELS, big.rows.shape[1]
+    fine = _fine_sphere_chords(geom, centres_mm, radius_mm, big.rows, big.cols, n, view)  # (N, F, F)
+    by_row = _block_means(fine, n, sz, -2, (0, 1, -1))  # (N, S', F) each: row offsets 0, +h, -h
+    spheres = np.stack([*_block_means(by_row[0], n, sz, -1, (0,)), *_block_means(by_row[1], n, sz, -1, (0,)),
+                        *_block_means(by_row[2], n, sz, -1, (0,)), *_block_means(by_row[0], n, sz, -1, (1, -1))])
     inner = (Ellipsis, slice(pad, -pad), slice(pad, -pad))
     out = []
     for b in blurs:
         sp = gaussian_filter(spheres, b, mode="nearest", truncate=3.0, axes=(-2, -1)) if b > 0 else spheres
+        out.append(sp[inner])  # (5, N, S, S)
+    return out
+
+
+def render_body(geom: ConeBeamGeometry, win: Windows, body=(), blurs=(0.0,), view: int = 0, others_mm=None,
+                centres_mm=None, radius_mm: float = 0.0):
+    """The body's chord images ``(M, 3, N, S, S)`` (value, d/d row, d/d col), one per blur of
+    ``blurs``; the other spheres (``others_mm`` but each window's own, ``centres_mm``) as one more
+    material (see :func:`render_windows`). At the pixel centres: the body is smooth on a pixel's
+    scale but for its rims, whose misplacement its free coefficients and derivatives absorb."""
+    pad = _pad_for(blurs)
+    big = _padded(win, pad)
+    n_win, sz = big.rows.shape
+    mats = []
+    if len(body) or (others_mm is not None and len(others_mm)):
+        src, ray = window_rays(geom, big, TEMPLATE_OFFSETS[:1], view)  # (1, N, S', S', 3)
+        mats = [sum(ray_chords(shape, src, ray[0]) for shape in shapes) for _, shapes in body]
+        if others_mm is not None and len(others_mm):
+            w = np.asarray(centres_mm, dtype=np.float64).reshape(-1, 3) - src  # (N, 3) source to centre
+            o = np.asarray(others_mm, dtype=np.float64).reshape(-1, 3) - src  # (K, 3)
+            own = np.linalg.norm(o[None, :, :] - w[:, None, :], axis=2) < 1e-9  # (N, K)
+            al = np.einsum("nijc,kc->nkij", ray[0], o)
+            dd = np.einsum("kc,kc->k", o, o)[None, :, None, None] - al**2
+            chords = 2.0 * np.sqrt(np.clip(radius_mm**2 - dd, 0.0, None)) * ~own[:, :, None, None]  # (N, K, S', S')
+            mats.append(chords.sum(axis=1))
+    body_img = np.stack(mats) if mats else np.zeros((0, n_win, sz, sz))  # (M, N, S', S')
+    inner = (Ellipsis, slice(pad, -pad), slice(pad, -pad))
+    out = []
+    for b in blurs:
         bd = body_img
         if b > 0 and len(bd):
             bd = gaussian_filter(bd, b, mode="nearest", truncate=3.0, axes=(-2, -1))
         d_row = 0.5 * (np.roll(bd, -1, axis=-2) - np.roll(bd, 1, axis=-2))
         d_col = 0.5 * (np.roll(bd, -1, axis=-1) - np.roll(bd, 1, axis=-1))
-        out.append((sp[inner], np.stack([bd, d_row, d_col], axis=1)[inner]))
-    return out[0] if np.ndim(blur_px) == 0 else out
+        out.append(np.stack([bd, d_row, d_col], axis=1)[inner])
+    return out

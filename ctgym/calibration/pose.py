@@ -40,19 +40,22 @@ import numpy as np
 from threadpoolctl import ThreadpoolController
 
 from ctgym.calibration.camera import camera_for, project_points, shadow_ellipses
-from ctgym.samples.chords import holder_body
 from ctgym.calibration.detect import (
+    Windows,
     detect_blobs,
     extract,
     fit_shadows,
     make_windows,
     match_blobs,
+    render_body,
+    render_spheres,
     render_windows,
 )
 from ctgym.calibration.fusion import fuse, project
 from ctgym.config import CalibrationConfig
 from ctgym.errors import CalibrationError, GeometryError
 from ctgym.geometry import ConeBeamGeometry, ScannerSetup, rotation_angle_deg
+from ctgym.samples.chords import holder_body
 
 __all__ = ["CalibratedPose", "SphereHolder", "calibrate", "calibrated_or_commanded"]
 
@@ -338,20 +341,34 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg) -> C
     rvec, tvec = cam.pose_to_opencv(rot, trans)
     floor = _OUTLIER_FLOOR * cfg.max_reprojection_px / b
     step = 1.0  # how far the templates may sit off the shadows
-    blur = _FIRST_BLUR_PX
     obs = sigma = None
+    # The windows and the body's image (the holder body and the other spheres, in every window's
+    # background) are made once, at the first pose: later poses move them by a fraction of a
+    # pixel, which the body's free coefficients and derivative columns absorb; only each
+    # window's own sphere, whose position is measured, is re-rendered at every pose.
+    geom = scanner.geometry(rot, trans, binning=b)
+    win = make_windows(project_points(geom, centres)[0][used], fit_radius[used])
+    # The first round, still about a pixel off, uses a smooth template (it captures better and
+    # misalignment would pass for blur); the others the system's blur, known or estimated.
+    blur = cfg.blur_px
+    body_first, body_blur = render_body(geom, win, body, [max(_FIRST_BLUR_PX, blur or 0.0), blur or 0.0],
+                                        0, centres, centres[used], radius)
+    win_ids = used
     for it in range(cfg.refine_iterations):
-        geom = scanner.geometry(rot, trans, binning=b)
-        proj_all = project_points(geom, centres)[0]
-        proj = proj_all[used]
-        # A window's own shadow is its template; the other spheres' shadows are in its background.
-        win = make_windows(proj, fit_radius[used])
-        # The first round, still about a pixel off, uses a smooth template (it captures better
-        # and misalignment would pass for blur); the second, close to the pose, measures the blur.
-        if it == 1:
+        if it > 0:
+            geom = scanner.geometry(rot, trans, binning=b)
+        if len(win_ids) != len(used):  # spheres were refused: their windows go
+            sel = np.isin(win_ids, used)
+            win, win_ids = Windows(*(a[sel] for a in win)), win_ids[sel]
+            body_first, body_blur = body_first[:, :, sel], body_blur[:, :, sel]
+        proj = project_points(geom, centres[used])[0]
+        if it == 1 and blur is None:
             blur = _estimate_blur(img, geom, centres[used], radius, win, body, centres)
-        spheres, body_chords = render_windows(geom, centres[used], radius, win, body, blur_px=blur, others_mm=centres)
-        fit = fit_shadows(extract(img, win), spheres, win, body_chords, slack_px=min(step, 1.0))
+            body_blur = render_body(geom, win, body, [blur], 0, centres, centres[used], radius)[0]
+        sphere_blur = max(_FIRST_BLUR_PX, blur or 0.0) if it == 0 else blur
+        spheres = render_spheres(geom, centres[used], radius, win, [sphere_blur])[0]
+        fit = fit_shadows(extract(img, win), spheres, win, body_first if it == 0 else body_blur,
+                          slack_px=min(step, 1.0))
         keep = ~_judge(fit, used, reasons)
         used, proj, obs, sigma = used[keep], proj[keep], proj[keep] + fit.shift_rc[keep], fit.sigma_px[keep]
         if len(used) < need:

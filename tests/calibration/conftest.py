@@ -20,12 +20,24 @@ MU_POM = 0.03  # 1/mm, the holder body
 PHOTONS_RAW = 1250.0  # photons per raw pixel: the fast config's 2e4 per 4x4-binned pixel
 
 
-def pixel_rays(geom):
-    """Source ``(3,)`` and unit directions ``(rows, cols, 3)`` through every pixel centre of view 0."""
+SUBPIXELS = 4
+"""A pixel's value is the mean over SUBPIXELS x SUBPIXELS sub-rays on a regular grid over its area
+(a detector integrates over a pixel; the physics and the templates use the same rule)."""
+
+
+def pixel_rays(geom, subpixels=1):
+    """Source ``(3,)`` and unit directions through view 0's pixels: ``(rows, cols, 3)`` through the
+    centres, or ``(rows, cols, n, n, 3)`` through an ``n x n`` grid of sub-pixel points each."""
     rows, cols = geom.det_shape
     r = np.arange(rows) - (rows - 1) / 2.0
     c = np.arange(cols) - (cols - 1) / 2.0
-    pix = geom.det[0] + r[:, None, None] * geom.v[0] + c[None, :, None] * geom.u[0]
+    if subpixels > 1:
+        o = (np.arange(subpixels) + 0.5) / subpixels - 0.5
+        r = r[:, None, None, None] + o[None, None, :, None]  # (rows, 1, n, 1)
+        c = c[None, :, None, None] + o[None, None, None, :]  # (1, cols, 1, n)
+        pix = geom.det[0] + r[..., None] * geom.v[0] + c[..., None] * geom.u[0]  # (rows, cols, n, n, 3)
+    else:
+        pix = geom.det[0] + r[:, None, None] * geom.v[0] + c[None, :, None] * geom.u[0]
     ray = pix - geom.src[0]
     return geom.src[0], ray / np.linalg.norm(ray, axis=-1, keepdims=True)
 
@@ -53,8 +65,9 @@ def z_cylinder_chord(src, ray, radius, z0, z1):
     return np.where(ok, np.clip(hi - lo, 0.0, None), 0.0)
 
 
-def render(geom, holder, *, body=True, extra_spheres=(), slabs=(), hide=()):
-    """The exact ``-log`` image of the holder in view 0 of ``geom``.
+def render(geom, holder, *, body=True, extra_spheres=(), slabs=(), hide=(), subpixels=SUBPIXELS):
+    """The exact ``-log`` image of the holder in view 0 of ``geom``, each pixel the mean line
+    integral of its ``SUBPIXELS``^2 sub-rays.
 
     Args:
         holder: anything with ``sphere_centres_mm`` and ``sphere_radius_mm``.
@@ -63,9 +76,12 @@ def render(geom, holder, *, body=True, extra_spheres=(), slabs=(), hide=()):
         extra_spheres: ``((centre, radius, mu), ...)`` not in the holder model.
         slabs: ``((lo (3,), hi (3,), mu), ...)`` axis-aligned boxes, e.g. an absorber.
         hide: indices of holder spheres left out of the image.
+        subpixels: sub-rays per pixel side (1: the pixel centres).
     """
-    src, ray = pixel_rays(geom)
-    out = np.zeros(ray.shape[:2])
+    src, ray = pixel_rays(geom, subpixels)
+    if subpixels <= 1:
+        ray = ray[:, :, None, None, :]
+    out = np.zeros(ray.shape[:-1])  # (rows, cols, n, n) sub-rays; their mean at the end
     if body:
         out += MU_POM * (z_cylinder_chord(src, ray, 30.0, -34.0, -18.0) + z_cylinder_chord(src, ray, 5.0, -95.0, -34.0))
     contrast = MU_AL - (MU_POM if body else 0.0)
@@ -80,7 +96,7 @@ def render(geom, holder, *, body=True, extra_spheres=(), slabs=(), hide=()):
         tmin = np.nanmax(np.minimum(t0, t1), axis=-1)
         tmax = np.nanmin(np.maximum(t0, t1), axis=-1)
         out += mu * np.clip(tmax - tmin, 0.0, None)
-    return out
+    return out.mean(axis=(-2, -1))  # the mean line integral over each pixel
 
 
 def noisy(image, rng, photons=PHOTONS_RAW):

@@ -191,7 +191,8 @@ def test_fine_detector_works_binned_and_stays_exact(holder, cfg, oracle):
     assert _working_binning(cfg.scanner.setup(), 6.7) == 1
     rng = np.random.default_rng(21)
     r_cmd, t_cmd, r_real, t_real = oracle.pose_pair(rng, CLEAR_VIEWS[0])
-    img = oracle.render(fine.geometry(r_real, t_real, binning=1), holder)
+    # Pixel centres (2.4e6 pixels): at this pixel size the point-sampled rims are off by little.
+    img = oracle.render(fine.geometry(r_real, t_real, binning=1), holder, subpixels=1)
     res = calibrate(img, holder, fine, r_cmd, t_cmd, cfg.calibration)
     rot_err, tr_err = errors(res, r_real, t_real)
     assert rot_err < 0.005 and tr_err < 0.005
