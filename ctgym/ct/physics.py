@@ -653,30 +653,59 @@ def analytic_paths(parts, geom: ConeBeamGeometry, subpixels: int = SPHERE_SUBPIX
     sub = (np.arange(n) + 0.5) / n - 0.5  # (n,) sub-ray offsets, pixels
     out: dict[str, np.ndarray] = {}
     for k in range(geom.n_views):
-        s, u, v = geom.src[k], geom.u[k], geom.v[k]
-
-        def rays(r_off, c_off):  # unit rays through pixel coordinates (..., grids of offsets)
-            e = geom.det[k] + c_off[..., None] * u + r_off[..., None] * v - s
-            return e / np.linalg.norm(e, axis=-1, keepdims=True)
-
-        rc = np.arange(rows) - (rows - 1) / 2.0
-        cc = np.arange(cols) - (cols - 1) / 2.0
-        centre = rays(*np.meshgrid(rc, cc, indexing="ij"))  # (rows, cols, 3)
-        corner = rays(*np.meshgrid(np.r_[rc - 0.5, rc[-1] + 0.5], np.r_[cc - 0.5, cc[-1] + 0.5], indexing="ij"))
+        s, d0, u, v = geom.src[k], geom.det[k], geom.u[k], geom.v[k]
         for shape, material, host in parts:
-            lc = ray_chords(shape, s, centre)  # (rows, cols)
-            lk = ray_chords(shape, s, corner)  # (rows + 1, cols + 1)
+            box = _pixel_box(shape, s, d0, u, v, (rows, cols))
+            if box is None:
+                continue
+            (r0, r1), (c0, c1) = box
+            rc = np.arange(r0, r1) - (rows - 1) / 2.0
+            cc = np.arange(c0, c1) - (cols - 1) / 2.0
+            centre = _unit_rays(s, d0, u, v, *np.meshgrid(rc, cc, indexing="ij"))  # (h, w, 3)
+            corner = _unit_rays(s, d0, u, v, *np.meshgrid(np.r_[rc - 0.5, rc[-1] + 0.5], np.r_[cc - 0.5, cc[-1] + 0.5],
+                                                          indexing="ij"))
+            lc = ray_chords(shape, s, centre)  # (h, w)
+            lk = ray_chords(shape, s, corner)  # (h + 1, w + 1)
             mean4 = 0.25 * (lk[:-1, :-1] + lk[1:, :-1] + lk[:-1, 1:] + lk[1:, 1:])
             ii, jj = np.nonzero(np.abs(lc - mean4) > _LINEAR_TOL_MM)
-            path = lc.copy()
+            path = lc
             if ii.size:
-                e = rays(rc[ii][:, None, None] + sub[None, :, None], cc[jj][:, None, None] + sub[None, None, :])  # (P, n, n, 3)
+                e = _unit_rays(s, d0, u, v, rc[ii][:, None, None] + sub[None, :, None],
+                               cc[jj][:, None, None] + sub[None, None, :])  # (P, n, n, 3)
                 path[ii, jj] = ray_chords(shape, s, e).mean(axis=(1, 2))
             for name, sign in ((material, 1.0), (host, -1.0)):
                 if name is None or name == "air":
                     continue
-                out.setdefault(name, np.zeros((geom.n_views, rows, cols)))[k] += sign * path
+                out.setdefault(name, np.zeros((geom.n_views, rows, cols)))[k, r0:r1, c0:c1] += sign * path
     return out
+
+
+def _unit_rays(src, det, u, v, r_off, c_off) -> np.ndarray:
+    """Unit rays ``(..., 3)`` from ``src`` through detector points ``det + c_off u + r_off v``."""
+    e = det + c_off[..., None] * u + r_off[..., None] * v - src
+    return e / np.linalg.norm(e, axis=-1, keepdims=True)
+
+
+def _pixel_box(shape, src, det, u, v, det_shape) -> tuple[tuple[int, int], tuple[int, int]] | None:
+    """Pixel ranges ``((r0, r1), (c0, c1))`` holding the shadow of ``shape``'s bounding box (a
+    pixel of margin), clipped to the detector; ``None`` if it misses, the whole detector if the
+    box reaches behind the source's plane."""
+    rows, cols = det_shape
+    lo, hi = shape.bounds()
+    corners = np.array(np.meshgrid(*zip(lo, hi), indexing="ij")).reshape(3, -1).T  # (8, 3)
+    normal = np.cross(u, v)
+    depth = (corners - src) @ normal
+    if not np.all(depth * ((det - src) @ normal) > 0):
+        return (0, rows), (0, cols)
+    t = ((det - src) @ normal) / depth  # (8,) where the ray through each corner meets the detector
+    hit = src + t[:, None] * (corners - src) - det
+    pc = hit @ u / (u @ u) + (cols - 1) / 2.0
+    pr = hit @ v / (v @ v) + (rows - 1) / 2.0
+    r0, r1 = max(int(np.floor(pr.min())) - 1, 0), min(int(np.ceil(pr.max())) + 2, rows)
+    c0, c1 = max(int(np.floor(pc.min())) - 1, 0), min(int(np.ceil(pc.max())) + 2, cols)
+    if r0 >= r1 or c0 >= c1:
+        return None
+    return (r0, r1), (c0, c1)
 
 
 def _photons_for(geom: ConeBeamGeometry, config: Config) -> float:
