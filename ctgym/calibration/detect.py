@@ -136,25 +136,28 @@ def detect_blobs(
     if len(at_query) == 0:
         return empty
     area_ref = float(np.median(stats[at_query + 1, cv2.CC_STAT_AREA]))
-    centres, area_ratio, axis_ratio = [], [], []
-    for k in range(1, n_lab):
-        x0, y0, bw, bh, area = stats[k]
-        crop = response[y0 : y0 + bh, x0 : x0 + bw] * (labels[y0 : y0 + bh, x0 : x0 + bw] == k)  # (bh, bw)
-        # Intensity moments in NumPy: cv2.moments reads any (n, 2) array as a contour, not an image.
-        rr, cc = np.mgrid[0:bh, 0:bw]
-        mass = float(crop.sum())
-        mr, mc = float((crop * rr).sum()) / mass, float((crop * cc).sum()) / mass
-        dr, dc = rr - mr, cc - mc
-        cov = np.array([[(crop * dr * dr).sum(), (crop * dr * dc).sum()], [0.0, (crop * dc * dc).sum()]]) / mass
-        cov[1, 0] = cov[0, 1]
-        minor, major = np.linalg.eigvalsh(cov)
-        centres.append((y0 + mr, x0 + mc))
-        area_ratio.append(area / area_ref)
-        axis_ratio.append(np.sqrt(max(minor, 0.0) / major) if major > 0 else 0.0)
-    if not centres:
+    # Response-weighted moments of every component at once (bincount over the labels).
+    if n_lab <= 1:
         return empty
-    centre_rc = (np.asarray(centres) + 0.5) * factor - 0.5 + origin
-    area_ratio, axis_ratio = np.asarray(area_ratio), np.asarray(axis_ratio)
+    rr, cc = np.mgrid[0:h, 0:w]
+    lab = labels.ravel()
+    wgt = np.where(lab > 0, response.ravel().astype(np.float64), 0.0)
+
+    def moment(x):
+        return np.bincount(lab, weights=wgt * x, minlength=n_lab)[1:]
+
+    mass = moment(np.ones(lab.size))
+    mr, mc = moment(rr.ravel()) / mass, moment(cc.ravel()) / mass
+    crr = moment(rr.ravel() ** 2.0) / mass - mr**2
+    ccc = moment(cc.ravel() ** 2.0) / mass - mc**2
+    crc = moment((rr * cc).ravel().astype(np.float64)) / mass - mr * mc
+    # eigenvalues of [[crr, crc], [crc, ccc]]
+    mean, dev = 0.5 * (crr + ccc), np.sqrt(np.maximum(0.25 * (crr - ccc) ** 2 + crc**2, 0.0))
+    minor, major = mean - dev, mean + dev
+    centres = np.stack([mr, mc], axis=1)
+    area_ratio = stats[1:, cv2.CC_STAT_AREA] / area_ref
+    axis_ratio = np.where(major > 0, np.sqrt(np.maximum(minor, 0.0) / np.where(major > 0, major, 1.0)), 0.0)
+    centre_rc = (centres + 0.5) * factor - 0.5 + origin
     single = (area_ratio >= _AREA_RANGE[0]) & (area_ratio <= _AREA_RANGE[1]) & (axis_ratio >= _MIN_AXIS_RATIO)
     return Blobs(centre_rc, area_ratio, axis_ratio, single, label_at)
 
@@ -562,10 +565,25 @@ def render_spheres(geom: ConeBeamGeometry, centres_mm, radius_mm: float, win: Wi
     pad = _pad_for(blurs)
     big = _padded(win, pad)
     n, sz = TEMPLATE_SUBPIXELS, big.rows.shape[1]
-    fine = _fine_sphere_chords(geom, centres_mm, radius_mm, big.rows, big.cols, n, view)  # (N, F, F)
-    by_row = _block_means(fine, n, sz, -2, (0, 1, -1))  # (N, S', F) each: row offsets 0, +h, -h
-    spheres = np.stack([*_block_means(by_row[0], n, sz, -1, (0,)), *_block_means(by_row[1], n, sz, -1, (0,)),
-                        *_block_means(by_row[2], n, sz, -1, (0,)), *_block_means(by_row[0], n, sz, -1, (1, -1))])
+    # Only the box around the shadows is rendered finely (the rest of a window is background):
+    # half-width the largest shadow radius (its angular radius times the source-pixel distance)
+    # plus a pixel of pose error and the blur's reach.
+    src = geom.src[view]
+    w = np.asarray(centres_mm, dtype=np.float64).reshape(-1, 3) - src
+    dist = np.linalg.norm(w, axis=1)
+    to_det = np.linalg.norm(geom.det[view] - src)
+    pitch = min(np.linalg.norm(geom.u[view]), np.linalg.norm(geom.v[view]))
+    reach = np.tan(np.arcsin(np.clip(radius_mm / dist, 0.0, 0.999))) * to_det / pitch  # (N,) shadow radius, px
+    half = int(np.ceil(reach.max() * 1.1 + 2.0)) + pad if len(w) else 0
+    lo = max((sz - 1) // 2 - half, 0)
+    hi = min((sz - 1) // 2 + half + 1, sz)
+    sub = hi - lo
+    fine = _fine_sphere_chords(geom, centres_mm, radius_mm, big.rows[:, lo:hi], big.cols[:, lo:hi], n, view)  # (N, F, F)
+    by_row = _block_means(fine, n, sub, -2, (0, 1, -1))  # (N, sub, F) each: row offsets 0, +h, -h
+    box = np.stack([*_block_means(by_row[0], n, sub, -1, (0,)), *_block_means(by_row[1], n, sub, -1, (0,)),
+                    *_block_means(by_row[2], n, sub, -1, (0,)), *_block_means(by_row[0], n, sub, -1, (1, -1))])
+    spheres = np.zeros((5, len(w), sz, sz))  # (5, N, S', S'): T at the offsets of TEMPLATE_OFFSETS
+    spheres[:, :, lo:hi, lo:hi] = box
     inner = (Ellipsis, slice(pad, -pad), slice(pad, -pad))
     out = []
     for b in blurs:

@@ -84,7 +84,7 @@ def fuse(
     translation_cmd_mm,
     prior_rad: float | None,
     prior_mm: float | None,
-    iterations: int = 3,
+    iterations: int = 2,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The maximum a-posteriori pose and its ``(6, 6)`` covariance (``w`` rad, ``d`` mm).
 
@@ -97,7 +97,8 @@ def fuse(
         rotation_cmd, translation_cmd_mm: the commanded pose, the prior's mean.
         prior_rad, prior_mm: the prior's standard deviations per axis; ``None`` for no prior
             (then this only refines the image-only pose and returns its covariance).
-        iterations: Gauss-Newton steps.
+        iterations: Gauss-Newton steps (the start is the image-only pose, near the optimum: the
+            second step's update is below 1e-6 of the first's).
     """
     obs = np.asarray(obs_rc, dtype=np.float64).reshape(-1)
     wts = np.repeat(1.0 / np.asarray(sigma_px, dtype=np.float64) ** 2, 2)  # (2N,)
@@ -116,6 +117,6 @@ def fuse(
         hess = jac.T @ (wts[:, None] * jac) + prec
         step = -np.linalg.solve(hess, jac.T @ (wts * res) + prec @ prior_res)
         rot, trans = _exp(step[:3]) @ rot, trans + step[3:]
-        if np.abs(step).max() < 1e-9:
+        if np.abs(step).max() < 1e-7:  # rad, mm: 6e-6 deg, 0.1 um
             break
     return rot, trans, np.linalg.inv(hess)

@@ -81,10 +81,10 @@ _MIN_KEPT = 0.75
 """Smallest fraction of a shadow's pixels the fit must explain (see ``fit_shadows``)."""
 
 _BLUR_CANDIDATES_PX = (0.0, 1.0, 2.0)
-_FIRST_BLUR_PX = 1.0
+"""Point-spread widths (std, raw pixels) tried by ``_estimate_blur`` (``cfg.blur_px`` None)."""
+
 _BLOB_SIGMA_PX = 1.0
 """Standard error assumed for a blob's centre (detection, before any sub-pixel fit), pixels."""
-"""Point-spread widths (std, raw pixels) tried by ``_estimate_blur``."""
 
 _WORK_RADIUS_PX = 20.0
 """Shadow radius (pixels) of the working resolution: raw images with larger shadows are binned."""
@@ -348,27 +348,23 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg) -> C
     # window's own sphere, whose position is measured, is re-rendered at every pose.
     geom = scanner.geometry(rot, trans, binning=b)
     win = make_windows(project_points(geom, centres)[0][used], fit_radius[used])
-    # The first round, still about a pixel off, uses a smooth template (it captures better and
-    # misalignment would pass for blur); the others the system's blur, known or estimated.
+    # The templates carry the system's blur, known (cfg.blur_px) or, if not, estimated in the
+    # second round (the first is still up to a pixel off, and misalignment would pass for blur).
     blur = cfg.blur_px
-    body_first, body_blur = render_body(geom, win, body, [max(_FIRST_BLUR_PX, blur or 0.0), blur or 0.0],
-                                        0, centres, centres[used], radius)
+    body_img = render_body(geom, win, body, [blur or 0.0], 0, centres, centres[used], radius)[0]
     win_ids = used
     for it in range(cfg.refine_iterations):
         if it > 0:
             geom = scanner.geometry(rot, trans, binning=b)
         if len(win_ids) != len(used):  # spheres were refused: their windows go
             sel = np.isin(win_ids, used)
-            win, win_ids = Windows(*(a[sel] for a in win)), win_ids[sel]
-            body_first, body_blur = body_first[:, :, sel], body_blur[:, :, sel]
+            win, win_ids, body_img = Windows(*(a[sel] for a in win)), win_ids[sel], body_img[:, :, sel]
         proj = project_points(geom, centres[used])[0]
         if it == 1 and blur is None:
             blur = _estimate_blur(img, geom, centres[used], radius, win, body, centres)
-            body_blur = render_body(geom, win, body, [blur], 0, centres, centres[used], radius)[0]
-        sphere_blur = max(_FIRST_BLUR_PX, blur or 0.0) if it == 0 else blur
-        spheres = render_spheres(geom, centres[used], radius, win, [sphere_blur])[0]
-        fit = fit_shadows(extract(img, win), spheres, win, body_first if it == 0 else body_blur,
-                          slack_px=min(step, 1.0))
+            body_img = render_body(geom, win, body, [blur], 0, centres, centres[used], radius)[0]
+        spheres = render_spheres(geom, centres[used], radius, win, [blur or 0.0])[0]
+        fit = fit_shadows(extract(img, win), spheres, win, body_img, slack_px=min(step, 1.0))
         keep = ~_judge(fit, used, reasons)
         used, proj, obs, sigma = used[keep], proj[keep], proj[keep] + fit.shift_rc[keep], fit.sigma_px[keep]
         if len(used) < need:
