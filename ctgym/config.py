@@ -133,7 +133,7 @@ class CalibrationConfig(_Section):
         1.5, gt=0, description="matching gate: a blob farther than this (at the isocentre) from its predicted sphere is not it"
     )
     refine_iterations: int = Field(
-        4, ge=0, le=20, description="re-centre the windows and re-predict the cone-beam bias this many times"
+        2, ge=0, le=20, description="re-render the shadow templates at the new pose and re-fit this many times"
     )
     blur_px: float | None = Field(
         0.0, ge=0, description="the system's blur beyond the pixel area (Gaussian std, raw px) in the shadow "

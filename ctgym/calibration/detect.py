@@ -508,6 +508,38 @@ def window_rays(geom: ConeBeamGeometry, win: Windows, offsets_rc=TEMPLATE_OFFSET
     return s, ray
 
 
+_RIM_TOL_MM = 0.01
+"""A body pixel whose central path departs from the mean of its 4 neighbours' by more than this
+(mm) is near a rim or an edge: it is averaged over sub-rays; others take the central value (a
+smooth path's pixel mean differs from it by a curvature term the fit's background absorbs)."""
+
+
+_BODY_SUBPIXELS = 2
+"""Sub-rays per pixel side of the body's rims: a quarter of the spheres' (the body is background:
+its rims need not be placed to a hundredth of a pixel, and cost a third of the calibration at 4)."""
+
+
+def _pixel_mean_chords(shapes, geom: ConeBeamGeometry, win: Windows, view: int, src, ray) -> np.ndarray:
+    """Summed chords of ``shapes`` ``(N, S, S)``: each pixel near a rim or an edge (see
+    ``_RIM_TOL_MM``) the mean over ``_BODY_SUBPIXELS``^2 sub-rays, the others the central
+    value. ``ray``: ``(N, S, S, 3)`` the pixel centres' rays."""
+    centre = sum(ray_chords(shape, src, ray) for shape in shapes)  # (N, S, S)
+    pad = np.pad(centre, ((0, 0), (1, 1), (1, 1)), mode="edge")
+    lap = centre - 0.25 * (pad[:, :-2, 1:-1] + pad[:, 2:, 1:-1] + pad[:, 1:-1, :-2] + pad[:, 1:-1, 2:])
+    k, i, j = np.nonzero(np.abs(lap) > _RIM_TOL_MM)
+    if k.size:
+        n = _BODY_SUBPIXELS
+        o = (np.arange(n) + 0.5) / n - 0.5
+        rows_n, cols_n = geom.det_shape
+        pr = win.rows[k, i] - (rows_n - 1) / 2.0
+        pc = win.cols[k, j] - (cols_n - 1) / 2.0
+        e = ((geom.det[view] - src) + (pr[:, None, None] + o[None, :, None])[..., None] * geom.v[view]
+             + (pc[:, None, None] + o[None, None, :])[..., None] * geom.u[view])  # (P, n, n, 3)
+        e /= np.linalg.norm(e, axis=-1, keepdims=True)
+        centre[k, i, j] = sum(ray_chords(shape, src, e) for shape in shapes).mean(axis=(1, 2))
+    return centre
+
+
 def render_windows(
     geom: ConeBeamGeometry, centres_mm, radius_mm: float, win: Windows, body=(), blur_px=0.0, view: int = 0,
     others_mm=None,
@@ -596,15 +628,16 @@ def render_body(geom: ConeBeamGeometry, win: Windows, body=(), blurs=(0.0,), vie
                 centres_mm=None, radius_mm: float = 0.0):
     """The body's chord images ``(M, 3, N, S, S)`` (value, d/d row, d/d col), one per blur of
     ``blurs``; the other spheres (``others_mm`` but each window's own, ``centres_mm``) as one more
-    material (see :func:`render_windows`). At the pixel centres: the body is smooth on a pixel's
-    scale but for its rims, whose misplacement its free coefficients and derivatives absorb."""
+    material (see :func:`render_windows`). The body's pixels are means over sub-rays where its
+    path is not linear across the pixel (rims, edges), else the central value; the other spheres
+    are sampled at the pixel centres (a background the fit's free coefficients absorb)."""
     pad = _pad_for(blurs)
     big = _padded(win, pad)
     n_win, sz = big.rows.shape
     mats = []
     if len(body) or (others_mm is not None and len(others_mm)):
         src, ray = window_rays(geom, big, TEMPLATE_OFFSETS[:1], view)  # (1, N, S', S', 3)
-        mats = [sum(ray_chords(shape, src, ray[0]) for shape in shapes) for _, shapes in body]
+        mats = [_pixel_mean_chords(shapes, geom, big, view, src, ray[0]) for _, shapes in body]
         if others_mm is not None and len(others_mm):
             w = np.asarray(centres_mm, dtype=np.float64).reshape(-1, 3) - src  # (N, 3) source to centre
             o = np.asarray(others_mm, dtype=np.float64).reshape(-1, 3) - src  # (K, 3)

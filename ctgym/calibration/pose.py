@@ -83,6 +83,11 @@ _MIN_KEPT = 0.75
 _BLUR_CANDIDATES_PX = (0.0, 1.0, 2.0)
 """Point-spread widths (std, raw pixels) tried by ``_estimate_blur`` (``cfg.blur_px`` None)."""
 
+_BODY_STALE_PX = 0.05
+"""The body's image is re-rendered once the pose has moved the shadows this far (pixels) since it
+was: its free coefficients absorb a small misplacement to first order only (a 0.4 px old body
+image leaves 0.003 deg in a noise-free image)."""
+
 _BLOB_SIGMA_PX = 1.0
 """Standard error assumed for a blob's centre (detection, before any sub-pixel fit), pixels."""
 
@@ -342,9 +347,9 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg) -> C
     floor = _OUTLIER_FLOOR * cfg.max_reprojection_px / b
     step = 1.0  # how far the templates may sit off the shadows
     obs = sigma = None
-    # The windows and the body's image (the holder body and the other spheres, in every window's
-    # background) are made once, at the first pose: later poses move them by a fraction of a
-    # pixel, which the body's free coefficients and derivative columns absorb; only each
+    # The windows are made once, at the first pose, and so is the body's image (the holder body and
+    # the other spheres, in every window's background) until the pose has moved by
+    # _BODY_STALE_PX: smaller moves its free coefficients and derivative columns absorb. Each
     # window's own sphere, whose position is measured, is re-rendered at every pose.
     geom = scanner.geometry(rot, trans, binning=b)
     win = make_windows(project_points(geom, centres)[0][used], fit_radius[used])
@@ -352,7 +357,7 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg) -> C
     # second round (the first is still up to a pixel off, and misalignment would pass for blur).
     blur = cfg.blur_px
     body_img = render_body(geom, win, body, [blur or 0.0], 0, centres, centres[used], radius)[0]
-    win_ids = used
+    win_ids, moved = used, 0.0  # moved: how far the shadows moved since the body was rendered, px
     for it in range(cfg.refine_iterations):
         if it > 0:
             geom = scanner.geometry(rot, trans, binning=b)
@@ -362,7 +367,10 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg) -> C
         proj = project_points(geom, centres[used])[0]
         if it == 1 and blur is None:
             blur = _estimate_blur(img, geom, centres[used], radius, win, body, centres)
+            moved = np.inf
+        if it > 0 and moved > _BODY_STALE_PX:  # the body's image is re-rendered where the pose moved
             body_img = render_body(geom, win, body, [blur], 0, centres, centres[used], radius)[0]
+            moved = 0.0
         spheres = render_spheres(geom, centres[used], radius, win, [blur or 0.0])[0]
         fit = fit_shadows(extract(img, win), spheres, win, body_img, slack_px=min(step, 1.0))
         keep = ~_judge(fit, used, reasons)
@@ -387,6 +395,7 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg) -> C
         rot, trans, _ = fuse(cam, centres[used], obs, sig_eff, r_img, t_img, r_cmd, t_cmd, *prior)
         # How far the new pose moves the shadows: the templates' misalignment in the next round.
         step = float(np.abs(project(cam, centres[used], rot, trans) - proj).max())
+        moved += step
         if step < max(_CONVERGED_PX, _CONVERGED_SIGMAS * float(np.median(sigma))):
             break
     if obs is None:  # no refinement asked for: the blob centres, as detected
