@@ -83,6 +83,13 @@ _MIN_KEPT = 0.75
 _BLUR_CANDIDATES_PX = (0.0, 1.0, 2.0)
 """Point-spread widths (std, raw pixels) tried by ``_estimate_blur`` (``cfg.blur_px`` None)."""
 
+_OVERLAP_DEPTH_PX = 2.0
+"""How deep (pixels, along the line of centres) two predicted shadows may overlap and both still be
+used: the neighbour's exact shadow is in each window's model, so only the overlap's outer rim
+(about a third of a 6 px shadow's radius) is shared. Deeper overlaps, where the two shadows can no
+longer be told apart, make both spheres unusable. Side views line up the spheres of a ring; with
+1 px of clearance asked instead, 5 % of the fast benchmark's poses failed, with this 2 %."""
+
 _BODY_STALE_PX = 0.05
 """The body's image is re-rendered once the pose has moved the shadows this far (pixels) since it
 was: its free coefficients absorb a small misplacement to first order only (a 0.4 px old body
@@ -303,10 +310,9 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg) -> C
     for i in range(n):
         for j in range(i + 1, n):
             dist = float(np.linalg.norm(pred[i] - pred[j]))
-            # The shadows must not touch (a neighbour's shadow reaching into a fit window is in
-            # the fit's model). The commanded pose's error moves neighbouring shadows together
-            # (the translation error cancels), so 1 px of margin will do.
-            clear = a_major[i] + a_major[j] + 1.0
+            # The shadows may overlap by _OVERLAP_DEPTH_PX at most: a neighbour's shadow reaching
+            # into a window is in the fit's model (rendered at the current pose).
+            clear = a_major[i] + a_major[j] - _OVERLAP_DEPTH_PX
             if dist < clear:
                 msg = "its shadow overlaps sphere {} ({:.1f} px apart, need {:.1f})"
                 reasons.setdefault(i, msg.format(j, dist, clear))

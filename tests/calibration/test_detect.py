@@ -86,15 +86,15 @@ def test_window_noise_is_blind_to_edges():
 
 def test_blurred_templates_match_a_blurred_image(scanner, holder, oracle):
     """render_windows(blur) equals the oracle image blurred by the same Gaussian (away from the
-    image border), for the spheres alone (pixel means) and for the body (pixel centres)."""
+    image border), for the spheres alone and for the body (pixel means)."""
     geom = scanner.geometry(rotation_from_direction((0.0, 0.2, 1.0), 0.3), np.zeros(3), binning=1)  # a ring
     sharp = oracle.render(geom, holder)
     body_only = oracle.render(geom, holder, hide=range(8))
-    body_centres = oracle.render(geom, holder, hide=range(8), subpixels=1)  # body templates: pixel centres
+    body_px = oracle.render(geom, holder, hide=range(8), subpixels=2)  # the body: 2 x 2 sub-rays (at its rims)
     proj, _, win = windows_for(geom, holder)
     sp, bd = render_windows(geom, holder.sphere_centres_mm, holder.sphere_radius_mm, win, holder_body(holder), 1.3)
     spheres_img = gaussian_filter((sharp - body_only) / (oracle.mu_al - oracle.mu_pom), 1.3, truncate=3.0)
-    body_img = gaussian_filter(body_centres / oracle.mu_pom, 1.3, truncate=3.0)
+    body_img = gaussian_filter(body_px / oracle.mu_pom, 1.3, truncate=3.0)
     for k in range(len(proj)):
         mask = win.mask[k] & (extract(spheres_img, win)[k] > 0) & (np.hypot(win.dr[k], win.dc[k]) < 8)
         alone = extract(spheres_img, win)[k]
