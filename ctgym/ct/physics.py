@@ -5,27 +5,31 @@ config's final reconstruction grid refined by ``physics.supersample`` (no invers
 forward-projects one volume per material: the fraction of each simulation voxel occupied by
 that material, estimated from sub-samples no more than ``physics.antialias_mm`` apart (so
 the 1 mm plate of paper sample 2 is not lost between the voxel centres of a 1 mm grid; with
-``antialias_mm = 0`` the fraction is 0 or 1 from the voxel centre). The holder's calibration spheres are
-not voxelised: their path lengths are added analytically (see **Calibration spheres** below).
-Each material volume is
-cropped to the box it occupies and cut into slabs of bounded size before projection: the
+``antialias_mm = 0`` the fraction is 0 or 1 from the voxel centre). The holder's calibration
+spheres and body are not voxelised: their path lengths are added analytically (see **Exact
+holder** below). Each material volume is cropped to the box it occupies and cut into slabs of bounded size before projection: the
 projector is linear and zero outside its grid, so the sum over crops is the projection of the
 whole grid. The result ``L`` is ``(M, V, rows, cols)`` mm.
 
-**Calibration spheres** (``sphere_paths``). The calibration measures the sphere shadows to a
-hundredth of a pixel, finer than a voxelised sphere's shadow is right (on the ``fast`` scale's
-1 mm grid a 2.5 mm sphere is a few dozen voxels, its shadow blurred and biased by about a raw
-pixel). So ``simulate`` leaves each sphere out of the voxelised volumes -- the voxels keep the
-material around it, the holder's POM -- and adds its exact chord ``2 sqrt(R^2 - d^2)`` (``d`` the
-ray's distance from the centre, ``ctgym.samples.chords``) to the sphere's material and subtracts
-it from the host material it displaces. A detector pixel integrates over its area; the model
-averages the *path lengths* of ``SPHERE_SUBPIXELS`` x ``SPHERE_SUBPIXELS`` sub-rays per pixel
-(not the intensities ``exp(-mu L)``): exact for the line integral of a monochromatic beam, and
-an approximation of the detected intensity where the chord changes within a pixel (the rim),
-where it overstates ``-log`` by ``var(mu L) / 2`` over the pixel, i.e. a few 1e-3 at the fast
-scale's rim. Ground truths and reconstruction grids keep the voxelised spheres. A sphere is
-rendered so only where it is whole (no later sample part overrides it) and its host material
-is uniform; others stay voxelised.
+**Exact holder** (``analytic_holder``, ``analytic_paths``). The calibration measures the sphere
+shadows to a hundredth of a pixel, finer than a voxelised sphere's shadow is right (on the
+``fast`` scale's 1 mm grid a 2.5 mm sphere is a few dozen voxels, its shadow blurred and biased
+by about a raw pixel). So ``simulate`` leaves the holder's calibration spheres out of the
+voxelised volumes -- the voxels keep the material around them, the holder's POM -- and adds each
+sphere's exact chord ``2 sqrt(R^2 - d^2)`` (``d`` the ray's distance from its centre,
+``ctgym.samples.chords``) to its material and subtracts it from the host material it displaces.
+The holder's body parts that nothing else overlaps (the POM disc and the whole stem, also below
+the grid) are rendered exactly the same way. A detector pixel integrates over its area; the model
+averages the *path lengths* of ``SPHERE_SUBPIXELS`` x ``SPHERE_SUBPIXELS`` sub-rays on a regular
+grid over each pixel (not the intensities ``exp(-mu L)``): exact for the line integral of a
+monochromatic beam, an approximation of the detected intensity where the path changes within a
+pixel (a rim), overstating ``-log`` there by about ``var(mu L) / 2`` over the pixel, a few 1e-3
+at the fast scale's sphere rims. Pixels where the path is linear across the pixel (its centre
+value equals the mean of its corners' to ``_LINEAR_TOL_MM``) take the centre value, which is
+then the same mean; only the pixels of a part's projected bounding box are evaluated. Ground
+truths and reconstruction grids keep the voxelised holder. A sphere is rendered so only where it
+is whole (no later sample part overrides it) in one host material, a body part only where no
+other part's bounding box shares volume with its own; others stay voxelised.
 
 **Spectrum** (``tube_spectrum``). No spectrum package is available offline, so a documented
 model is used, sampled in bins of ``energy_bin_kev`` from 1 keV to ``kvp``:
@@ -124,7 +128,7 @@ COUNT_FLOOR = 0.5
 """Counts are clamped to at least this many photons before the log (noisy data only)."""
 
 SPHERE_SUBPIXELS = 4
-"""Sub-rays per pixel side over which a calibration sphere's path lengths are averaged."""
+"""Sub-rays per pixel side over which the exact holder parts' path lengths are averaged."""
 
 W_K_EDGE_KEV = 69.525
 W_K_LINES_KEV = (59.3, 67.2)
@@ -726,7 +730,7 @@ def simulate(
 
     The sample but its calibration spheres is voxelised on ``simulation_geometry(config)``
     (cached per sample and grid), one path-length image per material is projected, the spheres
-    and the stem below the grid are added exactly (:func:`sphere_paths`, averaged over
+    and the holder's body are added exactly (:func:`analytic_paths`, averaged over
     ``SPHERE_SUBPIXELS``^2 sub-rays per pixel), and ``measure_from_paths`` applies the
     spectrum, detector and noise. A pixel of ``geom`` receives ``photons_per_pixel`` scaled by
     its area relative to a binned pixel, so raw images (``scanner.geometry(..., binning=1)``)

@@ -5,9 +5,9 @@ import pytest
 from scipy.ndimage import gaussian_filter
 
 from ctgym.calibration import detect_blobs, match_blobs, project_points, shadow_ellipses
-from ctgym.samples.chords import holder_body
 from ctgym.calibration.detect import blob_response, extract, fit_shadows, make_windows, render_windows, window_noise
 from ctgym.geometry import rotation_from_direction
+from ctgym.samples.chords import holder_body
 
 
 def windows_for(geom, holder, extra_px=0.0):

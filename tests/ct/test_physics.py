@@ -1,5 +1,6 @@
 """Measurement physics: exact mono line integrals, beam hardening, noise statistics, binning."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -147,11 +148,13 @@ def test_binning_equals_binned_line_integral():
     assert binned.flat == pytest.approx(cfg.physics.photons_per_pixel)
     # the mono line integrals on the raw detector, binned in the intensity domain
     grid = ph.simulation_geometry(cfg)
-    lab = torch.from_numpy(np.array(sample.labels(grid))).long()
-    lut = torch.tensor([0.0] + [float(mu_per_mm(n, 45.0)) for n in sample.materials[1:]])
-    mu_vol = lut[lab]  # (nz, ny, nx) attenuation of slab and holder
+    rest, exact = ph.analytic_holder(sample)  # the voxelised part; the holder's exact parts
+    lab = torch.from_numpy(np.array(rest.labels(grid))).long()
+    lut = torch.tensor([0.0] + [float(mu_per_mm(n, 45.0)) for n in rest.materials[1:]])
+    mu_vol = lut[lab]  # (nz, ny, nx) attenuation of the slab
     line = forward_project(mu_vol, grid, geom_raw).double()  # (1, 256, 256)
-    for name, lengths in ph._outside_grid_paths(sample, grid, geom_raw).items():  # the stem below the grid
+    extra = [ph._outside_grid_paths(rest, grid, geom_raw), ph.analytic_paths(exact, geom_raw)]
+    for name, lengths in ((n, p) for e in extra for n, p in e.items()):
         line += float(mu_per_mm(name, 45.0)) * torch.as_tensor(lengths)
     b = scanner.binning
     ref = -torch.log(torch.exp(-line).reshape(1, 64, b, 64, b).mean(dim=(2, 4)))
@@ -280,3 +283,74 @@ def test_effective_mu_and_ground_truth_volume():
 def test_measure_from_paths_validates():
     with pytest.raises(GeometryError, match="M = 1"):
         ph.measure_from_paths(torch.zeros(2, 1, 2, 2), ["pmma"], _phys(), np.random.default_rng(0))
+
+
+def _sub_ray_mean(fn, geom, n):
+    """``(rows, cols)``: the mean of ``fn(src, rays (..., 3))`` over ``n x n`` sub-rays per pixel of view 0."""
+    rows, cols = geom.det_shape
+    o = (np.arange(n) + 0.5) / n - 0.5
+    r = (np.arange(rows) - (rows - 1) / 2.0)[:, None, None, None] + o[None, None, :, None]
+    c = (np.arange(cols) - (cols - 1) / 2.0)[None, :, None, None] + o[None, None, None, :]
+    ray = geom.det[0] + r[..., None] * geom.v[0] + c[..., None] * geom.u[0] - geom.src[0]  # (rows, cols, n, n, 3)
+    ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
+    return fn(geom.src[0], ray).mean(axis=(-2, -1))
+
+
+@pytest.mark.parametrize("direction", [(0.3, 0.4, 0.8), (1.0, 0.1, -0.05)])
+def test_calibration_spheres_are_exact_pixel_means(direction):
+    """The spheres are not voxelised (no aluminium left at their centres) and the image is the
+    voxelised rest plus (mu_Al - mu_POM) times each sphere's chord 2 sqrt(R^2 - d^2) averaged
+    over 4 x 4 sub-rays per pixel (the oracle here, written apart): nothing counted twice."""
+    cfg = _cfg(polychromatic=False, noise=False)
+    sample = get_sample("paper-1")
+    rest, exact = ph.analytic_holder(sample)
+    spheres = [e for e in exact if type(e[0]).__name__ == "Sphere"]
+    assert len(spheres) == 8 and all(m == "aluminium" and host == "pom" for _, m, host in spheres)
+    np.testing.assert_array_equal(rest.sphere_centres_mm, sample.sphere_centres_mm)
+    grid = ph.simulation_geometry(cfg)
+    al = ph.material_fractions(rest, grid, cfg.physics).get("aluminium")
+    ijk = np.rint((sample.sphere_centres_mm[:, ::-1] + 50.0) / grid.voxel_size[0] - 0.5).astype(int)  # (z, y, x)
+    assert al is None or float(al[tuple(ijk.T)].abs().max()) == 0.0
+    # The same sample without the spheres: POM where they were.
+    holder = sample.holder
+    body = tuple(p for p in holder.parts if type(p.shape).__name__ != "Sphere")
+    plain = Sample("plain", sample.parts, absorber_materials=sample.absorber_materials,
+                   holder=dataclasses.replace(holder, parts=body))
+    assert (plain.labels_at(sample.sphere_centres_mm) == plain.label_of("pom")).all()
+    scanner = cfg.scanner.setup()
+    geom = scanner.geometry(rotation_from_direction(direction, 0.3), np.array([0.4, -0.3, 0.2]), binning=1)
+    full = ph.simulate(sample, geom, cfg, None).projections[0].double().numpy()
+    without = ph.simulate(plain, geom, cfg, None).projections[0].double().numpy()
+
+    def chords(src, ray):
+        out = 0.0
+        for c in sample.sphere_centres_mm:
+            w = c - src
+            t = ray @ w
+            out = out + 2.0 * np.sqrt(np.clip(sample.sphere_radius_mm**2 - (w @ w - t * t), 0.0, None))
+        return out
+
+    expect = (float(mu_per_mm("aluminium", 45.0)) - float(mu_per_mm("pom", 45.0))) * _sub_ray_mean(chords, geom, 4)
+    assert expect.max() > 0.3  # the spheres are in view
+    np.testing.assert_allclose(full - without, expect, atol=2e-5)
+
+
+def test_exact_holder_body_matches_fine_sub_rays():
+    """The holder's disc and stem are rendered exactly: each pixel the mean over 4 x 4 sub-rays
+    (to 1e-3 mm: where the path is linear across a pixel its centre value is taken), close to a
+    16 x 16 mean but for the quadrature error on the sharpest rims."""
+    cfg = _cfg()
+    sample = get_sample("paper-1")
+    _, exact = ph.analytic_holder(sample)
+    body = [e for e in exact if type(e[0]).__name__ != "Sphere"]
+    assert sorted(type(s).__name__ for s, _, _ in body) == ["Cylinder", "Cylinder"]
+    geom = cfg.scanner.setup().geometry(rotation_from_direction((0.4, -0.2, 0.6), 1.0), np.zeros(3), binning=1)
+    from ctgym.samples.chords import ray_chords
+
+    paths = ph.analytic_paths(body, geom)["pom"][0]
+    chords = lambda s, r: sum(ray_chords(b[0], s, r) for b in body)
+    rule = _sub_ray_mean(chords, geom, 4)
+    assert rule.max() > 20.0
+    np.testing.assert_allclose(paths, rule, atol=1e-3)
+    fine = _sub_ray_mean(chords, geom, 16)
+    assert np.abs(paths - fine).mean() < 2e-3 and np.abs(paths - fine).max() < 0.5
