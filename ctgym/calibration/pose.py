@@ -285,7 +285,8 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg) -> C
     # Work where a shadow is about _WORK_RADIUS_PX across: the raw pixels of a small detector, the
     # raw image binned b x b for a fine one (a 67 px shadow holds little more position than a
     # 22 px one of 9 times the photons, and costs 9 times the pixels). Pixel figures below are working pixels; raw ones are scaled.
-    _, raw_axes, _ = shadow_ellipses(scanner.geometry(r_cmd, t_cmd, binning=1), centres, radius)
+    geom_raw = scanner.geometry(r_cmd, t_cmd, binning=1)
+    raw_axes = shadow_ellipses(geom_raw, centres, radius)[1]
     b = _working_binning(scanner, float(np.median(raw_axes[:, 0])))
     if b > 1:
         img = img.reshape(img.shape[0] // b, b, img.shape[1] // b, b).mean(axis=(1, 3))
@@ -293,9 +294,9 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg) -> C
     rows, cols = img.shape
     unit = "px" if b == 1 else f"px ({b}x{b}-binned)"
 
-    geom_cmd = scanner.geometry(r_cmd, t_cmd, binning=b)
+    geom_cmd = geom_raw if b == 1 else scanner.geometry(r_cmd, t_cmd, binning=b)
     pred = project_points(geom_cmd, centres)[0]  # (N, 2)
-    _, axes, _ = shadow_ellipses(geom_cmd, centres, radius)
+    axes = raw_axes if b == 1 else shadow_ellipses(geom_cmd, centres, radius)[1]
     a_major = axes[:, 0]
     gate = cfg.gate_mm * scanner.magnification / (scanner.pixel_mm * b)
     disc = a_major + max(1.5, 0.1 * float(np.median(a_major)))  # each shadow with room for the pose error, px
@@ -362,8 +363,9 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg) -> C
     # The templates carry the system's blur, known (cfg.blur_px) or, if not, estimated in the
     # second round (the first is still up to a pixel off, and misalignment would pass for blur).
     blur = cfg.blur_px
-    body_img = render_body(geom, win, body, [blur or 0.0], 0, centres, centres[used], radius)[0]
-    win_ids, moved = used, 0.0  # moved: how far the shadows moved since the body was rendered, px
+    # (Its rims are averaged over sub-rays only once the pose is close: they cost a third.)
+    body_img = render_body(geom, win, body, [blur or 0.0], 0, centres, centres[used], radius, rims=False)[0]
+    win_ids, moved, rims = used, 0.0, False  # moved: how far the shadows moved since the body was rendered, px
     for it in range(cfg.refine_iterations):
         if it > 0:
             geom = scanner.geometry(rot, trans, binning=b)
@@ -374,9 +376,9 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg) -> C
         if it == 1 and blur is None:
             blur = _estimate_blur(img, geom, centres[used], radius, win, body, centres)
             moved = np.inf
-        if it > 0 and moved > _BODY_STALE_PX:  # the body's image is re-rendered where the pose moved
+        if it > 0 and (moved > _BODY_STALE_PX or not rims):  # re-rendered where the pose moved, with rims
             body_img = render_body(geom, win, body, [blur], 0, centres, centres[used], radius)[0]
-            moved = 0.0
+            moved, rims = 0.0, True
         spheres = render_spheres(geom, centres[used], radius, win, [blur or 0.0])[0]
         fit = fit_shadows(extract(img, win), spheres, win, body_img, slack_px=min(step, 1.0))
         keep = ~_judge(fit, used, reasons)
@@ -398,7 +400,9 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg) -> C
         # Then with the arm's pose as a prior; the spheres' errors scaled up if their scatter says so.
         r_img, t_img = cam.pose_from_opencv(rvec, tvec)
         sig_eff = np.hypot(sigma * _birge(res, sigma, len(used)), cfg.model_error_px / b)
-        rot, trans, _ = fuse(cam, centres[used], obs, sig_eff, r_img, t_img, r_cmd, t_cmd, *prior)
+        # One Gauss-Newton step from the image-only pose: over the prior's pull the problem is
+        # linear far below the noise (a second step changes the pose by about 1e-4 deg).
+        rot, trans, _ = fuse(cam, centres[used], obs, sig_eff, r_img, t_img, r_cmd, t_cmd, *prior, iterations=1)
         # How far the new pose moves the shadows: the templates' misalignment in the next round.
         step = float(np.abs(project(cam, centres[used], rot, trans) - proj).max())
         moved += step
