@@ -644,10 +644,20 @@ def render_body(geom: ConeBeamGeometry, win: Windows, body=(), blurs=(0.0,), vie
             w = np.asarray(centres_mm, dtype=np.float64).reshape(-1, 3) - src  # (N, 3) source to centre
             o = np.asarray(others_mm, dtype=np.float64).reshape(-1, 3) - src  # (K, 3)
             own = np.linalg.norm(o[None, :, :] - w[:, None, :], axis=2) < 1e-9  # (N, K)
-            al = np.einsum("nijc,kc->nkij", ray[0], o)
-            dd = np.einsum("kc,kc->k", o, o)[None, :, None, None] - al**2
-            chords = 2.0 * np.sqrt(np.clip(radius_mm**2 - dd, 0.0, None)) * ~own[:, :, None, None]  # (N, K, S', S')
-            mats.append(chords.sum(axis=1))
+            # Only the neighbours whose shadow can reach a window: the distance of their centre
+            # from the window's central ray against the radius plus the window's half-diagonal
+            # (its corner ray's distance at that depth).
+            mid = ray[0][:, sz // 2, sz // 2]  # (N, 3)
+            corner = ray[0][:, 0, 0]
+            along = mid @ o.T  # (N, K)
+            gap = np.sqrt(np.maximum((o * o).sum(axis=1)[None, :] - along**2, 0.0))
+            half = np.linalg.norm(corner - mid, axis=1)[:, None] * along
+            near = (gap < radius_mm + 1.1 * half) & ~own
+            other = np.zeros((n_win, sz, sz))  # (N, S', S')
+            for i, k in zip(*np.nonzero(near)):
+                t = ray[0][i] @ o[k]
+                other[i] += 2.0 * np.sqrt(np.clip(radius_mm**2 - (o[k] @ o[k] - t * t), 0.0, None))
+            mats.append(other)
     body_img = np.stack(mats) if mats else np.zeros((0, n_win, sz, sz))  # (M, N, S', S')
     inner = (Ellipsis, slice(pad, -pad), slice(pad, -pad))
     out = []

@@ -5,16 +5,18 @@ sphere centres and radius, and its body parts), the scanner and the commanded po
 the pose that the spheres' shadows say the sample really had:
 
 1. predict every sphere's shadow from the commanded pose (exact cone-tangent ellipses); spheres
-   whose shadows would leave the detector or touch another's are not usable;
+   whose shadows would leave the detector or overlap another's by more than
+   ``_OVERLAP_DEPTH_PX`` are not usable;
 2. detect blobs (OpenCV: determinant-of-Hessian response, threshold, components, moments) and
    assign them to the predictions (Hungarian, gated): an extra blob is never assigned, a missing
    one leaves its sphere out;
 3. start from the commanded pose, pulled towards the blob centres (a Gaussian fusion, below);
    then ``refine_iterations`` times: fit each shadow in a window with the exact image of its
-   sphere at the current pose (:func:`ctgym.calibration.detect.fit_shadows`: the cone-beam offset
-   of a shadow's centre from the projected sphere centre is in the template, not in the estimate;
-   the holder's body, the neighbouring spheres, beam hardening and the system's blur, estimated
-   once, are in the model), refuse spheres whose shadows are faint, misshapen or crossed by
+   sphere at the current pose, each pixel the mean over sub-rays across its area
+   (:func:`ctgym.calibration.detect.fit_shadows`: the cone-beam offset of a shadow's centre from
+   the projected sphere centre is in the template, not in the estimate; the holder's body, the
+   neighbouring spheres, beam hardening and the system's blur -- ``cfg.blur_px``, or estimated
+   once if None -- are in the model), refuse spheres whose shadows are faint, misshapen or crossed by
    something unknown (partly hidden), solve the pose from the image alone with ``cv2.solvePnP``
    (iterative, seeded) and ``cv2.solvePnPRefineLM``, drop residual outliers, and fuse that
    with the commanded pose as a prior (:mod:`ctgym.calibration.fusion`: the arm's encoders are a
