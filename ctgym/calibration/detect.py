@@ -10,7 +10,8 @@ Three steps, each usable alone:
   gating distance, so that a missing or an extra blob changes nothing else.
 * :func:`fit_shadows` -- the sub-pixel estimate at full resolution: a linear least-squares fit
   of a quadratic background plus the exact image of the sphere at the current pose estimate
-  (:func:`render_sphere_windows`) and its derivatives, whose coefficients give the shadow's
+  (:func:`render_spheres`: each pixel the mean over sub-rays across its area, as a detector
+  integrates) and its derivatives, whose coefficients give the shadow's
   shift from where the estimate puts it. The template carries the cone-beam offset between a
   shadow's centre and the projection of the sphere's centre, so nothing is left to correct.
 
@@ -549,13 +550,15 @@ def render_windows(
     Args:
         geom: the view's geometry at the current pose estimate (raw pixels).
         centres_mm: ``(N, 3)`` the windows' spheres: sphere ``i`` is rendered in window ``i`` only,
-            ``2 sqrt(R^2 - d^2)`` per ray at distance ``d`` from its centre, at the pixel offsets
+            ``2 sqrt(R^2 - d^2)`` per ray at distance ``d`` from its centre, each pixel the mean
+            over ``TEMPLATE_SUBPIXELS``^2 sub-rays across its area, at the pixel offsets
             :data:`TEMPLATE_OFFSETS` (for the exact sub-pixel derivatives the shift rests on).
         radius_mm: the spheres' radius.
         win: the windows.
         body: ``((material, shapes), ...)`` of :func:`ctgym.samples.chords.holder_body`: each
-            material's summed chords through its shapes, over every window, with its derivatives
-            along rows and columns by central differences on the pixel grid.
+            material's summed chords through its shapes, over every window (pixel means at its
+            rims, see :func:`render_body`), with its derivatives along rows and columns by central
+            differences on the pixel grid.
         blur_px: standard deviation of a Gaussian point-spread function applied to all (the
             system's blur: focal spot, detector, or a simulation's voxels), raw pixels, or a
             sequence of them (rendered once, blurred for each); rendered on windows padded by
