@@ -197,3 +197,48 @@ def test_fine_detector_works_binned_and_stays_exact(holder, cfg, oracle):
     rot_err, tr_err = errors(res, r_real, t_real)
     assert rot_err < 0.005 and tr_err < 0.005
     assert res.geometry.det_shape == (192, 192) and res.reprojection_px < 0.02
+
+
+def _overlap_depths(geom, holder):
+    """``(N, N)`` how deep each pair of shadows overlaps, pixels (negative: apart)."""
+    from ctgym.calibration import project_points, shadow_ellipses
+
+    proj = project_points(geom, holder.sphere_centres_mm)[0]
+    a = shadow_ellipses(geom, holder.sphere_centres_mm, holder.sphere_radius_mm)[1][:, 0]
+    dist = np.linalg.norm(proj[:, None] - proj[None], axis=2)
+    depth = a[:, None] + a[None, :] - dist
+    np.fill_diagonal(depth, -np.inf)
+    return depth
+
+
+def test_slightly_overlapping_shadows_are_used_and_exact(scanner, holder, cfg, oracle):
+    """Two shadows overlapping by 0.5 - 1.5 px (the neighbour is in each window's model): both
+    spheres are used and the pose is exact; overlapping deeper than 2 px, neither is."""
+    from ctgym.geometry import rotation_from_direction
+
+    rng = np.random.default_rng(22)
+    for _ in range(5000):  # a side view where exactly one pair overlaps a little
+        r = rotation_from_direction(rng.normal(size=3) * [1, 1, 0.2], rng.uniform(0, 2 * np.pi))
+        depth = _overlap_depths(scanner.geometry(r, np.zeros(3), binning=1), holder)
+        if np.sum((depth > 0.5) & (depth < 1.5)) == 2 and np.sum(depth > -1.0) == 2:
+            break
+    else:
+        pytest.fail("no view with one slightly overlapping pair")
+    i, j = np.argwhere(depth > 0.5)[0]
+    t_real = np.array([0.05, -0.08, 0.04])
+    img = oracle.render(scanner.geometry(r, t_real, binning=1), holder)
+    res = calibrate(img, holder, scanner, r, np.zeros(3), cfg.calibration)
+    assert i in res.spheres and j in res.spheres
+    rot_err, tr_err = errors(res, r, t_real)
+    assert rot_err < 0.005 and tr_err < 0.005
+    for _ in range(5000):  # and one where a pair overlaps by more than 2.5 px
+        r = rotation_from_direction(rng.normal(size=3) * [1, 1, 0.2], rng.uniform(0, 2 * np.pi))
+        depth = _overlap_depths(scanner.geometry(r, np.zeros(3), binning=1), holder)
+        if np.sum(depth > 2.5) == 2 and np.sum(depth > -1.0) == 2:
+            break
+    else:
+        pytest.fail("no view with one deeply overlapping pair")
+    i, j = np.argwhere(depth > 2.5)[0]
+    res = calibrate(oracle.render(scanner.geometry(r, np.zeros(3), binning=1), holder), holder, scanner, r,
+                    np.zeros(3), cfg.calibration)
+    assert i not in res.spheres and j not in res.spheres
