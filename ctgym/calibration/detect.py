@@ -10,7 +10,8 @@ Three steps, each usable alone:
   gating distance, so that a missing or an extra blob changes nothing else.
 * :func:`fit_shadows` -- the sub-pixel estimate at full resolution: a linear least-squares fit
   of a quadratic background plus the exact image of the sphere at the current pose estimate
-  (:func:`render_sphere_windows`) and its derivatives, whose coefficients give the shadow's
+  (:func:`render_spheres`: each pixel the mean over sub-rays across its area, as a detector
+  integrates) and its derivatives, whose coefficients give the shadow's
   shift from where the estimate puts it. The template carries the cone-beam offset between a
   shadow's centre and the projection of the sphere's centre, so nothing is left to correct.
 
@@ -26,8 +27,8 @@ import numpy as np
 from scipy.ndimage import gaussian_filter
 from scipy.optimize import linear_sum_assignment
 
-from ctgym.samples.chords import ray_chords
 from ctgym.geometry import ConeBeamGeometry
+from ctgym.samples.chords import ray_chords
 
 __all__ = [
     "Blobs",
@@ -39,6 +40,8 @@ __all__ = [
     "fit_shadows",
     "make_windows",
     "match_blobs",
+    "render_body",
+    "render_spheres",
     "render_windows",
     "window_noise",
     "window_rays",
@@ -134,25 +137,28 @@ def detect_blobs(
     if len(at_query) == 0:
         return empty
     area_ref = float(np.median(stats[at_query + 1, cv2.CC_STAT_AREA]))
-    centres, area_ratio, axis_ratio = [], [], []
-    for k in range(1, n_lab):
-        x0, y0, bw, bh, area = stats[k]
-        crop = response[y0 : y0 + bh, x0 : x0 + bw] * (labels[y0 : y0 + bh, x0 : x0 + bw] == k)  # (bh, bw)
-        # Intensity moments in NumPy: cv2.moments reads any (n, 2) array as a contour, not an image.
-        rr, cc = np.mgrid[0:bh, 0:bw]
-        mass = float(crop.sum())
-        mr, mc = float((crop * rr).sum()) / mass, float((crop * cc).sum()) / mass
-        dr, dc = rr - mr, cc - mc
-        cov = np.array([[(crop * dr * dr).sum(), (crop * dr * dc).sum()], [0.0, (crop * dc * dc).sum()]]) / mass
-        cov[1, 0] = cov[0, 1]
-        minor, major = np.linalg.eigvalsh(cov)
-        centres.append((y0 + mr, x0 + mc))
-        area_ratio.append(area / area_ref)
-        axis_ratio.append(np.sqrt(max(minor, 0.0) / major) if major > 0 else 0.0)
-    if not centres:
+    # Response-weighted moments of every component at once (bincount over the labels).
+    if n_lab <= 1:
         return empty
-    centre_rc = (np.asarray(centres) + 0.5) * factor - 0.5 + origin
-    area_ratio, axis_ratio = np.asarray(area_ratio), np.asarray(axis_ratio)
+    rr, cc = np.mgrid[0:h, 0:w]
+    lab = labels.ravel()
+    wgt = np.where(lab > 0, response.ravel().astype(np.float64), 0.0)
+
+    def moment(x):
+        return np.bincount(lab, weights=wgt * x, minlength=n_lab)[1:]
+
+    mass = moment(np.ones(lab.size))
+    mr, mc = moment(rr.ravel()) / mass, moment(cc.ravel()) / mass
+    crr = moment(rr.ravel() ** 2.0) / mass - mr**2
+    ccc = moment(cc.ravel() ** 2.0) / mass - mc**2
+    crc = moment((rr * cc).ravel().astype(np.float64)) / mass - mr * mc
+    # eigenvalues of [[crr, crc], [crc, ccc]]
+    mean, dev = 0.5 * (crr + ccc), np.sqrt(np.maximum(0.25 * (crr - ccc) ** 2 + crc**2, 0.0))
+    minor, major = mean - dev, mean + dev
+    centres = np.stack([mr, mc], axis=1)
+    area_ratio = stats[1:, cv2.CC_STAT_AREA] / area_ref
+    axis_ratio = np.where(major > 0, np.sqrt(np.maximum(minor, 0.0) / np.where(major > 0, major, 1.0)), 0.0)
+    centre_rc = (centres + 0.5) * factor - 0.5 + origin
     single = (area_ratio >= _AREA_RANGE[0]) & (area_ratio <= _AREA_RANGE[1]) & (axis_ratio >= _MIN_AXIS_RATIO)
     return Blobs(centre_rc, area_ratio, axis_ratio, single, label_at)
 
@@ -273,8 +279,15 @@ class ShadowFit(NamedTuple):
     rss: np.ndarray
 
 
-_FD_STEP_PX = 0.25
-"""Step of the central differences of the template, pixels."""
+TEMPLATE_SUBPIXELS = 4
+"""A template pixel is the mean of the sphere's chords over ``TEMPLATE_SUBPIXELS`` x
+``TEMPLATE_SUBPIXELS`` sub-rays at the centres of a regular grid over the pixel: a detector pixel
+integrates over its area (the simulation's ``ctgym.ct.physics.SPHERE_SUBPIXELS`` grid), and a
+point-sampled template of the sphere's steep rim misplaces its shadow by about 0.03 px."""
+
+_FD_STEP_PX = 1.0 / TEMPLATE_SUBPIXELS
+"""Step of the central differences of the template, pixels: one sub-ray, so the shifted
+templates are block means of the same fine grid."""
 
 TEMPLATE_OFFSETS = np.array([[0.0, 0.0], [_FD_STEP_PX, 0.0], [-_FD_STEP_PX, 0.0], [0.0, _FD_STEP_PX], [0.0, -_FD_STEP_PX]])
 """``(5, 2)`` pixel-coordinate offsets ``(row, col)`` at which :func:`fit_shadows` wants ``T``."""
@@ -428,17 +441,57 @@ def _weighted_lsq(design: np.ndarray, target: np.ndarray, weight: np.ndarray):
     """
     _n, _, q = design.shape
     w = np.asarray(weight, dtype=np.float64)
-    # Columns scaled to unit RMS (B^2 reaches 10^3 mm^2, the constant is 1).
-    rms = np.sqrt((design**2 * (w > 0)[..., None]).sum(axis=1) / np.maximum((w > 0).sum(axis=1), 1)[:, None])
-    sc = np.where(rms > 0, 1.0 / np.where(rms > 0, rms, 1.0), 0.0)  # (N, Q)
-    d = design * sc[:, None, :]
-    xw_t = (d * w[..., None]).transpose(0, 2, 1)  # (N, Q, P)
-    gram = xw_t @ d  # (N, Q, Q)
+    xw = design * w[..., None]  # (N, P, Q)
+    gram0 = xw.transpose(0, 2, 1) @ design  # (N, Q, Q) in the columns' own units
+    rhs = xw.transpose(0, 2, 1) @ target[..., None]  # (N, Q, 1)
+    # Columns scaled to unit weighted RMS (B^2 reaches 10^3 mm^2, the constant is 1): the Jacobi
+    # scaling of the normal equations, the same as scaling the design's columns.
+    diag = np.einsum("nqq->nq", gram0)
+    sc = np.where(diag > 0, 1.0 / np.sqrt(np.where(diag > 0, diag, 1.0)), 0.0)  # (N, Q)
+    gram = gram0 * sc[:, :, None] * sc[:, None, :]
     # A whisker of ridge keeps a window with an empty column (no body, no shadow) solvable.
     gram = gram + np.trace(gram, axis1=1, axis2=2)[:, None, None] * (1e-10 * np.eye(q))
-    coef = np.linalg.solve(gram, xw_t @ target[..., None])[..., 0]  # (N, Q) scaled
-    res = target - (d @ coef[..., None])[..., 0]
-    return coef * sc, res, gram / (sc[:, :, None] * sc[:, None, :] + (sc[:, :, None] * sc[:, None, :] == 0))
+    coef = np.linalg.solve(gram, sc[..., None] * rhs)[..., 0] * sc  # (N, Q) in the columns' units
+    res = target - (design @ coef[..., None])[..., 0]
+    inv_sc = np.where(sc > 0, 1.0 / np.where(sc > 0, sc, 1.0), 1.0)  # empty columns: a unit diagonal
+    return coef, res, gram * inv_sc[:, :, None] * inv_sc[:, None, :]
+
+
+def _fine_sphere_chords(geom: ConeBeamGeometry, centres_mm, radius_mm: float, rows, cols, n: int, view: int = 0):
+    """Chords ``(N, F, F)`` of sphere ``i`` along window ``i``'s fine grid of sub-rays.
+
+    ``rows``, ``cols``: ``(N, S)`` consecutive pixel indices; the fine grid has ``n`` sub-rays per
+    pixel at offsets ``(k + 0.5) / n - 0.5`` and one more sub-ray before and after, ``F = n S + 2``.
+    The ray through detector point ``det + a u + b v`` runs along ``D + a u + b v`` (``D`` from
+    the source to the detector centre), so the distance of the centre from it is computed from
+    a few separable terms, without building the ``(N, F, F, 3)`` rays.
+    """
+    rows_n, cols_n = geom.det_shape
+    s, d0, u, v = geom.src[view], geom.det[view], geom.u[view], geom.v[view]
+    f = n * rows.shape[1] + 2
+    k = (np.arange(f) - 0.5) / n - 0.5  # (F,) fine offsets from the first pixel's centre
+    a = rows[:, :1] - (rows_n - 1) / 2.0 + k  # (N, F) row coordinate of each fine sample
+    b = cols[:, :1] - (cols_n - 1) / 2.0 + k
+    dd = d0 - s
+    w = np.asarray(centres_mm, dtype=np.float64).reshape(-1, 3) - s  # (N, 3)
+    # e = D + a v + b u: e.w and |e|^2 as sums of row terms, column terms and the a b cross term
+    ew = (w @ dd)[:, None, None] + (a * (w @ v)[:, None])[:, :, None] + (b * (w @ u)[:, None])[:, None, :]
+    ee = (dd @ dd + (2 * (dd @ v) * a + (v @ v) * a * a)[:, :, None] + (2 * (dd @ u) * b + (u @ u) * b * b)[:, None, :]
+          + 2 * (u @ v) * a[:, :, None] * b[:, None, :])
+    d2 = (w * w).sum(axis=1)[:, None, None] - ew * ew / ee
+    return 2.0 * np.sqrt(np.clip(radius_mm**2 - d2, 0.0, None))
+
+
+def _block_means(fine: np.ndarray, n: int, s: int, axis: int, offsets) -> list[np.ndarray]:
+    """Means over blocks of ``n`` fine samples along ``axis`` (``-2`` or ``-1``) for ``s`` pixels,
+    each block moved by ``offset`` fine samples (the fine grid has one spare sample each side)."""
+    c = np.cumsum(fine, axis=axis)
+    c = np.concatenate([np.zeros_like(np.take(c, [0], axis=axis)), c], axis=axis)
+    out = []
+    for o in offsets:
+        start = 1 + o + n * np.arange(s)
+        out.append((np.take(c, start + n, axis=axis) - np.take(c, start, axis=axis)) / n)
+    return out
 
 
 def window_rays(geom: ConeBeamGeometry, win: Windows, offsets_rc=TEMPLATE_OFFSETS, view: int = 0):
@@ -456,6 +509,38 @@ def window_rays(geom: ConeBeamGeometry, win: Windows, offsets_rc=TEMPLATE_OFFSET
     return s, ray
 
 
+_RIM_TOL_MM = 0.01
+"""A body pixel whose central path departs from the mean of its 4 neighbours' by more than this
+(mm) is near a rim or an edge: it is averaged over sub-rays; others take the central value (a
+smooth path's pixel mean differs from it by a curvature term the fit's background absorbs)."""
+
+
+_BODY_SUBPIXELS = 2
+"""Sub-rays per pixel side of the body's rims: a quarter of the spheres' (the body is background:
+its rims need not be placed to a hundredth of a pixel, and cost a third of the calibration at 4)."""
+
+
+def _pixel_mean_chords(shapes, geom: ConeBeamGeometry, win: Windows, view: int, src, ray) -> np.ndarray:
+    """Summed chords of ``shapes`` ``(N, S, S)``: each pixel near a rim or an edge (see
+    ``_RIM_TOL_MM``) the mean over ``_BODY_SUBPIXELS``^2 sub-rays, the others the central
+    value. ``ray``: ``(N, S, S, 3)`` the pixel centres' rays."""
+    centre = sum(ray_chords(shape, src, ray) for shape in shapes)  # (N, S, S)
+    pad = np.pad(centre, ((0, 0), (1, 1), (1, 1)), mode="edge")
+    lap = centre - 0.25 * (pad[:, :-2, 1:-1] + pad[:, 2:, 1:-1] + pad[:, 1:-1, :-2] + pad[:, 1:-1, 2:])
+    k, i, j = np.nonzero(np.abs(lap) > _RIM_TOL_MM)
+    if k.size:
+        n = _BODY_SUBPIXELS
+        o = (np.arange(n) + 0.5) / n - 0.5
+        rows_n, cols_n = geom.det_shape
+        pr = win.rows[k, i] - (rows_n - 1) / 2.0
+        pc = win.cols[k, j] - (cols_n - 1) / 2.0
+        e = ((geom.det[view] - src) + (pr[:, None, None] + o[None, :, None])[..., None] * geom.v[view]
+             + (pc[:, None, None] + o[None, None, :])[..., None] * geom.u[view])  # (P, n, n, 3)
+        e /= np.linalg.norm(e, axis=-1, keepdims=True)
+        centre[k, i, j] = sum(ray_chords(shape, src, e) for shape in shapes).mean(axis=(1, 2))
+    return centre
+
+
 def render_windows(
     geom: ConeBeamGeometry, centres_mm, radius_mm: float, win: Windows, body=(), blur_px=0.0, view: int = 0,
     others_mm=None,
@@ -465,13 +550,15 @@ def render_windows(
     Args:
         geom: the view's geometry at the current pose estimate (raw pixels).
         centres_mm: ``(N, 3)`` the windows' spheres: sphere ``i`` is rendered in window ``i`` only,
-            ``2 sqrt(R^2 - d^2)`` per ray at distance ``d`` from its centre, at the pixel offsets
+            ``2 sqrt(R^2 - d^2)`` per ray at distance ``d`` from its centre, each pixel the mean
+            over ``TEMPLATE_SUBPIXELS``^2 sub-rays across its area, at the pixel offsets
             :data:`TEMPLATE_OFFSETS` (for the exact sub-pixel derivatives the shift rests on).
         radius_mm: the spheres' radius.
         win: the windows.
         body: ``((material, shapes), ...)`` of :func:`ctgym.samples.chords.holder_body`: each
-            material's summed chords through its shapes, over every window, with its derivatives
-            along rows and columns by central differences on the pixel grid.
+            material's summed chords through its shapes, over every window (pixel means at its
+            rims, see :func:`render_body`), with its derivatives along rows and columns by central
+            differences on the pixel grid.
         blur_px: standard deviation of a Gaussian point-spread function applied to all (the
             system's blur: focal spot, detector, or a simulation's voxels), raw pixels, or a
             sequence of them (rendered once, blurred for each); rendered on windows padded by
@@ -486,33 +573,102 @@ def render_windows(
         or a list of such pairs when ``blur_px`` is a sequence.
     """
     blurs = [float(blur_px)] if np.ndim(blur_px) == 0 else [float(b) for b in blur_px]
-    pad = int(np.ceil(3.0 * max(blurs))) + 1  # + 1: the body's central differences
-    ext = np.arange(-pad, 0)  # consecutive pixel indices, extended on both sides
+    spheres = render_spheres(geom, centres_mm, radius_mm, win, blurs, view)
+    body_img = render_body(geom, win, body, blurs, view, others_mm, centres_mm, radius_mm)
+    out = list(zip(spheres, body_img))
+    return out[0] if np.ndim(blur_px) == 0 else out
+
+
+def _padded(win: Windows, pad: int) -> Windows:
+    """The windows extended by ``pad`` consecutive pixels on every side (rows and cols only)."""
+    ext = np.arange(-pad, 0)
     rows = np.concatenate([win.rows[:, :1] + ext, win.rows, win.rows[:, -1:] - ext[::-1]], axis=1)
     cols = np.concatenate([win.cols[:, :1] + ext, win.cols, win.cols[:, -1:] - ext[::-1]], axis=1)
-    big = win._replace(rows=rows, cols=cols)
-    src, ray = window_rays(geom, big, TEMPLATE_OFFSETS, view)  # (5, N, S', S', 3)
-    w = np.asarray(centres_mm, dtype=np.float64).reshape(-1, 3) - src  # (N, 3) source to centre
-    along = np.einsum("knijc,nc->knij", ray, w)
-    d2 = np.einsum("nc,nc->n", w, w)[None, :, None, None] - along**2
-    spheres = 2.0 * np.sqrt(np.clip(radius_mm**2 - d2, 0.0, None))  # (5, N, S', S')
-    mats = [sum(ray_chords(shape, src, ray[0]) for shape in shapes) for _, shapes in body]
-    if others_mm is not None and len(others_mm):
-        o = np.asarray(others_mm, dtype=np.float64).reshape(-1, 3) - src  # (K, 3)
-        own = np.linalg.norm(o[None, :, :] - w[:, None, :], axis=2) < 1e-9  # (N, K)
-        al = np.einsum("nijc,kc->nkij", ray[0], o)
-        dd = np.einsum("kc,kc->k", o, o)[None, :, None, None] - al**2
-        chords = 2.0 * np.sqrt(np.clip(radius_mm**2 - dd, 0.0, None)) * ~own[:, :, None, None]  # (N, K, S', S')
-        mats.append(chords.sum(axis=1))
-    body_img = np.stack(mats) if mats else np.zeros((0,) + spheres.shape[1:])  # (M, N, S', S')
+    return win._replace(rows=rows, cols=cols)
+
+
+def _pad_for(blurs) -> int:
+    return int(np.ceil(3.0 * max(blurs))) + 1  # + 1: the body's central differences
+
+
+def render_spheres(geom: ConeBeamGeometry, centres_mm, radius_mm: float, win: Windows, blurs=(0.0,), view: int = 0):
+    """Templates ``(5, N, S, S)`` of the windows' own spheres, one per blur of ``blurs`` (a list).
+
+    Pixel means over ``TEMPLATE_SUBPIXELS``^2 sub-rays, at the offsets :data:`TEMPLATE_OFFSETS`
+    (see :func:`render_windows`).
+    """
+    pad = _pad_for(blurs)
+    big = _padded(win, pad)
+    n, sz = TEMPLATE_SUBPIXELS, big.rows.shape[1]
+    # Only the box around the shadows is rendered finely (the rest of a window is background):
+    # half-width the largest shadow radius (its angular radius times the source-pixel distance)
+    # plus a pixel of pose error and the blur's reach.
+    src = geom.src[view]
+    w = np.asarray(centres_mm, dtype=np.float64).reshape(-1, 3) - src
+    dist = np.linalg.norm(w, axis=1)
+    to_det = np.linalg.norm(geom.det[view] - src)
+    pitch = min(np.linalg.norm(geom.u[view]), np.linalg.norm(geom.v[view]))
+    reach = np.tan(np.arcsin(np.clip(radius_mm / dist, 0.0, 0.999))) * to_det / pitch  # (N,) shadow radius, px
+    half = int(np.ceil(reach.max() * 1.1 + 2.0)) + pad if len(w) else 0
+    lo = max((sz - 1) // 2 - half, 0)
+    hi = min((sz - 1) // 2 + half + 1, sz)
+    sub = hi - lo
+    fine = _fine_sphere_chords(geom, centres_mm, radius_mm, big.rows[:, lo:hi], big.cols[:, lo:hi], n, view)  # (N, F, F)
+    by_row = _block_means(fine, n, sub, -2, (0, 1, -1))  # (N, sub, F) each: row offsets 0, +h, -h
+    box = np.stack([*_block_means(by_row[0], n, sub, -1, (0,)), *_block_means(by_row[1], n, sub, -1, (0,)),
+                    *_block_means(by_row[2], n, sub, -1, (0,)), *_block_means(by_row[0], n, sub, -1, (1, -1))])
+    spheres = np.zeros((5, len(w), sz, sz))  # (5, N, S', S'): T at the offsets of TEMPLATE_OFFSETS
+    spheres[:, :, lo:hi, lo:hi] = box
     inner = (Ellipsis, slice(pad, -pad), slice(pad, -pad))
     out = []
     for b in blurs:
         sp = gaussian_filter(spheres, b, mode="nearest", truncate=3.0, axes=(-2, -1)) if b > 0 else spheres
+        out.append(sp[inner])  # (5, N, S, S)
+    return out
+
+
+def render_body(geom: ConeBeamGeometry, win: Windows, body=(), blurs=(0.0,), view: int = 0, others_mm=None,
+                centres_mm=None, radius_mm: float = 0.0, rims: bool = True):
+    """The body's chord images ``(M, 3, N, S, S)`` (value, d/d row, d/d col), one per blur of
+    ``blurs``; the other spheres (``others_mm`` but each window's own, ``centres_mm``) as one more
+    material (see :func:`render_windows`). The body's pixels are means over sub-rays where its
+    path is not linear across the pixel (rims, edges), else the central value; the other spheres
+    are sampled at the pixel centres (a background the fit's free coefficients absorb).
+    ``rims=False``: all at the pixel centres (cheaper, for a first, coarse round)."""
+    pad = _pad_for(blurs)
+    big = _padded(win, pad)
+    n_win, sz = big.rows.shape
+    mats = []
+    if len(body) or (others_mm is not None and len(others_mm)):
+        src, ray = window_rays(geom, big, TEMPLATE_OFFSETS[:1], view)  # (1, N, S', S', 3)
+        mats = [_pixel_mean_chords(shapes, geom, big, view, src, ray[0]) if rims
+                else sum(ray_chords(shape, src, ray[0]) for shape in shapes) for _, shapes in body]
+        if others_mm is not None and len(others_mm):
+            w = np.asarray(centres_mm, dtype=np.float64).reshape(-1, 3) - src  # (N, 3) source to centre
+            o = np.asarray(others_mm, dtype=np.float64).reshape(-1, 3) - src  # (K, 3)
+            own = np.linalg.norm(o[None, :, :] - w[:, None, :], axis=2) < 1e-9  # (N, K)
+            # Only the neighbours whose shadow can reach a window: the distance of their centre
+            # from the window's central ray against the radius plus the window's half-diagonal
+            # (its corner ray's distance at that depth).
+            mid = ray[0][:, sz // 2, sz // 2]  # (N, 3)
+            corner = ray[0][:, 0, 0]
+            along = mid @ o.T  # (N, K)
+            gap = np.sqrt(np.maximum((o * o).sum(axis=1)[None, :] - along**2, 0.0))
+            half = np.linalg.norm(corner - mid, axis=1)[:, None] * along
+            near = (gap < radius_mm + 1.1 * half) & ~own
+            other = np.zeros((n_win, sz, sz))  # (N, S', S')
+            for i, k in zip(*np.nonzero(near)):
+                t = ray[0][i] @ o[k]
+                other[i] += 2.0 * np.sqrt(np.clip(radius_mm**2 - (o[k] @ o[k] - t * t), 0.0, None))
+            mats.append(other)
+    body_img = np.stack(mats) if mats else np.zeros((0, n_win, sz, sz))  # (M, N, S', S')
+    inner = (Ellipsis, slice(pad, -pad), slice(pad, -pad))
+    out = []
+    for b in blurs:
         bd = body_img
         if b > 0 and len(bd):
             bd = gaussian_filter(bd, b, mode="nearest", truncate=3.0, axes=(-2, -1))
         d_row = 0.5 * (np.roll(bd, -1, axis=-2) - np.roll(bd, 1, axis=-2))
         d_col = 0.5 * (np.roll(bd, -1, axis=-1) - np.roll(bd, 1, axis=-1))
-        out.append((sp[inner], np.stack([bd, d_row, d_col], axis=1)[inner]))
-    return out[0] if np.ndim(blur_px) == 0 else out
+        out.append(np.stack([bd, d_row, d_col], axis=1)[inner])
+    return out

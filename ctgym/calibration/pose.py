@@ -5,16 +5,18 @@ sphere centres and radius, and its body parts), the scanner and the commanded po
 the pose that the spheres' shadows say the sample really had:
 
 1. predict every sphere's shadow from the commanded pose (exact cone-tangent ellipses); spheres
-   whose shadows would leave the detector or touch another's are not usable;
+   whose shadows would leave the detector or overlap another's by more than
+   ``_OVERLAP_DEPTH_PX`` are not usable;
 2. detect blobs (OpenCV: determinant-of-Hessian response, threshold, components, moments) and
    assign them to the predictions (Hungarian, gated): an extra blob is never assigned, a missing
    one leaves its sphere out;
 3. start from the commanded pose, pulled towards the blob centres (a Gaussian fusion, below);
    then ``refine_iterations`` times: fit each shadow in a window with the exact image of its
-   sphere at the current pose (:func:`ctgym.calibration.detect.fit_shadows`: the cone-beam offset
-   of a shadow's centre from the projected sphere centre is in the template, not in the estimate;
-   the holder's body, the neighbouring spheres, beam hardening and the system's blur, estimated
-   once, are in the model), refuse spheres whose shadows are faint, misshapen or crossed by
+   sphere at the current pose, each pixel the mean over sub-rays across its area
+   (:func:`ctgym.calibration.detect.fit_shadows`: the cone-beam offset of a shadow's centre from
+   the projected sphere centre is in the template, not in the estimate; the holder's body, the
+   neighbouring spheres, beam hardening and the system's blur -- ``cfg.blur_px``, or estimated
+   once if None -- are in the model), refuse spheres whose shadows are faint, misshapen or crossed by
    something unknown (partly hidden), solve the pose from the image alone with ``cv2.solvePnP``
    (iterative, seeded) and ``cv2.solvePnPRefineLM``, drop residual outliers, and fuse that
    with the commanded pose as a prior (:mod:`ctgym.calibration.fusion`: the arm's encoders are a
@@ -40,19 +42,22 @@ import numpy as np
 from threadpoolctl import ThreadpoolController
 
 from ctgym.calibration.camera import camera_for, project_points, shadow_ellipses
-from ctgym.samples.chords import holder_body
 from ctgym.calibration.detect import (
+    Windows,
     detect_blobs,
     extract,
     fit_shadows,
     make_windows,
     match_blobs,
+    render_body,
+    render_spheres,
     render_windows,
 )
 from ctgym.calibration.fusion import fuse, project
 from ctgym.config import CalibrationConfig
 from ctgym.errors import CalibrationError, GeometryError
 from ctgym.geometry import ConeBeamGeometry, ScannerSetup, rotation_angle_deg
+from ctgym.samples.chords import holder_body
 
 __all__ = ["CalibratedPose", "SphereHolder", "calibrate", "calibrated_or_commanded"]
 
@@ -78,10 +83,22 @@ _MIN_KEPT = 0.75
 """Smallest fraction of a shadow's pixels the fit must explain (see ``fit_shadows``)."""
 
 _BLUR_CANDIDATES_PX = (0.0, 1.0, 2.0)
-_FIRST_BLUR_PX = 1.0
+"""Point-spread widths (std, raw pixels) tried by ``_estimate_blur`` (``cfg.blur_px`` None)."""
+
+_OVERLAP_DEPTH_PX = 2.0
+"""How deep (pixels, along the line of centres) two predicted shadows may overlap and both still be
+used: the neighbour's exact shadow is in each window's model, so only the overlap's outer rim
+(about a third of a 6 px shadow's radius) is shared. Deeper overlaps, where the two shadows can no
+longer be told apart, make both spheres unusable. Side views line up the spheres of a ring; with
+1 px of clearance asked instead, 5 % of the fast benchmark's poses failed, with this 2 %."""
+
+_BODY_STALE_PX = 0.05
+"""The body's image is re-rendered once the pose has moved the shadows this far (pixels) since it
+was: its free coefficients absorb a small misplacement to first order only (a 0.4 px old body
+image leaves 0.003 deg in a noise-free image)."""
+
 _BLOB_SIGMA_PX = 1.0
 """Standard error assumed for a blob's centre (detection, before any sub-pixel fit), pixels."""
-"""Point-spread widths (std, raw pixels) tried by ``_estimate_blur``."""
 
 _WORK_RADIUS_PX = 20.0
 """Shadow radius (pixels) of the working resolution: raw images with larger shadows are binned."""
@@ -270,7 +287,8 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg) -> C
     # Work where a shadow is about _WORK_RADIUS_PX across: the raw pixels of a small detector, the
     # raw image binned b x b for a fine one (a 67 px shadow holds little more position than a
     # 22 px one of 9 times the photons, and costs 9 times the pixels). Pixel figures below are working pixels; raw ones are scaled.
-    _, raw_axes, _ = shadow_ellipses(scanner.geometry(r_cmd, t_cmd, binning=1), centres, radius)
+    geom_raw = scanner.geometry(r_cmd, t_cmd, binning=1)
+    raw_axes = shadow_ellipses(geom_raw, centres, radius)[1]
     b = _working_binning(scanner, float(np.median(raw_axes[:, 0])))
     if b > 1:
         img = img.reshape(img.shape[0] // b, b, img.shape[1] // b, b).mean(axis=(1, 3))
@@ -278,9 +296,9 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg) -> C
     rows, cols = img.shape
     unit = "px" if b == 1 else f"px ({b}x{b}-binned)"
 
-    geom_cmd = scanner.geometry(r_cmd, t_cmd, binning=b)
+    geom_cmd = geom_raw if b == 1 else scanner.geometry(r_cmd, t_cmd, binning=b)
     pred = project_points(geom_cmd, centres)[0]  # (N, 2)
-    _, axes, _ = shadow_ellipses(geom_cmd, centres, radius)
+    axes = raw_axes if b == 1 else shadow_ellipses(geom_cmd, centres, radius)[1]
     a_major = axes[:, 0]
     gate = cfg.gate_mm * scanner.magnification / (scanner.pixel_mm * b)
     disc = a_major + max(1.5, 0.1 * float(np.median(a_major)))  # each shadow with room for the pose error, px
@@ -295,10 +313,9 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg) -> C
     for i in range(n):
         for j in range(i + 1, n):
             dist = float(np.linalg.norm(pred[i] - pred[j]))
-            # The shadows must not touch (a neighbour's shadow reaching into a fit window is in
-            # the fit's model). The commanded pose's error moves neighbouring shadows together
-            # (the translation error cancels), so 1 px of margin will do.
-            clear = a_major[i] + a_major[j] + 1.0
+            # The shadows may overlap by _OVERLAP_DEPTH_PX at most: a neighbour's shadow reaching
+            # into a window is in the fit's model (rendered at the current pose).
+            clear = a_major[i] + a_major[j] - _OVERLAP_DEPTH_PX
             if dist < clear:
                 msg = "its shadow overlaps sphere {} ({:.1f} px apart, need {:.1f})"
                 reasons.setdefault(i, msg.format(j, dist, clear))
@@ -338,20 +355,34 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg) -> C
     rvec, tvec = cam.pose_to_opencv(rot, trans)
     floor = _OUTLIER_FLOOR * cfg.max_reprojection_px / b
     step = 1.0  # how far the templates may sit off the shadows
-    blur = _FIRST_BLUR_PX
     obs = sigma = None
+    # The windows are made once, at the first pose, and so is the body's image (the holder body and
+    # the other spheres, in every window's background) until the pose has moved by
+    # _BODY_STALE_PX: smaller moves its free coefficients and derivative columns absorb. Each
+    # window's own sphere, whose position is measured, is re-rendered at every pose.
+    geom = scanner.geometry(rot, trans, binning=b)
+    win = make_windows(project_points(geom, centres)[0][used], fit_radius[used])
+    # The templates carry the system's blur, known (cfg.blur_px) or, if not, estimated in the
+    # second round (the first is still up to a pixel off, and misalignment would pass for blur).
+    blur = cfg.blur_px
+    # (Its rims are averaged over sub-rays only once the pose is close: they cost a third.)
+    body_img = render_body(geom, win, body, [blur or 0.0], 0, centres, centres[used], radius, rims=False)[0]
+    win_ids, moved, rims = used, 0.0, False  # moved: how far the shadows moved since the body was rendered, px
     for it in range(cfg.refine_iterations):
-        geom = scanner.geometry(rot, trans, binning=b)
-        proj_all = project_points(geom, centres)[0]
-        proj = proj_all[used]
-        # A window's own shadow is its template; the other spheres' shadows are in its background.
-        win = make_windows(proj, fit_radius[used])
-        # The first round, still about a pixel off, uses a smooth template (it captures better
-        # and misalignment would pass for blur); the second, close to the pose, measures the blur.
-        if it == 1:
+        if it > 0:
+            geom = scanner.geometry(rot, trans, binning=b)
+        if len(win_ids) != len(used):  # spheres were refused: their windows go
+            sel = np.isin(win_ids, used)
+            win, win_ids, body_img = Windows(*(a[sel] for a in win)), win_ids[sel], body_img[:, :, sel]
+        proj = project_points(geom, centres[used])[0]
+        if it == 1 and blur is None:
             blur = _estimate_blur(img, geom, centres[used], radius, win, body, centres)
-        spheres, body_chords = render_windows(geom, centres[used], radius, win, body, blur_px=blur, others_mm=centres)
-        fit = fit_shadows(extract(img, win), spheres, win, body_chords, slack_px=min(step, 1.0))
+            moved = np.inf
+        if it > 0 and (moved > _BODY_STALE_PX or not rims):  # re-rendered where the pose moved, with rims
+            body_img = render_body(geom, win, body, [blur], 0, centres, centres[used], radius)[0]
+            moved, rims = 0.0, True
+        spheres = render_spheres(geom, centres[used], radius, win, [blur or 0.0])[0]
+        fit = fit_shadows(extract(img, win), spheres, win, body_img, slack_px=min(step, 1.0))
         keep = ~_judge(fit, used, reasons)
         used, proj, obs, sigma = used[keep], proj[keep], proj[keep] + fit.shift_rc[keep], fit.sigma_px[keep]
         if len(used) < need:
@@ -371,9 +402,12 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg) -> C
         # Then with the arm's pose as a prior; the spheres' errors scaled up if their scatter says so.
         r_img, t_img = cam.pose_from_opencv(rvec, tvec)
         sig_eff = np.hypot(sigma * _birge(res, sigma, len(used)), cfg.model_error_px / b)
-        rot, trans, _ = fuse(cam, centres[used], obs, sig_eff, r_img, t_img, r_cmd, t_cmd, *prior)
+        # One Gauss-Newton step from the image-only pose: over the prior's pull the problem is
+        # linear far below the noise (a second step changes the pose by about 1e-4 deg).
+        rot, trans, _ = fuse(cam, centres[used], obs, sig_eff, r_img, t_img, r_cmd, t_cmd, *prior, iterations=1)
         # How far the new pose moves the shadows: the templates' misalignment in the next round.
         step = float(np.abs(project(cam, centres[used], rot, trans) - proj).max())
+        moved += step
         if step < max(_CONVERGED_PX, _CONVERGED_SIGMAS * float(np.median(sigma))):
             break
     if obs is None:  # no refinement asked for: the blob centres, as detected
