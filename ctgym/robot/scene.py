@@ -497,14 +497,17 @@ class Scene:
 
         Needs an OpenGL backend (``MUJOCO_GL=egl`` or ``osmesa``); raises ``RobotError`` otherwise.
         """
+        global _GL_FAILURE
+        if _GL_FAILURE is not None:  # a second try after a failed GL set-up aborts the process (GLFW)
+            raise RobotError(_GL_FAILURE)
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # GLFW warns before it fails without a display
                 renderer = mujoco.Renderer(self.model, height=height, width=width)
         except Exception as exc:  # noqa: BLE001 - any GL failure means the same to the caller
-            raise RobotError(
-                f"no OpenGL backend: set MUJOCO_GL=egl or osmesa; rendering is optional ({type(exc).__name__}: {exc})"
-            ) from None
+            _GL_FAILURE = (f"no OpenGL backend: set MUJOCO_GL=egl or osmesa; rendering is optional "
+                           f"({type(exc).__name__}: {exc})")
+            raise RobotError(_GL_FAILURE) from None
         try:
             mujoco.mj_forward(self.model, data)
             renderer.update_scene(data, camera=camera)
@@ -514,6 +517,9 @@ class Scene:
 
 
 _SCENE_CACHE: dict[SceneParams, Scene] = {}
+
+_GL_FAILURE: str | None = None
+"""Why MuJoCo could not render in this process, once it failed (it is not tried again)."""
 
 
 def build_scene(config: Config, sample_radius_mm: float = 50.0) -> Scene:
