@@ -169,25 +169,24 @@ class IncrementalCG:
         """Add ``V`` views: ``projections`` ``(V, rows, cols)`` float32, their ``geom`` and ``W``.
 
         ``projector``: a :class:`Projector` of exactly these views to use (it then forms a group
-        of its own). Costs two forward and two back projections of the new views (one fewer of
-        each when ``x`` is still the zero start, one forward fewer without Tikhonov).
+        of its own). Costs one forward and one back projection of the new views, of two channels
+        each (one when ``x`` is still the zero start or, forward, without Tikhonov).
         """
         op_new = _projector(projections, self.vol_geom, geom, projector)
         if op_new.device != self.device:
             raise GeometryError(f"projections are on {op_new.device}, the reconstruction on {self.device}")
         w = _weights(weights, op_new)
-        wb = projections if w is None else w * projections
+        # One pass each way, the volumes or images as channels: A [1, x] and A^T W [b, r].
+        vols = ([torch.ones_like(self.x)] if self.tikhonov > 0 else []) + ([] if self._zero_start else [self.x])
+        fwd = op_new.forward(torch.stack(vols)) if vols else None  # (C, V, rows, cols)
         if self.tikhonov > 0:
-            a1 = op_new.forward(torch.ones(self.vol_geom.shape, dtype=torch.float32, device=self.device))
+            a1 = fwd[0]
             self._scale_sum += _dot(a1, a1 if w is None else w * a1)
-        atb = op_new.adjoint(wb)
-        self._ref += atb
-        if self._zero_start:  # r = b, so A^T W r = A^T W b
-            r = projections.clone()
-            self._g += atb
-        else:
-            r = projections - op_new.forward(self.x)
-            self._g += op_new.adjoint(r if w is None else w * r)
+        r = projections.clone() if self._zero_start else projections - fwd[-1]
+        images = [projections] + ([] if self._zero_start else [r])  # at the zero start r = b
+        back = op_new.adjoint(torch.stack(images) if w is None else w * torch.stack(images))  # (C, nz, ny, nx)
+        self._ref += back[0]
+        self._g += back[-1]
         last = self._groups[-1] if self._groups else None
         if (projector is None and last is not None and not last.sealed
                 and last.op.geom.det_shape == geom.det_shape

@@ -88,7 +88,7 @@ class MotionPlanner:
         scene: the compiled cell.
         limits: ``"moveit"`` or ``"hardware"`` accelerations.
         resolution_mm: largest Cartesian travel of any point between two collision checks.
-        plan_time_s: time budget of one OMPL query (plus a quarter of it for simplification).
+        plan_time_s: time budget of one OMPL query.
     """
 
     def __init__(self, scene: Scene, limits: str = "moveit", resolution_mm: float = 10.0, plan_time_s: float = 2.0):
@@ -209,8 +209,13 @@ class MotionPlanner:
         solved = setup.solve(self.plan_time_s)
         if not solved or not setup.haveExactSolutionPath():
             return None
-        setup.simplifySolution(self.plan_time_s / 4)
+        # Shorten with a fixed amount of work, not SimpleSetup.simplifySolution(time): that took
+        # 0.1-0.5 s of a 0.5 s budget per query (so the path depended on the machine's speed) and
+        # gave no shorter motions than dropping and collapsing vertices, which costs ~20 ms.
         path = setup.getSolutionPath()
+        simplifier = og.PathSimplifier(info)
+        simplifier.reduceVertices(path)
+        simplifier.collapseCloseVertices(path)
         return np.array([[path.getState(k)[i] for i in range(7)] for k in range(path.getStateCount())])  # (K, 7)
 
     # -- timing -----------------------------------------------------------------------------
