@@ -250,6 +250,11 @@ class Projector:
         """Memory the kept sampling grids take (or would take), bytes."""
         return sum(8 * c.n_k * c.rays.numel() for c in self.chunks)
 
+    @property
+    def grids_kept(self) -> bool:
+        """Whether the sampling grids are kept between calls."""
+        return self._grids is not None
+
     def keep_grids(self, max_bytes: int | None = None) -> bool:
         """Keep the sampling grids from now on if they fit ``max_bytes`` (default: always).
 

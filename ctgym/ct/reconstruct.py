@@ -53,12 +53,17 @@ def _dot(a: torch.Tensor, b: torch.Tensor) -> float:
     return float(torch.dot(a.reshape(-1).double(), b.reshape(-1).double()))
 
 
-def _projector(projections, vol_geom, geom, projector: Projector | None, check: bool = True) -> Projector:
+def _projector(projections, vol_geom, geom, projector: Projector | None, check: bool = True,
+               keep: int | None = None) -> Projector:
+    """``projector``, checked, or a new one that keeps its grids if they fit ``keep`` bytes
+    (default ``_GRID_BYTES``; 0 or False: never)."""
     if not isinstance(projections, torch.Tensor):
         raise GeometryError(f"projections must be a torch.Tensor, got {type(projections).__name__}")
     if projector is None:
         projector = Projector(vol_geom, geom, projections.device)
-        projector.keep_grids(_GRID_BYTES["cuda" if projections.device.type == "cuda" else "cpu"])
+        budget = _GRID_BYTES["cuda" if projections.device.type == "cuda" else "cpu"] if keep is None else int(keep)
+        if budget > 0:
+            projector.keep_grids(budget)
     elif projector.vol_geom != vol_geom or projector.geom != geom:
         raise GeometryError("projector was built for another volume or cone-beam geometry")
     if check:
@@ -172,7 +177,14 @@ class IncrementalCG:
         of its own). Costs one forward and one back projection of the new views, of two channels
         each (one when ``x`` is still the zero start or, forward, without Tikhonov).
         """
-        op_new = _projector(projections, self.vol_geom, geom, projector)
+        last = self._groups[-1] if self._groups else None
+        merge = (projector is None and last is not None and not last.sealed
+                 and last.op.geom.det_shape == geom.det_shape
+                 and last.op.geom.n_views + geom.n_views <= self.group_views)
+        if projector is not None:
+            op_new = _projector(projections, self.vol_geom, geom, projector)
+        else:  # a view about to join the open group plans its rays but keeps no grids
+            op_new = _projector(projections, self.vol_geom, geom, None, keep=not merge and self._grid_budget())
         if op_new.device != self.device:
             raise GeometryError(f"projections are on {op_new.device}, the reconstruction on {self.device}")
         w = _weights(weights, op_new)
@@ -187,17 +199,20 @@ class IncrementalCG:
         back = op_new.adjoint(torch.stack(images) if w is None else w * torch.stack(images))  # (C, nz, ny, nx)
         self._ref += back[0]
         self._g += back[-1]
-        last = self._groups[-1] if self._groups else None
-        if (projector is None and last is not None and not last.sealed
-                and last.op.geom.det_shape == geom.det_shape
-                and last.op.geom.n_views + geom.n_views <= self.group_views):
+        if merge:
+            self._groups.pop()
             merged = ConeBeamGeometry.concatenate([last.op.geom, geom])
             w_all = None if (last.w is None and w is None) else torch.cat([
                 last.w if last.w is not None else torch.ones_like(last.r), w if w is not None else torch.ones_like(r)])
-            self._groups[-1] = _Group(_projector(projections, self.vol_geom, merged, None, check=False),
-                                      torch.cat([last.r, r]), w_all, sealed=False)
+            op = _projector(projections, self.vol_geom, merged, None, check=False, keep=self._grid_budget())
+            self._groups.append(_Group(op, torch.cat([last.r, r]), w_all, sealed=False))
         else:
             self._groups.append(_Group(op_new, r, w, sealed=projector is not None or geom.n_views >= self.group_views))
+
+    def _grid_budget(self) -> int:
+        """Bytes of sampling grids a new group may still keep: all groups share one bound."""
+        kept = sum(grp.op.grid_bytes() for grp in self._groups if grp.op.grids_kept)
+        return max(0, _GRID_BYTES["cuda" if self.device.type == "cuda" else "cpu"] - kept)
 
     def solve(self, iterations: int, *, tol: float = 1e-6, callback: Callback | None = None) -> torch.Tensor:
         """Run at most ``iterations`` CG iterations from the current ``x``; returns the live ``x``.

@@ -225,3 +225,22 @@ def test_incremental_cg_refuses_an_empty_solve_and_mismatched_views(problem):
         state.add_views(b[:2, :10], GEOM[:2])
     with pytest.raises(ConfigError, match="group_views"):
         IncrementalCG(VOL, group_views=0)
+
+
+def test_incremental_cg_groups_share_one_grid_memory_bound(problem, monkeypatch):
+    """Kept sampling grids are bounded over all groups together, not per group (at the paper's
+    scale one bound per group of 16 views would add up to hundreds of GB), and the result does
+    not depend on which groups keep them."""
+    import importlib
+
+    rec = importlib.import_module("ctgym.ct.reconstruct")  # the package re-exports a function of that name
+    _, b, _ = problem
+    one_view = Projector(VOL, GEOM[:1]).grid_bytes()
+    monkeypatch.setitem(rec._GRID_BYTES, "cpu", int(8.5 * one_view))  # room for about 8 views' grids
+    state = IncrementalCG(VOL, tikhonov=1e-2, group_views=4)
+    for n in range(20):
+        state.add_views(b[n : n + 1], GEOM[n : n + 1])
+    kept = [g.op.grid_bytes() for g in state._groups if g.op.grids_kept]
+    assert 0 < sum(kept) <= 8.5 * one_view * 1.2 and len(kept) < len(state._groups)
+    x = state.solve(4).clone()
+    assert _rel(x, cg(b[:20], VOL, GEOM[:20], iterations=4, tikhonov=1e-2)) < 1e-4
