@@ -125,7 +125,6 @@ class RoboticCTEnv(gym.Env):
         self.session: AcquisitionSession | None = None
         self._quality = 0.0
         self._invalid_in_row = 0
-        self._robot_view_ok = True
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -198,12 +197,10 @@ class RoboticCTEnv(gym.Env):
             return None
         from ctgym.plots import episode_frame
 
-        robot_view = None
-        if self._robot_view_ok:
-            try:
-                robot_view = self._robot.render(self.session.q, width=320, height=240)
-            except RobotError:  # no OpenGL backend (set MUJOCO_GL=egl or osmesa): the frame goes without
-                self._robot_view_ok = False
+        try:  # a failed GL set-up is remembered by the scene, so this costs nothing the second time
+            robot_view = self._robot.render(self.session.q, width=320, height=240)
+        except RobotError:  # no OpenGL backend (set MUJOCO_GL=egl or osmesa): the frame goes without
+            robot_view = None
         return episode_frame(self.session, robot_view)
 
     # ------------------------------------------------------------------ helpers

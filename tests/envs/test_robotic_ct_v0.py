@@ -158,7 +158,6 @@ def test_render_rgb_array():
 
 
 _ROBOT_FRAME = """
-import numpy as np
 from ctgym.envs.robotic_ct_v0 import RoboticCTEnv
 from ctgym.errors import RobotError
 e = RoboticCTEnv(config="tiny", sample="paper-1", render_mode="rgb_array")
@@ -168,9 +167,9 @@ try:
 except RobotError:
     print("no-gl")
 else:
+    from ctgym.plots import episode_frame
     with_robot = e.render()
-    e._robot_view_ok = False
-    without = e.render()
+    without = episode_frame(e.session)
     print(with_robot.shape[1], without.shape[1], with_robot.shape[0] == without.shape[0])
 """
 
