@@ -192,7 +192,7 @@ class AcquisitionSession:
         if cfg.calibration.enabled:
             try:
                 cal = calibrate(measurement.projections[0].cpu().numpy(), self.sample, self.scanner,
-                                solution.rotation, solution.translation_mm, cfg.calibration)
+                                solution.rotation, solution.translation_mm, cfg.calibration, physics=cfg.physics)
             except CalibrationError:
                 return None, None
             rot_used, t_used = cal.rotation, cal.translation_mm

@@ -94,7 +94,8 @@ def run(config="fast", trials=100, sample="paper-1", seed=0, recon=True, pose_er
         cmd_tr.append(float(np.linalg.norm(sol.translation_mm - t_real)))
         t0 = time.perf_counter()
         try:
-            res = calibrate(meas.projections[0], smp, scanner, sol.rotation, sol.translation_mm, cfg.calibration)
+            res = calibrate(meas.projections[0], smp, scanner, sol.rotation, sol.translation_mm, cfg.calibration,
+                            physics=cfg.physics)
         except CalibrationError as exc:
             t_cal.append(time.perf_counter() - t0)
             failures += 1

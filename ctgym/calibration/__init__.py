@@ -1,9 +1,10 @@
 """Geometric calibration: the pose of each view from the calibration spheres in the holder.
 
-``calibrate(image, sample, scanner, rotation_cmd, translation_cmd_mm, cfg) -> CalibratedPose``
+``calibrate(image, sample, scanner, rotation_cmd, translation_cmd_mm, cfg, physics) -> CalibratedPose``
 (:mod:`ctgym.calibration.pose`), built on the pinhole model of a cone-beam view
 (:mod:`ctgym.calibration.camera`), OpenCV sphere detection and model-based shadow fits
-(:mod:`ctgym.calibration.detect`), exact chords of the holder's primitives
+(:mod:`ctgym.calibration.detect`), the shadows' exact beam hardening given the scanner's spectrum
+(:mod:`ctgym.calibration.hardening`), exact chords of the holder's primitives
 (:mod:`ctgym.samples.chords`) and the fusion with the commanded pose
 (:mod:`ctgym.calibration.fusion`). ``calibrated_or_commanded`` makes ``cfg.enabled`` explicit.
 """

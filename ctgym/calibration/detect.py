@@ -327,7 +327,8 @@ _REJECT_FLOOR = 0.02
 
 
 def fit_shadows(
-    values: np.ndarray, templates: np.ndarray, win: Windows, body=None, slack_px: float = 0.0, passes: int = 2
+    values: np.ndarray, templates: np.ndarray, win: Windows, body=None, slack_px: float = 0.0, passes: int = 2,
+    shadow=None,
 ) -> ShadowFit:
     """Fit ``values ~ background + a T + a dr dT/dr + a dc dT/dc`` in each window.
 
@@ -360,6 +361,10 @@ def fit_shadows(
             a pixel's residual up to ``2 slack |grad aT|`` is then not taken for an unmodelled
             edge, or the rim -- where the position information is -- would be cut.
         passes: refits that leave out unexplained pixels (0: none; ``rss`` does not depend on it).
+        shadow: ``(G, dG/dT)``, each ``(N, S, S)``: the sphere's exact polychromatic shadow and its
+            slope per mm of chord (:func:`ctgym.calibration.hardening.exact_shadow`). The shadow
+            is then ``a G`` and its shift columns ``dG/dT dT/dr``, ``... dT/dc``, one fit (their
+            coefficients are ``a`` times the shift), instead of the second-order model above.
     """
     n = values.shape[0]
     h = _FD_STEP_PX
@@ -379,25 +384,39 @@ def fit_shadows(
         sphere = [t, total * t, t * t]  # the shadow: T (a + b B + c T), beam hardening to second order
     else:
         sphere = [t, t * t]
+    if shadow is not None:
+        sphere = [shadow[0]]  # the exact shadow a G
     n_bg, n_sp = len(background), len(sphere)
     target = values.reshape(n, -1)
     mask0 = win.mask.reshape(n, -1)
     inside0 = (t.reshape(n, -1) > 0) & mask0
     flat = lambda cols: np.stack(cols, axis=-1).reshape(n, target.shape[1], len(cols))
 
-    # Pass A: the shadow's profile coefficients, with plain template derivatives for the shift.
-    coef, _, _ = _weighted_lsq(flat(background + sphere + [t_r, t_c]), target, mask0)
-    a = coef[:, n_bg : n_bg + n_sp]
-    # d(value)/d(chord) of the shadow at each pixel: the slope its shift derivative carries.
-    slope = a[:, 0, None, None] + 2 * a[:, -1, None, None] * t
-    if n_sp == 3:
-        slope = slope + a[:, 1, None, None] * total
+    if shadow is not None:
+        # The exact shadow a G and its exact derivative a dG/dT dT: one fit, whose shift
+        # coefficients are a times the shift.
+        design = flat(background + sphere + [shadow[1] * t_r, shadow[1] * t_c])
+        coef, res, gram = _weighted_lsq(design, target, mask0)
+        a = coef[:, n_bg : n_bg + n_sp]
+        slope = a[:, 0, None, None] * shadow[1]
+        fitted_shadow = a[:, 0, None, None] * shadow[0]
+        unit = a[:, 0]  # the shift columns' scale
+    else:
+        # Pass A: the shadow's profile coefficients, with plain template derivatives for the shift.
+        coef, _, _ = _weighted_lsq(flat(background + sphere + [t_r, t_c]), target, mask0)
+        a = coef[:, n_bg : n_bg + n_sp]
+        # d(value)/d(chord) of the shadow at each pixel: the slope its shift derivative carries.
+        slope = a[:, 0, None, None] + 2 * a[:, -1, None, None] * t
+        if n_sp == 3:
+            slope = slope + a[:, 1, None, None] * total
+        fitted_shadow = t * (slope - a[:, -1, None, None] * t)  # the fitted shadow, T (a + b B + c T)
+        # Pass B: shift columns slope * dT, whose coefficients are the shift itself, in pixels.
+        design = flat(background + sphere + [slope * t_r, slope * t_c])
+        coef, res, gram = _weighted_lsq(design, target, mask0)
+        unit = np.ones(n)
+    shadow = fitted_shadow
     with np.errstate(divide="ignore", invalid="ignore"):
-        shadow = t * (slope - a[:, -1, None, None] * t)  # the fitted shadow, T (a + b B + c T)
         amp = (shadow * (t > 0)).sum(axis=(1, 2)) / t.sum(axis=(1, 2))  # mean contrast per mm of chord
-    # Pass B: shift columns slope * dT, whose coefficients are the shift itself, in pixels.
-    design = flat(background + sphere + [slope * t_r, slope * t_c])
-    coef, res, gram = _weighted_lsq(design, target, mask0)
     rss = (mask0 * res**2).sum(axis=1)
     # The noise from the first residual: the fit took out the shadow and the body, leaving noise
     # and whatever it cannot explain, which the Laplacian's median ignores.
@@ -416,9 +435,9 @@ def fit_shadows(
     dof = np.maximum(keep.sum(axis=1) - n_par, 1.0)
     rms_w = np.sqrt((keep * weight * res**2).sum(axis=1) / dof)  # residual at unit weight
     with np.errstate(divide="ignore", invalid="ignore"):
-        shift = coef[:, -2:].copy()
+        shift = coef[:, -2:] / unit[:, None]
         cov = np.linalg.inv(gram)
-        sigma = rms_w * np.sqrt(0.5 * (cov[:, -2, -2] + cov[:, -1, -1]))
+        sigma = rms_w * np.sqrt(0.5 * (cov[:, -2, -2] + cov[:, -1, -1])) / np.abs(unit)
         inside = inside0 & keep
         power = (inside * shadow.reshape(n, -1) ** 2).sum(axis=1)
         misfit = np.sqrt((inside * res**2).sum(axis=1) / power)

@@ -15,7 +15,9 @@ the pose that the spheres' shadows say the sample really had:
    sphere at the current pose, each pixel the mean over sub-rays across its area
    (:func:`ctgym.calibration.detect.fit_shadows`: the cone-beam offset of a shadow's centre from
    the projected sphere centre is in the template, not in the estimate; the holder's body, the
-   neighbouring spheres, beam hardening and the system's blur -- ``cfg.blur_px``, or estimated
+   neighbouring spheres, beam hardening -- exactly, through the detector's response to the
+   holder's materials, when the scanner's spectrum is given (:mod:`ctgym.calibration.hardening`),
+   else to second order -- and the system's blur -- ``cfg.blur_px``, or estimated
    once if None -- are in the model), refuse spheres whose shadows are faint, misshapen or crossed by
    something unknown (partly hidden), solve the pose from the image alone with ``cv2.solvePnP``
    (iterative, seeded) and ``cv2.solvePnPRefineLM``, drop residual outliers, and fuse that
@@ -54,7 +56,8 @@ from ctgym.calibration.detect import (
     render_windows,
 )
 from ctgym.calibration.fusion import fuse, project
-from ctgym.config import CalibrationConfig
+from ctgym.calibration.hardening import equivalent_path, exact_shadow, holder_response
+from ctgym.config import CalibrationConfig, PhysicsConfig
 from ctgym.errors import CalibrationError, GeometryError
 from ctgym.geometry import ConeBeamGeometry, ScannerSetup, rotation_angle_deg
 from ctgym.samples.chords import holder_body
@@ -92,7 +95,10 @@ used: the neighbour's exact shadow is in each window's model, so only the overla
 longer be told apart, make both spheres unusable. Side views line up the spheres of a ring; with
 1 px of clearance asked instead, 5 % of the fast benchmark's poses failed, with this 2 %."""
 
-_BODY_STALE_PX = 0.05
+_ALIGNED_PX = 0.5
+"""Templates within this (median, pixels) of the shadows have their shape misfit judged."""
+
+_BODY_STALE_PX = 0.5
 """The body's image is re-rendered once the pose has moved the shadows this far (pixels) since it
 was: its free coefficients absorb a small misplacement to first order only (a 0.4 px old body
 image leaves 0.003 deg in a noise-free image)."""
@@ -105,8 +111,12 @@ _WORK_RADIUS_PX = 20.0
 
 _CONVERGED_PX = 1e-4
 _CONVERGED_SIGMAS = 0.1
-"""Stop re-centring once no measured centre moves by more than the larger of ``_CONVERGED_PX``
-pixels and ``_CONVERGED_SIGMAS`` of the centres' standard error (what is left is noise)."""
+"""Stop re-centring once the templates' misalignment left by the last step is below the larger
+of ``_CONVERGED_PX`` pixels and ``_CONVERGED_SIGMAS`` of the centres' standard error (what is
+left is noise). Each fit is linear in the shift about its template, so a step of ``s`` pixels
+leaves an error of second order, about ``s^2 / a`` for shadows of radius ``a`` pixels: on the
+``fast`` scale steps under 0.2 px need no second round (the benchmark's accuracy is the same
+with one round and two)."""
 
 
 class SphereHolder(Protocol):
@@ -221,8 +231,10 @@ def _birge(res: np.ndarray, sigma: np.ndarray, n: int) -> float:
     return float(max(1.0, np.sqrt(np.sum((res / sigma) ** 2) / dof)))
 
 
-def _judge(fit, used: np.ndarray, reasons: dict[int, str]) -> np.ndarray:
-    """Which fitted shadows cannot be trusted (``(K,)`` bool); their reasons go into ``reasons``."""
+def _judge(fit, used: np.ndarray, reasons: dict[int, str], shape_test: bool = True) -> np.ndarray:
+    """Which fitted shadows cannot be trusted (``(K,)`` bool); their reasons go into ``reasons``.
+    ``shape_test=False`` leaves the shape misfit unjudged (templates still far off the shadows
+    misfit them by their misalignment, not by a hidden part)."""
     amp_ref = float(np.median(fit.amplitude))
     shape = np.sqrt(np.maximum(fit.misfit**2 - fit.noise**2, 0.0))
     bad = ~np.all(np.isfinite(fit.shift_rc), axis=1)
@@ -236,7 +248,7 @@ def _judge(fit, used: np.ndarray, reasons: dict[int, str]) -> np.ndarray:
             reasons[int(i)] = (f"only {fit.kept[k]:.0%} of its shadow fits a sphere on the holder body "
                                "(partly hidden, or crossed by another structure)")
             bad[k] = True
-        elif shape[k] > _MAX_SHAPE_MISFIT:
+        elif shape_test and shape[k] > _MAX_SHAPE_MISFIT:
             reasons[int(i)] = f"its shadow does not have a sphere's shape (misfit {shape[k]:.2f}; partly hidden)"
             bad[k] = True
     return bad
@@ -249,6 +261,7 @@ def calibrate(
     rotation_cmd,
     translation_cmd_mm,
     cfg: CalibrationConfig,
+    physics: PhysicsConfig | None = None,
 ) -> CalibratedPose:
     """The calibrated pose and geometry of one view, from its spheres.
 
@@ -260,6 +273,11 @@ def calibrate(
         rotation_cmd: ``(3, 3)`` commanded sample -> lab rotation (the prior).
         translation_cmd_mm: ``(3,)`` commanded sample origin in the lab, mm.
         cfg: calibration settings.
+        physics: the scanner's measurement model (its spectrum): the shadows are then modelled
+            with the detector's exact polychromatic response to the holder's materials
+            (:mod:`ctgym.calibration.hardening`). ``None``, a spectrum not known: beam hardening
+            to second order with free coefficients (about 0.05 mm of bias along the beam on the
+            ``fast`` scale, noise-free).
 
     Raises:
         CalibrationError: fewer than ``cfg.min_spheres`` usable spheres (each unusable one with
@@ -272,13 +290,14 @@ def calibrate(
     # Its matrices are small: BLAS threads only contend (on a shared machine a threaded gemm of
     # 8 x 18 x 5000 took seconds instead of milliseconds). One thread for the whole calibration.
     with _BLAS.limit(limits=1, user_api="blas"):
-        return _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg)
+        return _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg, physics)
 
 
-def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg) -> CalibratedPose:
+def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg, physics=None) -> CalibratedPose:
     centres = np.asarray(sample.sphere_centres_mm, dtype=np.float64).reshape(-1, 3)
     radius = float(sample.sphere_radius_mm)
     body = holder_body(sample)
+    hardening = None if physics is None else holder_response(body, sample, physics)
     r_cmd = np.asarray(rotation_cmd, dtype=np.float64).reshape(3, 3)
     t_cmd = np.asarray(translation_cmd_mm, dtype=np.float64).reshape(3)
     n = len(centres)
@@ -365,25 +384,36 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg) -> C
     # The templates carry the system's blur, known (cfg.blur_px) or, if not, estimated in the
     # second round (the first is still up to a pixel off, and misalignment would pass for blur).
     blur = cfg.blur_px
-    # (Its rims are averaged over sub-rays only once the pose is close: they cost a third.)
-    body_img = render_body(geom, win, body, [blur or 0.0], 0, centres, centres[used], radius, rims=False)[0]
-    win_ids, moved, rims = used, 0.0, False  # moved: how far the shadows moved since the body was rendered, px
+    body_img = render_body(geom, win, body, [blur or 0.0], 0, centres, centres[used], radius)[0]
+    extra = None  # the sample's equivalent path in front of each window, mm
+    win_ids, moved = used, 0.0  # moved: how far the shadows moved since the body was rendered, px
     for it in range(cfg.refine_iterations):
         if it > 0:
             geom = scanner.geometry(rot, trans, binning=b)
         if len(win_ids) != len(used):  # spheres were refused: their windows go
             sel = np.isin(win_ids, used)
             win, win_ids, body_img = Windows(*(a[sel] for a in win)), win_ids[sel], body_img[:, :, sel]
+            extra = None if extra is None else extra[sel]
         proj = project_points(geom, centres[used])[0]
         if it == 1 and blur is None:
             blur = _estimate_blur(img, geom, centres[used], radius, win, body, centres)
             moved = np.inf
-        if it > 0 and (moved > _BODY_STALE_PX or not rims):  # re-rendered where the pose moved, with rims
+        if it > 0 and moved > _BODY_STALE_PX:  # re-rendered where the pose moved
             body_img = render_body(geom, win, body, [blur], 0, centres, centres[used], radius)[0]
-            moved, rims = 0.0, True
+            moved = 0.0
         spheres = render_spheres(geom, centres[used], radius, win, [blur or 0.0])[0]
-        fit = fit_shadows(extract(img, win), spheres, win, body_img, slack_px=min(step, 1.0))
-        keep = ~_judge(fit, used, reasons)
+        values = extract(img, win)
+        shadow = None
+        if hardening is not None:
+            if extra is None:
+                background = win.mask & (spheres[0] == 0) & (body_img[-1, 0] == 0)
+                extra = equivalent_path(hardening, body_img[:, 0], values, background)
+            shadow = exact_shadow(hardening, body_img[:, 0], spheres[0], extra, np.any(spheres != 0, axis=0))
+        fit = fit_shadows(values, spheres, win, body_img, slack_px=min(step, 1.0), shadow=shadow)
+        # While the templates still sit far off the shadows (no prior pulled the start onto the
+        # blobs) their misfit is misalignment; the last round always judges the shapes.
+        aligned = float(np.nanmedian(np.linalg.norm(fit.shift_rc, axis=1))) < _ALIGNED_PX
+        keep = ~_judge(fit, used, reasons, shape_test=aligned or it == cfg.refine_iterations - 1)
         used, proj, obs, sigma = used[keep], proj[keep], proj[keep] + fit.shift_rc[keep], fit.sigma_px[keep]
         if len(used) < need:
             fail(f"only {len(used)} of {n} spheres usable, need min_spheres={need}")
@@ -408,7 +438,7 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg) -> C
         # How far the new pose moves the shadows: the templates' misalignment in the next round.
         step = float(np.abs(project(cam, centres[used], rot, trans) - proj).max())
         moved += step
-        if step < max(_CONVERGED_PX, _CONVERGED_SIGMAS * float(np.median(sigma))):
+        if step**2 / float(np.median(a_major)) < max(_CONVERGED_PX, _CONVERGED_SIGMAS * float(np.median(sigma))):
             break
     if obs is None:  # no refinement asked for: the blob centres, as detected
         obs, sigma = blob_rc, np.full(len(used), np.inf)
@@ -443,6 +473,7 @@ def calibrated_or_commanded(
     rotation_cmd,
     translation_cmd_mm,
     cfg: CalibrationConfig,
+    physics: PhysicsConfig | None = None,
 ) -> CalibratedPose:
     """:func:`calibrate` when ``cfg.enabled``, else the commanded pose and its geometry.
 
@@ -451,7 +482,7 @@ def calibrated_or_commanded(
     geometry, as an uncalibrated scanner would.
     """
     if cfg.enabled:
-        return calibrate(image, sample, scanner, rotation_cmd, translation_cmd_mm, cfg)
+        return calibrate(image, sample, scanner, rotation_cmd, translation_cmd_mm, cfg, physics)
     rot = np.array(rotation_cmd, dtype=np.float64).reshape(3, 3)
     trans = np.array(translation_cmd_mm, dtype=np.float64).reshape(3)
     return CalibratedPose(rot, trans, scanner.geometry(rot, trans), float("nan"), 0, (), calibrated=False)

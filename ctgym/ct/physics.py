@@ -105,6 +105,7 @@ from ctgym.samples.shapes import Cylinder, Sphere
 
 __all__ = [
     "COUNT_FLOOR",
+    "LineResponse",
     "Measurement",
     "Spectrum",
     "analytic_holder",
@@ -238,6 +239,41 @@ def attenuation_table(materials, physics_cfg: PhysicsConfig) -> np.ndarray:
     """``(M, E)`` float64 attenuation (1/mm) of ``materials`` at the detector spectrum's energies."""
     e = detector_spectrum(physics_cfg).energies_kev
     return np.stack([mu_per_mm(m, e) for m in materials]) if len(materials) else np.zeros((0, e.size))
+
+
+class LineResponse:
+    """The detector's noise-free ``-log`` value as a function of path lengths, and its gradient.
+
+    ``p(L) = -log sum_E w_E exp(-sum_m mu_mE L_m)`` over the detector spectrum (one line in
+    monochromatic mode, where ``p`` is linear), the value ``measure_from_paths`` computes before
+    noise, for arrays of any shape (NumPy, float64). The gradient ``dp/dL_m`` is the attenuation
+    of ``m`` averaged over the spectrum hardened by ``L``: the beam-hardening a model of the
+    image needs where it must be exact (the calibration's sphere shadows).
+
+    Args:
+        materials: ``M`` material names.
+        physics_cfg: the measurement model (spectrum and mode).
+    """
+
+    def __init__(self, materials, physics_cfg: PhysicsConfig):
+        self.materials = tuple(materials)
+        self._log_w = np.log(detector_spectrum(physics_cfg).weights)  # (E,)
+        self._mu = attenuation_table(self.materials, physics_cfg)  # (M, E)
+
+    def __call__(self, lengths) -> tuple[np.ndarray, np.ndarray]:
+        """``lengths`` ``(M, ...)`` mm -> ``(p (...), dp/dL (M, ...))``."""
+        ln = np.asarray(lengths, dtype=np.float64)
+        if ln.ndim < 1 or ln.shape[0] != len(self.materials):
+            raise GeometryError(f"lengths must be (M, ...) with M = {len(self.materials)} materials "
+                                f"{self.materials}, got shape {ln.shape}")
+        flat = ln.reshape(len(self.materials), -1)  # (M, P)
+        a = self._log_w[:, None] - self._mu.T @ flat  # (E, P)
+        top = a.max(axis=0)
+        e = np.exp(a - top)
+        total = e.sum(axis=0)
+        value = -(top + np.log(total))
+        grad = (self._mu @ e) / total  # (M, P)
+        return value.reshape(ln.shape[1:]), grad.reshape(ln.shape)
 
 
 def _bisect(f, lo: float, hi: float, iterations: int = 80) -> float:

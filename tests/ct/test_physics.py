@@ -61,6 +61,30 @@ def test_polychromatic_beam_hardening():
     assert mu_kvp < per_mm[-1] < per_mm[0]
 
 
+@pytest.mark.parametrize("poly", [True, False])
+def test_line_response_is_the_noise_free_measurement_and_its_gradient(poly):
+    phys = _phys(noise=False, polychromatic=poly)
+    names = ["pom", "aluminium"]
+    paths = _paths(scale=30.0).double()
+    paths[1] /= 6.0
+    resp = ph.LineResponse(names, phys)
+    value, grad = resp(paths.numpy())
+    ref = ph.measure_from_paths(paths, names, phys, None).projections.double().numpy()
+    np.testing.assert_allclose(value, ref, atol=2e-6)  # the measurement is float32
+    h = 1e-5
+    for m in range(2):
+        d = np.zeros(paths.shape)
+        d[m] = h
+        fd = (resp(paths.numpy() + d)[0] - resp(paths.numpy() - d)[0]) / (2 * h)
+        np.testing.assert_allclose(grad[m], fd, rtol=1e-6, atol=1e-9)
+    if poly:  # hardening: aluminium attenuates less per mm behind more material
+        assert grad[1].min() < 0.8 * grad[1].max()
+    else:
+        np.testing.assert_allclose(grad[1], float(mu_per_mm("aluminium", phys.mono_energy_kev)), rtol=1e-12)
+    with pytest.raises(GeometryError, match="M = 2 materials"):
+        resp(np.zeros((3, 4)))
+
+
 def test_effective_energy_from_the_aluminium_half_value_layer():
     phys = _phys(noise=False)
     mu = ph.effective_mu("aluminium", phys)
