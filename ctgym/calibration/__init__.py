@@ -8,6 +8,7 @@
 (:mod:`ctgym.calibration.fusion`). ``calibrated_or_commanded`` makes ``cfg.enabled`` explicit.
 """
 
+from ctgym.calibration.bound import PoseBound, arm_prior, pose_bound
 from ctgym.calibration.camera import PinholeCamera, camera_for, project_points, shadow_ellipses
 from ctgym.calibration.detect import Blobs, detect_blobs, match_blobs
 from ctgym.calibration.pose import CalibratedPose, SphereHolder, calibrate, calibrated_or_commanded
@@ -16,12 +17,15 @@ __all__ = [
     "Blobs",
     "CalibratedPose",
     "PinholeCamera",
+    "PoseBound",
     "SphereHolder",
+    "arm_prior",
     "calibrate",
     "calibrated_or_commanded",
     "camera_for",
     "detect_blobs",
     "match_blobs",
+    "pose_bound",
     "project_points",
     "shadow_ellipses",
 ]
