@@ -69,7 +69,7 @@ from ctgym.ct.physics import (
     simulation_geometry,
 )
 from ctgym.errors import ConfigError, GeometryError
-from ctgym.geometry import BEAM_AXIS, ScannerSetup
+from ctgym.geometry import BEAM_AXIS, ScannerSetup, rotation_matrix
 from ctgym.samples.sample import Sample
 from ctgym.samples.shapes import Sphere
 
@@ -172,13 +172,10 @@ def arm_prior(robot: RobotConfig) -> tuple[float, float]:
     return float(np.radians(robot.pose_error_deg) / np.sqrt(3.0)), float(robot.pose_error_mm)
 
 
-def _skew_exp(w: np.ndarray) -> np.ndarray:
-    """The rotation ``exp([w]x)`` of a rotation vector ``(3,)`` (Rodrigues)."""
-    theta = float(np.linalg.norm(w))
-    k = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    if theta < 1e-12:
-        return np.eye(3) + k
-    return np.eye(3) + np.sin(theta) / theta * k + (1 - np.cos(theta)) / theta**2 * (k @ k)
+def _exp(w: np.ndarray) -> np.ndarray:
+    """The rotation ``exp([w]x)`` of a rotation vector ``(3,)``, radians."""
+    angle = float(np.linalg.norm(w))
+    return rotation_matrix(w, angle) if angle > 0 else np.eye(3)
 
 
 def _as_rotation(rotation) -> np.ndarray:
@@ -227,7 +224,7 @@ class _Model:
         self.n0 = _photons_for(geom, config)
 
     def geometry(self, theta: np.ndarray):
-        r = _skew_exp(theta[:3]) @ self.rotation
+        r = _exp(theta[:3]) @ self.rotation
         return self.scanner.geometry(r, self.translation + theta[3:], binning=1)
 
     def _log(self, paths: torch.Tensor) -> np.ndarray:
