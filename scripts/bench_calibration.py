@@ -22,6 +22,15 @@ Usage::
     PYTHONPATH=$PWD python scripts/bench_calibration.py --trials 100 --set physics.noise=false
 
 ``--pose-error-*`` set the robot's pose error, the calibration's prior and its matching gate.
+
+``--bound`` adds the Cramér-Rao bound (``ctgym.calibration.bound.pose_bound``) of every view that
+calibrated, at its real pose, with the arm's prior when the calibration has one (image only with
+``--no-prior``): ``--bound-draws`` draws per view from ``N(0, C_view)`` (a generator of its own,
+so the benchmark's own draws are unchanged), pooled, give the medians of the error sizes an
+estimator at the bound would make on the same poses -- the statistic of the measured medians.
+The bound is timed apart from the calibration (``ms_per_bound``)::
+
+    PYTHONPATH=$PWD OMP_NUM_THREADS=1 python scripts/bench_calibration.py --trials 100 --no-recon --bound
 """
 
 from __future__ import annotations
@@ -37,11 +46,11 @@ import numpy as np
 import torch
 import yaml
 
-from ctgym.calibration import calibrate
+from ctgym.calibration import arm_prior, calibrate, pose_bound
 from ctgym.config import load_config
 from ctgym.ct.physics import bin_measurement, ground_truth_volume, simulate
 from ctgym.ct.reconstruct import reconstruct
-from ctgym.errors import CalibrationError
+from ctgym.errors import CalibrationError, GeometryError
 from ctgym.geometry import BEAM_AXIS, ConeBeamGeometry, rotation_angle_deg
 from ctgym.robot import RobotCell
 from ctgym.samples import get_sample
@@ -59,7 +68,7 @@ def _reason_kinds(message: str) -> list[str]:
 
 
 def run(config="fast", trials=100, sample="paper-1", seed=0, recon=True, pose_error=None, prior=True, log=None,
-        overrides=None):
+        overrides=None, bound=False, bound_draws=200, bound_parts="spheres"):
     user = dict(overrides or {})
     overrides = dict(user)
     if pose_error is not None:
@@ -75,6 +84,12 @@ def run(config="fast", trials=100, sample="paper-1", seed=0, recon=True, pose_er
     cell = RobotCell(cfg)
     smp = get_sample(sample)
     rng = np.random.default_rng(seed)
+    # The bound's draws have their own stream: --bound leaves every other figure as it was.
+    bound_rng = np.random.default_rng([seed, 1])
+    bound_prior = arm_prior(cfg.robot) if bound and prior else None
+    bound_err: list = []  # PoseErrors of each view's draws
+    t_bound: list = []
+    bound_failures = 0
 
     rot_err, tr_err, across, along, cmd_rot, cmd_tr, n_sph, t_cal, t_sim = ([] for _ in range(9))
     reasons: Counter = Counter()
@@ -107,6 +122,15 @@ def run(config="fast", trials=100, sample="paper-1", seed=0, recon=True, pose_er
         along.append(abs(float(dt @ BEAM_AXIS)))  # the lab frame: the beam is x
         across.append(float(np.linalg.norm(dt - (dt @ BEAM_AXIS) * BEAM_AXIS)))
         n_sph.append(res.n_spheres)
+        if bound:
+            t0 = time.perf_counter()
+            try:
+                pb = pose_bound(smp, scanner, r_real, t_real, cfg, prior=bound_prior, parts=bound_parts)
+            except GeometryError:  # without a prior, too few spheres on the detector fix no pose
+                bound_failures += 1
+            else:
+                bound_err.append(pb.draw_errors(bound_rng, bound_draws))
+            t_bound.append(time.perf_counter() - t0)
         if recon:
             views.append((bin_measurement(meas, scanner.binning), res.geometry,
                           scanner.geometry(sol.rotation, sol.translation_mm), scanner.geometry(r_real, t_real)))
@@ -131,6 +155,16 @@ def run(config="fast", trials=100, sample="paper-1", seed=0, recon=True, pose_er
         "ms_per_image": 1e3 * float(np.median(t_cal)), "ms_per_image_mean": 1e3 * float(np.mean(t_cal)),
         "ms_per_simulation": 1e3 * float(np.median(t_sim)),
     }
+    if bound:
+        pooled = [np.concatenate(a) for a in zip(*bound_err)] if bound_err else [np.array([])] * 4  # 4 error sizes
+        out.update({
+            "bound_rotation_deg_median": q(pooled[0], 50), "bound_translation_mm_median": q(pooled[1], 50),
+            "bound_translation_along_beam_mm_median": q(pooled[2], 50),
+            "bound_translation_across_beam_mm_median": q(pooled[3], 50),
+            "bound_views": len(bound_err), "bound_failures": bound_failures, "bound_draws_per_view": bound_draws,
+            "bound_parts": bound_parts, "bound_prior": bound_prior is not None,
+            "ms_per_bound": 1e3 * float(np.median(t_bound)) if t_bound else float("nan"),
+        })
     if recon and views:
         vol = cfg.recon.final_geometry()
         proj = torch.cat([v[0].projections for v in views])  # (V, rows, cols)
@@ -159,6 +193,10 @@ def main(argv=None) -> int:
     ap.add_argument("--pose-error-deg", type=float, default=None)
     ap.add_argument("--pose-error-mm", type=float, default=None)
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    ap.add_argument("--bound", action="store_true", help="add the Cramer-Rao bound of each calibrated view")
+    ap.add_argument("--bound-draws", type=int, default=200, help="draws per view from the bound's covariance")
+    ap.add_argument("--bound-parts", choices=("spheres", "holder"), default="spheres",
+                    help="what moves with the pose in the bound's model: the spheres, or the whole holder")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="config override (YAML value), e.g. physics.noise=false or physics.photons_per_pixel=2e5")
     args = ap.parse_args(argv)
@@ -175,25 +213,39 @@ def main(argv=None) -> int:
             ap.error(f"--set takes KEY=VALUE, got {item!r}")
         overrides[key.strip()] = yaml.safe_load(value)
     out = run(args.config, args.trials, args.sample, args.seed, not args.no_recon, pose_error, not args.no_prior,
-              log=None if args.json else sys.stderr, overrides=overrides)
+              log=None if args.json else sys.stderr, overrides=overrides, bound=args.bound,
+              bound_draws=args.bound_draws, bound_parts=args.bound_parts)
     if args.json:
         print(json.dumps(out, indent=1))
         return 0
     print(f"calibration on {out['sample']}, config {out['config']}, {out['trials']} reachable views "
           f"(pose error {out['pose_error_deg']} deg, {out['pose_error_mm']} mm; prior {'on' if out['prior'] else 'off'})")
-    print(f"{'':28s}{'median':>10s}{'p95':>10s}")
-    print(f"{'rotation, calibrated (deg)':28s}{out['rotation_deg_median']:10.4f}{out['rotation_deg_p95']:10.4f}")
+    has_bound = "bound_rotation_deg_median" in out
+
+    def bnd(key):
+        return f"{out[key]:10.4f}" if has_bound else ""
+
+    print(f"{'':28s}{'median':>10s}{'p95':>10s}" + (f"{'bound':>10s}" if has_bound else ""))
+    print(f"{'rotation, calibrated (deg)':28s}{out['rotation_deg_median']:10.4f}{out['rotation_deg_p95']:10.4f}"
+          + bnd("bound_rotation_deg_median"))
     print(f"{'rotation, commanded (deg)':28s}{out['commanded_rotation_deg_median']:10.4f}"
           f"{out['commanded_rotation_deg_p95']:10.4f}")
-    print(f"{'translation, calibrated (mm)':28s}{out['translation_mm_median']:10.4f}{out['translation_mm_p95']:10.4f}")
-    print(f"{'  across the beam (mm)':28s}{out['translation_across_beam_mm_median']:10.4f}")
-    print(f"{'  along the beam (mm)':28s}{out['translation_along_beam_mm_median']:10.4f}")
+    print(f"{'translation, calibrated (mm)':28s}{out['translation_mm_median']:10.4f}{out['translation_mm_p95']:10.4f}"
+          + bnd("bound_translation_mm_median"))
+    print(f"{'  across the beam (mm)':28s}{out['translation_across_beam_mm_median']:10.4f}"
+          + (f"{'':10s}" + bnd("bound_translation_across_beam_mm_median") if has_bound else ""))
+    print(f"{'  along the beam (mm)':28s}{out['translation_along_beam_mm_median']:10.4f}"
+          + (f"{'':10s}" + bnd("bound_translation_along_beam_mm_median") if has_bound else ""))
     print(f"{'translation, commanded (mm)':28s}{out['commanded_translation_mm_median']:10.4f}"
           f"{out['commanded_translation_mm_p95']:10.4f}")
     print(f"failure rate {out['failure_rate']:.1%}; spheres used {out['spheres_used']}")
     for k, v in out["failure_reasons"].items():
         print(f"  {v:4d}  {k}")
     print(f"{out['ms_per_image']:.1f} ms per calibration (median), {out['ms_per_simulation']:.0f} ms per simulation")
+    if has_bound:
+        print(f"bound ({out['bound_parts']}, prior {'on' if out['bound_prior'] else 'off'}): {out['bound_views']} "
+              f"calibrated views x {out['bound_draws_per_view']} draws pooled, {out['bound_failures']} singular; "
+              f"{out['ms_per_bound']:.0f} ms per bound (median, not in the calibration's time)")
     if "recon_error_calibrated" in out:
         print(f"reconstruction ({out['recon_views']} views, grid {out['recon_grid']}), relative L2 error: calibrated "
               f"{out['recon_error_calibrated']:.5f}, commanded {out['recon_error_commanded']:.5f}, "
