@@ -32,11 +32,6 @@ sphere:
   # The paper stops segmenting at 0.0005 % of a 288^3 volume (about 119 voxels); on a coarse
   # CPU grid that is below one voxel, so stop at 0.2 % (about 65 voxels of 32^3).
   segment_min_fraction: 0.002
-calibration:
-  # One round of shadow fits from the blob-fused start: on the fast benchmark (100 views) the
-  # pose errors are the same as with two (0.050 deg / 0.106 mm against 0.050 / 0.105), for 20 ms
-  # instead of 29 per image. Paper-scale images, whose noise is ten times lower, keep two.
-  refine_iterations: 1
 acquisition:
   budget: 120
 env:

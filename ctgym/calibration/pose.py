@@ -110,13 +110,15 @@ _WORK_RADIUS_PX = 20.0
 """Shadow radius (pixels) of the working resolution: raw images with larger shadows are binned."""
 
 _CONVERGED_PX = 1e-4
-_CONVERGED_SIGMAS = 0.1
+_CONVERGED_SIGMAS = 0.5
 """Stop re-centring once the templates' misalignment left by the last step is below the larger
 of ``_CONVERGED_PX`` pixels and ``_CONVERGED_SIGMAS`` of the centres' standard error (what is
 left is noise). Each fit is linear in the shift about its template, so a step of ``s`` pixels
-leaves an error of second order, about ``s^2 / a`` for shadows of radius ``a`` pixels: on the
-``fast`` scale steps under 0.2 px need no second round (the benchmark's accuracy is the same
-with one round and two)."""
+leaves an error of second order at most, about ``s^2 / a`` for shadows of radius ``a`` pixels
+(less: a round template's even part does not bias the shift). On the ``fast`` benchmark the
+prior-pulled start needs one round in most views (the same pose errors as with two rounds
+forced, 19 ms instead of 29 per image); a start from the commanded pose alone (no prior), a pixel
+or two off, takes the second."""
 
 
 class SphereHolder(Protocol):
