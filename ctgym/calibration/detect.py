@@ -647,21 +647,19 @@ def render_spheres(geom: ConeBeamGeometry, centres_mm, radius_mm: float, win: Wi
 
 
 def render_body(geom: ConeBeamGeometry, win: Windows, body=(), blurs=(0.0,), view: int = 0, others_mm=None,
-                centres_mm=None, radius_mm: float = 0.0, rims: bool = True):
+                centres_mm=None, radius_mm: float = 0.0):
     """The body's chord images ``(M, 3, N, S, S)`` (value, d/d row, d/d col), one per blur of
     ``blurs``; the other spheres (``others_mm`` but each window's own, ``centres_mm``) as one more
     material (see :func:`render_windows`). The body's pixels are means over sub-rays where its
     path is not linear across the pixel (rims, edges), else the central value; the other spheres
-    are sampled at the pixel centres (a background the fit's free coefficients absorb).
-    ``rims=False``: all at the pixel centres (cheaper, for a first, coarse round)."""
+    are sampled at the pixel centres (a background the fit's free coefficients absorb)."""
     pad = _pad_for(blurs)
     big = _padded(win, pad)
     n_win, sz = big.rows.shape
     mats = []
     if len(body) or (others_mm is not None and len(others_mm)):
         src, ray = window_rays(geom, big, TEMPLATE_OFFSETS[:1], view)  # (1, N, S', S', 3)
-        mats = [_pixel_mean_chords(shapes, geom, big, view, src, ray[0]) if rims
-                else sum(ray_chords(shape, src, ray[0]) for shape in shapes) for _, shapes in body]
+        mats = [_pixel_mean_chords(shapes, geom, big, view, src, ray[0]) for _, shapes in body]
         if others_mm is not None and len(others_mm):
             w = np.asarray(centres_mm, dtype=np.float64).reshape(-1, 3) - src  # (N, 3) source to centre
             o = np.asarray(others_mm, dtype=np.float64).reshape(-1, 3) - src  # (K, 3)

@@ -100,8 +100,9 @@ _ALIGNED_PX = 0.5
 
 _BODY_STALE_PX = 0.5
 """The body's image is re-rendered once the pose has moved the shadows this far (pixels) since it
-was: its free coefficients absorb a small misplacement to first order only (a 0.4 px old body
-image leaves 0.003 deg in a noise-free image)."""
+was: its free coefficients absorb a smaller misplacement to first order (a 0.4 px old body image
+leaves 0.003 deg in a noise-free image; on 40 noise-free views from the image alone, 0.011 mm
+along the beam with this against 0.009 mm with 0.05 px, for one 4 ms render fewer)."""
 
 _BLOB_SIGMA_PX = 1.0
 """Standard error assumed for a blob's centre (detection, before any sub-pixel fit), pixels."""
@@ -440,7 +441,9 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg, phys
         # How far the new pose moves the shadows: the templates' misalignment in the next round.
         step = float(np.abs(project(cam, centres[used], rot, trans) - proj).max())
         moved += step
-        if step**2 / float(np.median(a_major)) < max(_CONVERGED_PX, _CONVERGED_SIGMAS * float(np.median(sigma))):
+        left = step**2 / float(np.median(a_major))  # the misalignment the step leaves, px
+        # (An unknown blur is estimated in the second round: it always comes.)
+        if left < max(_CONVERGED_PX, _CONVERGED_SIGMAS * float(np.median(sigma))) and (blur is not None or it > 0):
             break
     if obs is None:  # no refinement asked for: the blob centres, as detected
         obs, sigma = blob_rc, np.full(len(used), np.inf)
