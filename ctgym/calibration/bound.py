@@ -57,6 +57,7 @@ import numpy as np
 import torch
 
 from ctgym.calibration.camera import project_points
+from ctgym.calibration.fusion import rotation_exp
 from ctgym.config import Config, RobotConfig
 from ctgym.ct.physics import (
     _add_paths,
@@ -69,7 +70,7 @@ from ctgym.ct.physics import (
     simulation_geometry,
 )
 from ctgym.errors import ConfigError, GeometryError
-from ctgym.geometry import BEAM_AXIS, ScannerSetup, rotation_matrix
+from ctgym.geometry import BEAM_AXIS, ScannerSetup
 from ctgym.samples.sample import Sample
 from ctgym.samples.shapes import Sphere
 
@@ -172,12 +173,6 @@ def arm_prior(robot: RobotConfig) -> tuple[float, float]:
     return float(np.radians(robot.pose_error_deg) / np.sqrt(3.0)), float(robot.pose_error_mm)
 
 
-def _exp(w: np.ndarray) -> np.ndarray:
-    """The rotation ``exp([w]x)`` of a rotation vector ``(3,)``, radians."""
-    angle = float(np.linalg.norm(w))
-    return rotation_matrix(w, angle) if angle > 0 else np.eye(3)
-
-
 def _as_rotation(rotation) -> np.ndarray:
     r = np.asarray(rotation, dtype=np.float64)
     if r.shape != (3, 3) or not np.all(np.isfinite(r)):
@@ -224,7 +219,7 @@ class _Model:
         self.n0 = _photons_for(geom, config)
 
     def geometry(self, theta: np.ndarray):
-        r = _exp(theta[:3]) @ self.rotation
+        r = rotation_exp(theta[:3]) @ self.rotation
         return self.scanner.geometry(r, self.translation + theta[3:], binning=1)
 
     def _log(self, paths: torch.Tensor) -> np.ndarray:

@@ -20,7 +20,7 @@ import numpy as np
 
 from ctgym.calibration.camera import PinholeCamera
 
-__all__ = ["fuse", "pose_jacobian", "project", "rotation_vector"]
+__all__ = ["fuse", "pose_jacobian", "project", "rotation_exp", "rotation_vector"]
 
 
 def rotation_vector(rotation) -> np.ndarray:
@@ -29,7 +29,9 @@ def rotation_vector(rotation) -> np.ndarray:
     return rvec.reshape(3)
 
 
-def _exp(w) -> np.ndarray:
+def rotation_exp(w) -> np.ndarray:
+    """The rotation ``exp([w]x)`` ``(3, 3)`` of a rotation vector ``w`` ``(3,)``, radians: the
+    local parametrisation ``R' = exp([w]) R`` of this module (and of ``bound``)."""
     r, _ = cv2.Rodrigues(np.asarray(w, dtype=np.float64).reshape(3, 1))
     return r
 
@@ -116,7 +118,7 @@ def fuse(
         prior_res = np.r_[rotation_vector(rot @ r_cmd.T), trans - t_cmd]  # the pose minus the prior mean
         hess = jac.T @ (wts[:, None] * jac) + prec
         step = -np.linalg.solve(hess, jac.T @ (wts * res) + prec @ prior_res)
-        rot, trans = _exp(step[:3]) @ rot, trans + step[3:]
+        rot, trans = rotation_exp(step[:3]) @ rot, trans + step[3:]
         if np.abs(step).max() < 1e-7:  # rad, mm: 6e-6 deg, 0.1 um
             break
     return rot, trans, np.linalg.inv(hess)
