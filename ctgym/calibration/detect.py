@@ -140,18 +140,19 @@ def detect_blobs(
     # Response-weighted moments of every component at once (bincount over the labels).
     if n_lab <= 1:
         return empty
-    rr, cc = np.mgrid[0:h, 0:w]
-    lab = labels.ravel()
-    wgt = np.where(lab > 0, response.ravel().astype(np.float64), 0.0)
+    rr, cc = np.nonzero(labels)  # the components' pixels, in raster order
+    lab = labels[rr, cc]
+    wgt = response[rr, cc].astype(np.float64)
+    rr, cc = rr.astype(np.float64), cc.astype(np.float64)
 
     def moment(x):
         return np.bincount(lab, weights=wgt * x, minlength=n_lab)[1:]
 
-    mass = moment(np.ones(lab.size))
-    mr, mc = moment(rr.ravel()) / mass, moment(cc.ravel()) / mass
-    crr = moment(rr.ravel() ** 2.0) / mass - mr**2
-    ccc = moment(cc.ravel() ** 2.0) / mass - mc**2
-    crc = moment((rr * cc).ravel().astype(np.float64)) / mass - mr * mc
+    mass = moment(1.0)
+    mr, mc = moment(rr) / mass, moment(cc) / mass
+    crr = moment(rr**2) / mass - mr**2
+    ccc = moment(cc**2) / mass - mc**2
+    crc = moment(rr * cc) / mass - mr * mc
     # eigenvalues of [[crr, crc], [crc, ccc]]
     mean, dev = 0.5 * (crr + ccc), np.sqrt(np.maximum(0.25 * (crr - ccc) ** 2 + crc**2, 0.0))
     minor, major = mean - dev, mean + dev
@@ -427,10 +428,18 @@ def fit_shadows(
     peak = np.abs(shadow).reshape(n, -1).max(axis=1)
     grad = (np.abs(slope) * np.hypot(t_r, t_c)).reshape(n, -1)
     keep = mask0
-    for _ in range(passes):
-        tol = np.maximum(_REJECT_SIGMAS * noise, _REJECT_FLOOR * peak)[:, None] + 2.0 * slack_px * grad
-        keep = mask0 & (np.sqrt(weight) * np.abs(res) <= tol)
-        coef, res, gram = _weighted_lsq(design, target, keep * weight)
+    tol = np.maximum(_REJECT_SIGMAS * noise, _REJECT_FLOOR * peak)[:, None] + 2.0 * slack_px * grad
+    for k in range(passes):
+        new_keep = mask0 & (np.sqrt(weight) * np.abs(res) <= tol)
+        # Windows whose kept pixels did not change since the last weighted fit would fit the same.
+        redo = np.ones(n, bool) if k == 0 else np.any(new_keep != keep, axis=1)
+        if not redo.any():
+            break
+        keep = new_keep
+        if redo.all():
+            coef, res, gram = _weighted_lsq(design, target, keep * weight)
+        else:
+            coef[redo], res[redo], gram[redo] = _weighted_lsq(design[redo], target[redo], keep[redo] * weight[redo])
     n_par = design.shape[2]
     dof = np.maximum(keep.sum(axis=1) - n_par, 1.0)
     rms_w = np.sqrt((keep * weight * res**2).sum(axis=1) / dof)  # residual at unit weight

@@ -43,36 +43,27 @@ def project(cam: PinholeCamera, points_mm, rotation, translation_mm) -> np.ndarr
     return cam.to_pixels(pts.reshape(-1, 2))
 
 
-def _project_many(cam: PinholeCamera, points_mm, rotations, translations) -> np.ndarray:
-    """``(K, N, 2)`` detector ``(row, col)`` for ``K`` poses at once (NumPy, same model as OpenCV's)."""
-    p = np.einsum("kij,nj->kni", rotations, np.asarray(points_mm, dtype=np.float64)) + translations[:, None, :]
-    c = np.einsum("ij,knj->kni", cam.rotation, p - cam.source_mm)  # camera frame
-    xy = np.einsum("ij,knj->kni", cam.matrix[:2, :2], c[..., :2] / c[..., 2:3]) + cam.matrix[:2, 2]
-    col = (cam.det_shape[1] - 1) - xy[..., 0] if cam.flip_cols else xy[..., 0]
-    return np.stack([xy[..., 1], col], axis=-1)
-
-
-def _skew_exp(w: np.ndarray) -> np.ndarray:
-    """Rotation matrices ``(K, 3, 3)`` of rotation vectors ``(K, 3)`` (Rodrigues, vectorised)."""
-    theta = np.linalg.norm(w, axis=1)[:, None, None]
-    k = np.zeros((len(w), 3, 3))
-    k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
-    k = k - k.transpose(0, 2, 1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        a = np.where(theta > 1e-12, np.sin(theta) / theta, 1.0)
-        b = np.where(theta > 1e-12, (1 - np.cos(theta)) / theta**2, 0.5)
-    return np.eye(3) + a * k + b * (k @ k)
-
-
 def pose_jacobian(cam: PinholeCamera, points_mm, rotation, translation_mm) -> np.ndarray:
     """``(2N, 6)`` derivative of the projections (rows, then columns interleaved per point) with
-    respect to ``(w, d)``: a small lab-frame rotation (radians) and translation (mm)."""
-    steps = np.r_[np.full(3, 1e-6), np.full(3, 1e-4)]
-    e = np.concatenate([np.diag(steps), -np.diag(steps)])  # (12, 6): +step then -step
-    rots = _skew_exp(e[:, :3]) @ np.asarray(rotation, dtype=np.float64)
-    trans = np.asarray(translation_mm, dtype=np.float64).reshape(3) + e[:, 3:]
-    proj = _project_many(cam, points_mm, rots, trans)  # (12, N, 2)
-    return ((proj[:6] - proj[6:]) / (2 * steps[:, None, None])).reshape(6, -1).T
+    respect to ``(w, d)``: a small lab-frame rotation (radians) and translation (mm).
+
+    Exact: a lab point ``X = R p + t`` moves by ``w x (R p) + d``; its camera coordinates
+    ``c = Rc (X - src)`` project to ``(f c_x / c_z + c_0, f c_y / c_z + r_0)``.
+    """
+    rp = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3) @ np.asarray(rotation, dtype=np.float64).T  # (N, 3)
+    c = (rp + np.asarray(translation_mm, dtype=np.float64).reshape(3) - cam.source_mm) @ cam.rotation.T  # (N, 3)
+    n = len(rp)
+    d_x = np.zeros((n, 3, 6))  # dX / d(w, d), lab frame: -[R p]x then the identity
+    d_x[:, 0, 1], d_x[:, 0, 2] = rp[:, 2], -rp[:, 1]
+    d_x[:, 1, 0], d_x[:, 1, 2] = -rp[:, 2], rp[:, 0]
+    d_x[:, 2, 0], d_x[:, 2, 1] = rp[:, 1], -rp[:, 0]
+    d_x[:, :, 3:] = np.eye(3)
+    d_c = cam.rotation @ d_x  # (N, 3, 6)
+    z = c[:, 2:3]
+    d_img = (d_c[:, :2] - (c[:, :2] / z)[:, :, None] * d_c[:, 2:3]) / z[:, :, None]  # (N, 2, 6): d(c_xy / c_z)
+    d_img = cam.matrix[:2, :2] @ d_img  # image x, y
+    col = -d_img[:, 0] if cam.flip_cols else d_img[:, 0]
+    return np.stack([d_img[:, 1], col], axis=1).reshape(2 * n, 6)
 
 
 def fuse(
@@ -106,7 +97,7 @@ def fuse(
     wts = np.repeat(1.0 / np.asarray(sigma_px, dtype=np.float64) ** 2, 2)  # (2N,)
     prec = np.zeros((6, 6))
     if prior_rad is not None and prior_mm is not None:
-        prec = np.diag(np.r_[np.full(3, prior_rad**-2.0), np.full(3, prior_mm**-2.0)])
+        prec = np.diag([prior_rad**-2.0] * 3 + [prior_mm**-2.0] * 3)
     rot = np.asarray(rotation, dtype=np.float64)
     trans = np.asarray(translation_mm, dtype=np.float64).reshape(3)
     r_cmd = np.asarray(rotation_cmd, dtype=np.float64)
@@ -115,7 +106,7 @@ def fuse(
     for _ in range(iterations):
         jac = pose_jacobian(cam, points_mm, rot, trans)
         res = project(cam, points_mm, rot, trans).reshape(-1) - obs  # (2N,)
-        prior_res = np.r_[rotation_vector(rot @ r_cmd.T), trans - t_cmd]  # the pose minus the prior mean
+        prior_res = np.concatenate([rotation_vector(rot @ r_cmd.T), trans - t_cmd])  # the pose minus the prior mean
         hess = jac.T @ (wts[:, None] * jac) + prec
         step = -np.linalg.solve(hess, jac.T @ (wts * res) + prec @ prior_res)
         rot, trans = rotation_exp(step[:3]) @ rot, trans + step[3:]

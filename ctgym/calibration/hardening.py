@@ -65,10 +65,9 @@ def holder_response(body, sample, physics: PhysicsConfig) -> HolderResponse | No
     if not len(body):
         return None
     centres = np.asarray(sample.sphere_centres_mm, dtype=np.float64).reshape(-1, 3)
-    hosts = set()
-    for c in centres:
-        inside = [k for k, (_, shapes) in enumerate(body) if any(bool(s.contains(c[None])[0]) for s in shapes)]
-        hosts.add(inside[-1] if inside else -1)
+    inside = np.stack([np.any([s.contains(centres) for s in shapes], axis=0) for _, shapes in body])  # (M, N)
+    # Each sphere's host: the last material containing its centre (later parts overwrite), or -1.
+    hosts = set(np.where(inside.any(axis=0), len(body) - 1 - np.argmax(inside[::-1], axis=0), -1).tolist())
     if len(hosts) != 1:
         return None
     host = hosts.pop()

@@ -322,9 +322,10 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg, phys
     pred = project_points(geom_cmd, centres)[0]  # (N, 2)
     axes = raw_axes if b == 1 else shadow_ellipses(geom_cmd, centres, radius)[1]
     a_major = axes[:, 0]
+    a_typical = float(np.median(a_major))  # the typical shadow radius, px
     gate = cfg.gate_mm * scanner.magnification / (scanner.pixel_mm * b)
-    disc = a_major + max(1.5, 0.1 * float(np.median(a_major)))  # each shadow with room for the pose error, px
-    fit_radius = disc + max(3.0, 0.5 * float(np.median(a_major)))  # and a ring of background around it
+    disc = a_major + max(1.5, 0.1 * a_typical)  # each shadow with room for the pose error, px
+    fit_radius = disc + max(3.0, 0.5 * a_typical)  # and a ring of background around it
 
     reasons: dict[int, str] = {}
     reach = fit_radius + gate + 1.0
@@ -332,16 +333,14 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg, phys
         (r, c), h = pred[i], reach[i]
         if r - h < 0 or c - h < 0 or r + h > rows - 1 or c + h > cols - 1:
             reasons[i] = f"its shadow (predicted at row {r:.1f}, col {c:.1f}) leaves the detector"
-    for i in range(n):
-        for j in range(i + 1, n):
-            dist = float(np.linalg.norm(pred[i] - pred[j]))
-            # The shadows may overlap by _OVERLAP_DEPTH_PX at most: a neighbour's shadow reaching
-            # into a window is in the fit's model (rendered at the current pose).
-            clear = a_major[i] + a_major[j] - _OVERLAP_DEPTH_PX
-            if dist < clear:
-                msg = "its shadow overlaps sphere {} ({:.1f} px apart, need {:.1f})"
-                reasons.setdefault(i, msg.format(j, dist, clear))
-                reasons.setdefault(j, msg.format(i, dist, clear))
+    # The shadows may overlap by _OVERLAP_DEPTH_PX at most: a neighbour's shadow reaching into a
+    # window is in the fit's model (rendered at the current pose).
+    dist = np.linalg.norm(pred[:, None] - pred[None], axis=2)  # (N, N)
+    clear = a_major[:, None] + a_major[None, :] - _OVERLAP_DEPTH_PX
+    for i, j in zip(*np.nonzero(np.triu(dist < clear, k=1))):
+        msg = "its shadow overlaps sphere {} ({:.1f} px apart, need {:.1f})"
+        reasons.setdefault(int(i), msg.format(j, dist[i, j], clear[i, j]))
+        reasons.setdefault(int(j), msg.format(i, dist[i, j], clear[i, j]))
 
     def fail(problem: str):
         why = "; ".join(f"sphere {i}: {reasons[i]}" for i in sorted(reasons))
@@ -351,7 +350,7 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg, phys
     cand = np.array([i for i in range(n) if i not in reasons], dtype=int)
     if len(cand) < need:
         fail(f"only {len(cand)} of {n} spheres usable, need min_spheres={need}")
-    blobs = detect_blobs(img, float(np.median(a_major)), pred[cand], n_reference=need, search_px=gate)
+    blobs = detect_blobs(img, a_typical, pred[cand], n_reference=need, search_px=gate)
     # Every blob may be a sphere's: one merged with the body's rim or the sample is judged by the
     # shadow fit, which knows the body (merges of two spheres were excluded above).
     match = match_blobs(pred[cand], blobs.centre_rc, gate)
@@ -441,7 +440,7 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg, phys
         # How far the new pose moves the shadows: the templates' misalignment in the next round.
         step = float(np.abs(project(cam, centres[used], rot, trans) - proj).max())
         moved += step
-        left = step**2 / float(np.median(a_major))  # the misalignment the step leaves, px
+        left = step**2 / a_typical  # the misalignment the step leaves, px
         # (An unknown blur is estimated in the second round: it always comes.)
         if left < max(_CONVERGED_PX, _CONVERGED_SIGMAS * float(np.median(sigma))) and (blur is not None or it > 0):
             break

@@ -259,6 +259,7 @@ class LineResponse:
         self.materials = tuple(materials)
         self._log_w = np.log(detector_spectrum(physics_cfg).weights)  # (E,)
         self._mu = attenuation_table(self.materials, physics_cfg)  # (M, E)
+        self._log_w_t, self._mu_t = torch.from_numpy(self._log_w), torch.from_numpy(self._mu)
 
     def __call__(self, lengths) -> tuple[np.ndarray, np.ndarray]:
         """``lengths`` ``(M, ...)`` mm -> ``(p (...), dp/dL (M, ...))``."""
@@ -266,14 +267,17 @@ class LineResponse:
         if ln.ndim < 1 or ln.shape[0] != len(self.materials):
             raise GeometryError(f"lengths must be (M, ...) with M = {len(self.materials)} materials "
                                 f"{self.materials}, got shape {ln.shape}")
-        flat = ln.reshape(len(self.materials), -1)  # (M, P)
-        a = self._log_w[:, None] - self._mu.T @ flat  # (E, P)
-        top = a.max(axis=0)
-        e = np.exp(a - top)
-        total = e.sum(axis=0)
-        value = -(top + np.log(total))
-        grad = (self._mu @ e) / total  # (M, P)
-        return value.reshape(ln.shape[1:]), grad.reshape(ln.shape)
+        # In torch (CPU, float64): its vectorised exp is about twice NumPy's where the CPU lacks
+        # AVX-512, and the exponentials are most of the cost.
+        flat = torch.from_numpy(np.require(ln.reshape(len(self.materials), -1), requirements=["C", "W"]))  # (M, P)
+        mu = self._mu_t
+        a = self._log_w_t[:, None] - mu.T @ flat  # (E, P)
+        top = a.amax(dim=0)
+        e = torch.exp(a - top)
+        total = e.sum(dim=0)
+        value = -(top + torch.log(total))
+        grad = (mu @ e) / total  # (M, P)
+        return value.numpy().reshape(ln.shape[1:]), grad.numpy().reshape(ln.shape)
 
 
 def _bisect(f, lo: float, hi: float, iterations: int = 80) -> float:
