@@ -296,11 +296,11 @@ TEMPLATE_OFFSETS = np.array([[0.0, 0.0], [_FD_STEP_PX, 0.0], [-_FD_STEP_PX, 0.0]
 
 def _masked_median(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Median of each row of ``values`` ``(N, P)`` over ``mask`` (one sort for all rows); NaN if empty."""
-    count = mask.sum(axis=1).astype(int)
+    count = mask.sum(axis=1)
     ranked = np.sort(np.where(mask, values, np.inf), axis=1)
-    lo = np.take_along_axis(ranked, np.maximum(count - 1, 0)[:, None] // 2, axis=1)[:, 0]
-    hi = np.take_along_axis(ranked, np.maximum(count, 1)[:, None] // 2, axis=1)[:, 0]
-    return np.where(count > 0, 0.5 * (lo + hi), np.nan)
+    row = np.arange(len(ranked))
+    mid = 0.5 * (ranked[row, np.maximum(count - 1, 0) // 2] + ranked[row, np.maximum(count, 1) // 2])
+    return np.where(count > 0, mid, np.nan)
 
 
 def window_noise(values: np.ndarray, mask: np.ndarray) -> np.ndarray:

@@ -37,6 +37,7 @@ image binned 3 x 3 at the paper's scale, 67 / 3 px). The returned geometry has t
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import NamedTuple, Protocol
 
 import cv2
@@ -257,6 +258,23 @@ def _judge(fit, used: np.ndarray, reasons: dict[int, str], shape_test: bool = Tr
     return bad
 
 
+@lru_cache(maxsize=8)
+def _holder_model(holder, physics: PhysicsConfig | None):
+    """The holder's body (``holder_body``) and its response (``holder_response``; None without a
+    spectrum); made once per holder and physics where the holder is hashable (a ``Holder`` is)."""
+    body = holder_body(holder)
+    return body, None if physics is None else holder_response(body, holder, physics)
+
+
+def _holder_model_of(sample, physics: PhysicsConfig | None):
+    holder = getattr(sample, "holder", sample)
+    try:
+        hash(holder)
+    except TypeError:  # a holder-like object of the caller's: made afresh
+        return _holder_model.__wrapped__(holder, physics)
+    return _holder_model(holder, physics)
+
+
 def calibrate(
     image,
     sample: SphereHolder,
@@ -299,8 +317,7 @@ def calibrate(
 def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg, physics=None) -> CalibratedPose:
     centres = np.asarray(sample.sphere_centres_mm, dtype=np.float64).reshape(-1, 3)
     radius = float(sample.sphere_radius_mm)
-    body = holder_body(sample)
-    hardening = None if physics is None else holder_response(body, sample, physics)
+    body, hardening = _holder_model_of(sample, physics)
     r_cmd = np.asarray(rotation_cmd, dtype=np.float64).reshape(3, 3)
     t_cmd = np.asarray(translation_cmd_mm, dtype=np.float64).reshape(3)
     n = len(centres)
@@ -371,8 +388,8 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg, phys
     blob_rc = blobs.centre_rc[matched]
     blob_sigma = np.where(blobs.single[matched], _BLOB_SIGMA_PX, 3.0 * _BLOB_SIGMA_PX)  # merged: less trusted
     rot, trans = r_cmd, t_cmd
-    if prior[0] is not None:
-        rot, trans, _ = fuse(cam, centres[used], blob_rc, blob_sigma, r_cmd, t_cmd, r_cmd, t_cmd, *prior)
+    if prior[0] is not None:  # one Gauss-Newton step: a second moved the calibrated poses < 0.2 um
+        rot, trans, _ = fuse(cam, centres[used], blob_rc, blob_sigma, r_cmd, t_cmd, r_cmd, t_cmd, *prior, iterations=1)
     rvec, tvec = cam.pose_to_opencv(rot, trans)
     floor = _OUTLIER_FLOOR * cfg.max_reprojection_px / b
     step = 1.0  # how far the templates may sit off the shadows
