@@ -45,10 +45,16 @@ def project(cam: PinholeCamera, points_mm, rotation, translation_mm) -> np.ndarr
 
 def pose_jacobian(cam: PinholeCamera, points_mm, rotation, translation_mm) -> np.ndarray:
     """``(2N, 6)`` derivative of the projections (rows, then columns interleaved per point) with
-    respect to ``(w, d)``: a small lab-frame rotation (radians) and translation (mm).
+    respect to ``(w, d)``: a small lab-frame rotation (radians) and translation (mm)."""
+    return _projection_and_jacobian(cam, points_mm, rotation, translation_mm)[1]
 
-    Exact: a lab point ``X = R p + t`` moves by ``w x (R p) + d``; its camera coordinates
-    ``c = Rc (X - src)`` project to ``(f c_x / c_z + c_0, f c_y / c_z + r_0)``.
+
+def _projection_and_jacobian(cam: PinholeCamera, points_mm, rotation, translation_mm):
+    """The projections ``(N, 2)`` (as :func:`project`) and their exact :func:`pose_jacobian`.
+
+    A lab point ``X = R p + t`` moves by ``w x (R p) + d``; its camera coordinates
+    ``c = Rc (X - src)`` project to ``K (c_x / c_z, c_y / c_z, 1)``, OpenCV's model without
+    distortion.
     """
     rp = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3) @ np.asarray(rotation, dtype=np.float64).T  # (N, 3)
     c = (rp + np.asarray(translation_mm, dtype=np.float64).reshape(3) - cam.source_mm) @ cam.rotation.T  # (N, 3)
@@ -57,13 +63,17 @@ def pose_jacobian(cam: PinholeCamera, points_mm, rotation, translation_mm) -> np
     d_x[:, 0, 1], d_x[:, 0, 2] = rp[:, 2], -rp[:, 1]
     d_x[:, 1, 0], d_x[:, 1, 2] = -rp[:, 2], rp[:, 0]
     d_x[:, 2, 0], d_x[:, 2, 1] = rp[:, 1], -rp[:, 0]
-    d_x[:, :, 3:] = np.eye(3)
+    d_x[:, 0, 3] = d_x[:, 1, 4] = d_x[:, 2, 5] = 1.0
     d_c = cam.rotation @ d_x  # (N, 3, 6)
     z = c[:, 2:3]
-    d_img = (d_c[:, :2] - (c[:, :2] / z)[:, :, None] * d_c[:, 2:3]) / z[:, :, None]  # (N, 2, 6): d(c_xy / c_z)
-    d_img = cam.matrix[:2, :2] @ d_img  # image x, y
-    col = -d_img[:, 0] if cam.flip_cols else d_img[:, 0]
-    return np.stack([d_img[:, 1], col], axis=1).reshape(2 * n, 6)
+    ratio = c[:, :2] / z  # (N, 2)
+    k2 = cam.matrix[:2, :2]
+    xy = ratio @ k2.T + cam.matrix[:2, 2]  # (N, 2) OpenCV image points
+    d_xy = k2 @ ((d_c[:, :2] - ratio[:, :, None] * d_c[:, 2:3]) / z[:, :, None])  # (N, 2, 6)
+    out = np.empty((n, 2, 6))  # (row, col) per point
+    out[:, 0] = d_xy[:, 1]
+    out[:, 1] = -d_xy[:, 0] if cam.flip_cols else d_xy[:, 0]
+    return cam.to_pixels(xy), out.reshape(2 * n, 6)
 
 
 def fuse(
@@ -94,7 +104,7 @@ def fuse(
             second step's update is below 1e-6 of the first's).
     """
     obs = np.asarray(obs_rc, dtype=np.float64).reshape(-1)
-    wts = np.repeat(1.0 / np.asarray(sigma_px, dtype=np.float64) ** 2, 2)  # (2N,)
+    wts = np.repeat(np.asarray(sigma_px, dtype=np.float64) ** -2.0, 2)  # (2N,)
     prec = np.zeros((6, 6))
     if prior_rad is not None and prior_mm is not None:
         prec = np.diag([prior_rad**-2.0] * 3 + [prior_mm**-2.0] * 3)
@@ -102,14 +112,14 @@ def fuse(
     trans = np.asarray(translation_mm, dtype=np.float64).reshape(3)
     r_cmd = np.asarray(rotation_cmd, dtype=np.float64)
     t_cmd = np.asarray(translation_cmd_mm, dtype=np.float64).reshape(3)
-    hess = np.eye(6)
+    cov = np.eye(6)
     for _ in range(iterations):
-        jac = pose_jacobian(cam, points_mm, rot, trans)
-        res = project(cam, points_mm, rot, trans).reshape(-1) - obs  # (2N,)
+        proj, jac = _projection_and_jacobian(cam, points_mm, rot, trans)
+        res = proj.reshape(-1) - obs  # (2N,)
         prior_res = np.concatenate([rotation_vector(rot @ r_cmd.T), trans - t_cmd])  # the pose minus the prior mean
-        hess = jac.T @ (wts[:, None] * jac) + prec
-        step = -np.linalg.solve(hess, jac.T @ (wts * res) + prec @ prior_res)
+        cov = np.linalg.inv(jac.T @ (wts[:, None] * jac) + prec)  # the inverse Hessian (6 x 6, well conditioned)
+        step = -cov @ (jac.T @ (wts * res) + prec @ prior_res)
         rot, trans = rotation_exp(step[:3]) @ rot, trans + step[3:]
         if np.abs(step).max() < 1e-7:  # rad, mm: 6e-6 deg, 0.1 um
             break
-    return rot, trans, np.linalg.inv(hess)
+    return rot, trans, cov

@@ -149,4 +149,5 @@ def equivalent_path(model: HolderResponse, paths, values, background) -> np.ndar
         trial[e] += h
         p, g = model.response(trial)
         h = h + (v - p) / np.maximum(g[e], 1e-6)
-    return np.where(count > 0, np.median(h.reshape(n, k), axis=1), 0.0)
+    ranked = np.sort(h.reshape(n, k), axis=1)
+    return np.where(count > 0, 0.5 * (ranked[:, (k - 1) // 2] + ranked[:, k // 2]), 0.0)  # the median
