@@ -140,10 +140,10 @@ def detect_blobs(
     # Response-weighted moments of every component at once (bincount over the labels).
     if n_lab <= 1:
         return empty
-    rr, cc = np.nonzero(labels)  # the components' pixels, in raster order
-    lab = labels[rr, cc]
-    wgt = response[rr, cc].astype(np.float64)
-    rr, cc = rr.astype(np.float64), cc.astype(np.float64)
+    pix = np.flatnonzero(labels)  # the components' pixels, in raster order
+    lab = labels.ravel()[pix]
+    wgt = response.ravel()[pix].astype(np.float64)
+    rr, cc = (a.astype(np.float64) for a in np.divmod(pix, w))
 
     def moment(x):
         return np.bincount(lab, weights=wgt * x, minlength=n_lab)[1:]
@@ -180,9 +180,9 @@ def blob_response(image: np.ndarray, radius_px: float) -> np.ndarray:
     l_rr = cv2.Sobel(smooth, cv2.CV_32F, 0, 2, ksize=3)
     l_cc = cv2.Sobel(smooth, cv2.CV_32F, 2, 0, ksize=3)
     l_rc = cv2.Sobel(smooth, cv2.CV_32F, 1, 1, ksize=3)
-    det = l_rr * l_cc - l_rc * l_rc
-    cap = (l_rr < 0) & (l_cc < 0) & (det > 0)
-    return np.where(cap, np.sqrt(np.where(cap, det, 0.0)), 0.0).astype(np.float32)
+    det = l_rr * l_cc - l_rc * l_rc  # float32
+    det[~((l_rr < 0) & (l_cc < 0) & (det > 0))] = 0.0  # not a cap (both curvatures negative)
+    return np.sqrt(det, out=det)
 
 
 def match_blobs(predicted_rc, blob_rc, gate_px: float) -> np.ndarray:

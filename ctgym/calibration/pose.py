@@ -44,7 +44,7 @@ import cv2
 import numpy as np
 from threadpoolctl import ThreadpoolController
 
-from ctgym.calibration.camera import camera_for, project_points, shadow_ellipses
+from ctgym.calibration.camera import camera_for, shadow_ellipses
 from ctgym.calibration.detect import (
     Windows,
     detect_blobs,
@@ -335,10 +335,8 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg, phys
     rows, cols = img.shape
     unit = "px" if b == 1 else f"px ({b}x{b}-binned)"
 
-    geom_cmd = geom_raw if b == 1 else scanner.geometry(r_cmd, t_cmd, binning=b)
-    pred = project_points(geom_cmd, centres)[0]  # (N, 2)
-    axes = raw_axes if b == 1 else shadow_ellipses(geom_cmd, centres, radius)[1]
-    a_major = axes[:, 0]
+    pred = project(cam, centres, r_cmd, t_cmd)  # (N, 2)
+    a_major = raw_axes[:, 0] / b  # binning scales the shadows' pixel sizes exactly
     a_typical = float(np.median(a_major))  # the typical shadow radius, px
     gate = cfg.gate_mm * scanner.magnification / (scanner.pixel_mm * b)
     disc = a_major + max(1.5, 0.1 * a_typical)  # each shadow with room for the pose error, px
@@ -399,7 +397,7 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg, phys
     # _BODY_STALE_PX: smaller moves its free coefficients and derivative columns absorb. Each
     # window's own sphere, whose position is measured, is re-rendered at every pose.
     geom = scanner.geometry(rot, trans, binning=b)
-    win = make_windows(project_points(geom, centres)[0][used], fit_radius[used])
+    win = make_windows(project(cam, centres[used], rot, trans), fit_radius[used])
     # The templates carry the system's blur, known (cfg.blur_px) or, if not, estimated in the
     # second round (the first is still up to a pixel off, and misalignment would pass for blur).
     blur = cfg.blur_px
@@ -413,7 +411,7 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg, phys
             sel = np.isin(win_ids, used)
             win, win_ids, body_img = Windows(*(a[sel] for a in win)), win_ids[sel], body_img[:, :, sel]
             extra = None if extra is None else extra[sel]
-        proj = project_points(geom, centres[used])[0]
+        proj = project(cam, centres[used], rot, trans)
         if it == 1 and blur is None:
             blur = _estimate_blur(img, geom, centres[used], radius, win, body, centres)
             moved = np.inf
