@@ -257,8 +257,10 @@ class LineResponse:
 
     def __init__(self, materials, physics_cfg: PhysicsConfig):
         self.materials = tuple(materials)
-        self._log_w = np.log(detector_spectrum(physics_cfg).weights)  # (E,)
-        self._mu = attenuation_table(self.materials, physics_cfg)  # (M, E)
+        weights = detector_spectrum(physics_cfg).weights
+        lit = weights > 0  # energies the detector sees at all (the filtered tube leaves some empty)
+        self._log_w = np.log(weights[lit])  # (E,)
+        self._mu = np.ascontiguousarray(attenuation_table(self.materials, physics_cfg)[:, lit])  # (M, E)
         self._log_w_t, self._mu_t = torch.from_numpy(self._log_w), torch.from_numpy(self._mu)
 
     def __call__(self, lengths) -> tuple[np.ndarray, np.ndarray]:
