@@ -20,6 +20,7 @@ Pixel coordinates are detector ``(row, col)``, pixel centres at integers.
 
 from __future__ import annotations
 
+import statistics
 from typing import NamedTuple
 
 import cv2
@@ -136,7 +137,7 @@ def detect_blobs(
     at_query = np.unique(label_at[label_at >= 0])
     if len(at_query) == 0:
         return empty
-    area_ref = float(np.median(stats[at_query + 1, cv2.CC_STAT_AREA]))
+    area_ref = float(statistics.median(stats[at_query + 1, cv2.CC_STAT_AREA].tolist()))
     # Response-weighted moments of every component at once (bincount over the labels).
     if n_lab <= 1:
         return empty

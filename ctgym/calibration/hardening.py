@@ -77,7 +77,9 @@ def holder_response(body, sample, physics: PhysicsConfig) -> HolderResponse | No
 
 @lru_cache(maxsize=8)
 def _line_response(materials: tuple[str, ...], physics: PhysicsConfig) -> LineResponse:
-    return LineResponse(materials, physics)
+    # Single precision: a shadow is good to ~5e-7 (two values' difference), the pixels' noise is
+    # ~1e-2 at the fast scale and above 1e-3 at any scale simulated here.
+    return LineResponse(materials, physics, single=True)
 
 
 def _without_spheres(model: HolderResponse, paths: np.ndarray) -> np.ndarray:

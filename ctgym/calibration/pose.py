@@ -37,6 +37,7 @@ image binned 3 x 3 at the paper's scale, 67 / 3 px). The returned geometry has t
 
 from __future__ import annotations
 
+import statistics
 from functools import lru_cache
 from typing import NamedTuple, Protocol
 
@@ -214,7 +215,7 @@ def _outlier_limit(res: np.ndarray, sigma: np.ndarray, floor: float) -> np.ndarr
     """Per sphere, the residual (px) beyond which it is an outlier: ``_OUTLIER_SIGMAS`` of its
     standard error, but never below ``floor`` nor ``_OUTLIER_SCATTER`` times the median residual
     (errors the standard errors do not know of -- a simulation's voxels -- are common to all)."""
-    return np.maximum(np.maximum(_OUTLIER_SIGMAS * sigma, floor), _OUTLIER_SCATTER * float(np.median(res)))
+    return np.maximum(np.maximum(_OUTLIER_SIGMAS * sigma, floor), _OUTLIER_SCATTER * statistics.median(res.tolist()))
 
 
 def _working_binning(scanner: ScannerSetup, shadow_radius_raw_px: float) -> int:
@@ -328,7 +329,7 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg, phys
     # 22 px one of 9 times the photons, and costs 9 times the pixels). Pixel figures below are working pixels; raw ones are scaled.
     geom_raw = scanner.geometry(r_cmd, t_cmd, binning=1)
     raw_axes = shadow_ellipses(geom_raw, centres, radius)[1]
-    b = _working_binning(scanner, float(np.median(raw_axes[:, 0])))
+    b = _working_binning(scanner, statistics.median(raw_axes[:, 0].tolist()))
     if b > 1:
         img = img.reshape(img.shape[0] // b, b, img.shape[1] // b, b).mean(axis=(1, 3))
     cam = camera_for(scanner, b)
@@ -337,7 +338,7 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg, phys
 
     pred = project(cam, centres, r_cmd, t_cmd)  # (N, 2)
     a_major = raw_axes[:, 0] / b  # binning scales the shadows' pixel sizes exactly
-    a_typical = float(np.median(a_major))  # the typical shadow radius, px
+    a_typical = statistics.median(a_major.tolist())  # the typical shadow radius, px
     gate = cfg.gate_mm * scanner.magnification / (scanner.pixel_mm * b)
     disc = a_major + max(1.5, 0.1 * a_typical)  # each shadow with room for the pose error, px
     fit_radius = disc + max(3.0, 0.5 * a_typical)  # and a ring of background around it
@@ -429,7 +430,9 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg, phys
         fit = fit_shadows(values, spheres, win, body_img, slack_px=min(step, 1.0), shadow=shadow)
         # While the templates still sit far off the shadows (no prior pulled the start onto the
         # blobs) their misfit is misalignment; the last round always judges the shapes.
-        aligned = float(np.nanmedian(np.linalg.norm(fit.shift_rc, axis=1))) < _ALIGNED_PX
+        off = np.linalg.norm(fit.shift_rc, axis=1)
+        found = off[np.isfinite(off)].tolist()  # NaN: no shadow in the window
+        aligned = bool(found) and statistics.median(found) < _ALIGNED_PX
         keep = ~_judge(fit, used, reasons, shape_test=aligned or it == cfg.refine_iterations - 1)
         used, proj, obs, sigma = used[keep], proj[keep], proj[keep] + fit.shift_rc[keep], fit.sigma_px[keep]
         if len(used) < need:
@@ -457,7 +460,7 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg, phys
         moved += step
         left = step**2 / a_typical  # the misalignment the step leaves, px
         # (An unknown blur is estimated in the second round: it always comes.)
-        if left < max(_CONVERGED_PX, _CONVERGED_SIGMAS * float(np.median(sigma))) and (blur is not None or it > 0):
+        if left < max(_CONVERGED_PX, _CONVERGED_SIGMAS * statistics.median(sigma.tolist())) and (blur is not None or it > 0):
             break
     if obs is None:  # no refinement asked for: the blob centres, as detected
         obs, sigma = blob_rc, np.full(len(used), np.inf)

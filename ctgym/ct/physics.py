@@ -246,22 +246,25 @@ class LineResponse:
 
     ``p(L) = -log sum_E w_E exp(-sum_m mu_mE L_m)`` over the detector spectrum (one line in
     monochromatic mode, where ``p`` is linear), the value ``measure_from_paths`` computes before
-    noise, for arrays of any shape (NumPy, float64). The gradient ``dp/dL_m`` is the attenuation
-    of ``m`` averaged over the spectrum hardened by ``L``: the beam-hardening a model of the
-    image needs where it must be exact (the calibration's sphere shadows).
+    noise, for arrays of any shape (NumPy in and out, float64). The gradient ``dp/dL_m`` is the
+    attenuation of ``m`` averaged over the spectrum hardened by ``L``: the beam-hardening a model
+    of the image needs where it must be exact (the calibration's sphere shadows).
 
     Args:
         materials: ``M`` material names.
         physics_cfg: the measurement model (spectrum and mode).
+        single: work in float32 (values good to about 3e-7, half the time; the calibration's
+            shadows, against pixel noise of 1e-2), else float64.
     """
 
-    def __init__(self, materials, physics_cfg: PhysicsConfig):
+    def __init__(self, materials, physics_cfg: PhysicsConfig, single: bool = False):
         self.materials = tuple(materials)
         weights = detector_spectrum(physics_cfg).weights
         lit = weights > 0  # energies the detector sees at all (the filtered tube leaves some empty)
-        self._log_w = np.log(weights[lit])  # (E,)
-        self._mu = np.ascontiguousarray(attenuation_table(self.materials, physics_cfg)[:, lit])  # (M, E)
-        self._log_w_t, self._mu_t = torch.from_numpy(self._log_w), torch.from_numpy(self._mu)
+        mu = attenuation_table(self.materials, physics_cfg)[:, lit]  # (M, E)
+        self._dtype = torch.float32 if single else torch.float64
+        self._log_w = torch.as_tensor(np.log(weights[lit]), dtype=self._dtype)  # (E,)
+        self._mu = torch.as_tensor(mu, dtype=self._dtype)
 
     def __call__(self, lengths) -> tuple[np.ndarray, np.ndarray]:
         """``lengths`` ``(M, ...)`` mm -> ``(p (...), dp/dL (M, ...))``."""
@@ -269,17 +272,16 @@ class LineResponse:
         if ln.ndim < 1 or ln.shape[0] != len(self.materials):
             raise GeometryError(f"lengths must be (M, ...) with M = {len(self.materials)} materials "
                                 f"{self.materials}, got shape {ln.shape}")
-        # In torch (CPU, float64): its vectorised exp is about twice NumPy's where the CPU lacks
-        # AVX-512, and the exponentials are most of the cost.
-        flat = torch.from_numpy(np.require(ln.reshape(len(self.materials), -1), requirements=["C", "W"]))  # (M, P)
-        mu = self._mu_t
-        a = self._log_w_t[:, None] - mu.T @ flat  # (E, P)
+        # In torch (CPU): its vectorised exp is about twice NumPy's where the CPU lacks AVX-512,
+        # and the exponentials are most of the cost.
+        flat = torch.from_numpy(np.require(ln.reshape(len(self.materials), -1), requirements=["C", "W"]))
+        a = self._log_w[:, None] - self._mu.T @ flat.to(self._dtype)  # (E, P)
         top = a.amax(dim=0)
         e = torch.exp(a - top)
         total = e.sum(dim=0)
         value = -(top + torch.log(total))
-        grad = (mu @ e) / total  # (M, P)
-        return value.numpy().reshape(ln.shape[1:]), grad.numpy().reshape(ln.shape)
+        grad = (self._mu @ e) / total  # (M, P)
+        return (value.double().numpy().reshape(ln.shape[1:]), grad.double().numpy().reshape(ln.shape))
 
 
 def _bisect(f, lo: float, hi: float, iterations: int = 80) -> float:

@@ -33,9 +33,14 @@ def test_the_holder_response_knows_where_the_spheres_sit():
     assert holder_response((), BARE, _physics()) is None  # nothing to harden: no exact model
 
 
+def _double(model, phys):
+    """``model`` with its response in double precision, for the exact comparisons below."""
+    return model._replace(response=LineResponse(model.response.materials, phys))
+
+
 def test_monochromatic_shadow_is_the_contrast_times_the_chord():
     phys = _physics(polychromatic=False)
-    model = holder_response(holder_body(BARE), BARE, phys)
+    model = _double(holder_response(holder_body(BARE), BARE, phys), phys)
     paths, own = _windows(np.random.default_rng(0))
     shadow, slope = exact_shadow(model, paths, own, extra=np.array([0.0, 5.0, 20.0]))
     contrast = float(mu_per_mm("aluminium", phys.mono_energy_kev) - mu_per_mm("pom", phys.mono_energy_kev))
@@ -47,10 +52,15 @@ def test_monochromatic_shadow_is_the_contrast_times_the_chord():
 
 def test_polychromatic_shadow_is_the_difference_of_two_measurements():
     phys = _physics()
-    model = holder_response(holder_body(BARE), BARE, phys)
+    single = holder_response(holder_body(BARE), BARE, phys)
+    model = _double(single, phys)
     paths, own = _windows(np.random.default_rng(1))
     extra = np.array([0.0, 3.0, 12.0])
     shadow, slope = exact_shadow(model, paths, own, extra=extra)
+    # the calibration's own model works in single precision: the same to a few 1e-7
+    fast_shadow, fast_slope = exact_shadow(single, paths, own, extra=extra)
+    np.testing.assert_allclose(fast_shadow, shadow, atol=2e-6)
+    np.testing.assert_allclose(fast_slope, slope, rtol=2e-6, atol=2e-7)
     resp = LineResponse(["pom", "aluminium"], phys)
     # the spheres displace POM; the extra path is more POM in front
     pom = paths[0] - paths[1] + extra[:, None, None]

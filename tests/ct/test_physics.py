@@ -81,6 +81,9 @@ def test_line_response_is_the_noise_free_measurement_and_its_gradient(poly):
         assert grad[1].min() < 0.8 * grad[1].max()
     else:
         np.testing.assert_allclose(grad[1], float(mu_per_mm("aluminium", phys.mono_energy_kev)), rtol=1e-12)
+    single = ph.LineResponse(names, phys, single=True)(paths.numpy())
+    np.testing.assert_allclose(single[0], value, atol=1e-6)  # float32: a few 1e-7 of -log
+    np.testing.assert_allclose(single[1], grad, rtol=1e-6)
     with pytest.raises(GeometryError, match="M = 2 materials"):
         resp(np.zeros((3, 4)))
 
