@@ -28,7 +28,7 @@ from scipy.ndimage import gaussian_filter
 from scipy.optimize import linear_sum_assignment
 
 from ctgym.geometry import ConeBeamGeometry
-from ctgym.samples.chords import ray_chords
+from ctgym.samples.chords import detector_chords
 
 __all__ = [
     "Blobs",
@@ -476,41 +476,84 @@ def _weighted_lsq(design: np.ndarray, target: np.ndarray, weight: np.ndarray):
     return coef, res, gram * inv_sc[:, :, None] * inv_sc[:, None, :]
 
 
+def _sphere_grid_chords(geom: ConeBeamGeometry, centres_mm, radius_mm: float, a, b, view: int = 0) -> np.ndarray:
+    """Chords ``(P, A, B)`` of sphere ``p`` (``centres_mm`` ``(P, 3)``) along the rays through the
+    detector points at row coordinate ``a[p, i]`` and column coordinate ``b[p, j]`` (``a``
+    ``(P, A)``, ``b`` ``(P, B)``, pixels from the detector centre).
+
+    The ray through detector point ``det + b u + a v`` runs along ``D + b u + a v`` (``D`` from
+    the source to the detector centre), so the distance of the centre from it is computed from
+    a few separable terms, without building the ``(P, A, B, 3)`` rays (in place: the grids are
+    large).
+    """
+    s, d0, u, v = geom.src[view], geom.det[view], geom.u[view], geom.v[view]
+    dd = d0 - s
+    w = np.asarray(centres_mm, dtype=np.float64).reshape(-1, 3) - s  # (P, 3)
+    # e = D + a v + b u: e.w and |e|^2 as sums of row terms, column terms and the a b cross term
+    ew = (w @ dd)[:, None, None] + (a * (w @ v)[:, None])[:, :, None] + (b * (w @ u)[:, None])[:, None, :]  # (P, A, B)
+    ee = dd @ dd + (2 * (dd @ v) * a + (v @ v) * a * a)[:, :, None] + (2 * (dd @ u) * b + (u @ u) * b * b)[:, None, :]
+    ee += 2 * (u @ v) * a[:, :, None] * b[:, None, :]  # (P, A, B)
+    ew *= ew
+    ew /= ee
+    d2 = np.subtract((w * w).sum(axis=1)[:, None, None], ew, out=ew)  # squared distance from the centre
+    chord = np.subtract(radius_mm**2, d2, out=ew)
+    np.maximum(chord, 0.0, out=chord)
+    np.sqrt(chord, out=chord)
+    chord *= 2.0
+    return chord
+
+
 def _fine_sphere_chords(geom: ConeBeamGeometry, centres_mm, radius_mm: float, rows, cols, n: int, view: int = 0):
     """Chords ``(N, F, F)`` of sphere ``i`` along window ``i``'s fine grid of sub-rays.
 
     ``rows``, ``cols``: ``(N, S)`` consecutive pixel indices; the fine grid has ``n`` sub-rays per
-    pixel at offsets ``(k + 0.5) / n - 0.5`` and one more sub-ray before and after, ``F = n S + 2``.
-    The ray through detector point ``det + a u + b v`` runs along ``D + a u + b v`` (``D`` from
-    the source to the detector centre), so the distance of the centre from it is computed from
-    a few separable terms, without building the ``(N, F, F, 3)`` rays.
+    pixel at offsets ``(k + 0.5) / n - 0.5`` and one more sub-ray before and after, ``F = n S + 2``
+    (see :func:`_sphere_grid_chords`).
     """
     rows_n, cols_n = geom.det_shape
-    s, d0, u, v = geom.src[view], geom.det[view], geom.u[view], geom.v[view]
     f = n * rows.shape[1] + 2
     k = (np.arange(f) - 0.5) / n - 0.5  # (F,) fine offsets from the first pixel's centre
     a = rows[:, :1] - (rows_n - 1) / 2.0 + k  # (N, F) row coordinate of each fine sample
     b = cols[:, :1] - (cols_n - 1) / 2.0 + k
-    dd = d0 - s
-    w = np.asarray(centres_mm, dtype=np.float64).reshape(-1, 3) - s  # (N, 3)
-    # e = D + a v + b u: e.w and |e|^2 as sums of row terms, column terms and the a b cross term
-    ew = (w @ dd)[:, None, None] + (a * (w @ v)[:, None])[:, :, None] + (b * (w @ u)[:, None])[:, None, :]
-    ee = (dd @ dd + (2 * (dd @ v) * a + (v @ v) * a * a)[:, :, None] + (2 * (dd @ u) * b + (u @ u) * b * b)[:, None, :]
-          + 2 * (u @ v) * a[:, :, None] * b[:, None, :])
-    d2 = (w * w).sum(axis=1)[:, None, None] - ew * ew / ee
-    return 2.0 * np.sqrt(np.clip(radius_mm**2 - d2, 0.0, None))
+    return _sphere_grid_chords(geom, centres_mm, radius_mm, a, b, view)
 
 
-def _block_means(fine: np.ndarray, n: int, s: int, axis: int, offsets) -> list[np.ndarray]:
-    """Means over blocks of ``n`` fine samples along ``axis`` (``-2`` or ``-1``) for ``s`` pixels,
-    each block moved by ``offset`` fine samples (the fine grid has one spare sample each side)."""
-    c = np.cumsum(fine, axis=axis)
-    c = np.concatenate([np.zeros_like(np.take(c, [0], axis=axis)), c], axis=axis)
-    out = []
-    for o in offsets:
-        start = 1 + o + n * np.arange(s)
-        out.append((np.take(c, start + n, axis=axis) - np.take(c, start, axis=axis)) / n)
+def _block_sums(fine: np.ndarray, n: int, s: int, axis: int, start: int) -> np.ndarray:
+    """Sums over ``s`` consecutive blocks of ``n`` fine samples along ``axis`` (``-2`` or ``-1``),
+    the first block starting at sample ``start``: ``n`` strided slices added."""
+    idx = [slice(None)] * fine.ndim
+    idx[axis] = slice(start, start + n * s, n)
+    out = fine[tuple(idx)].copy()
+    for j in range(1, n):
+        idx[axis] = slice(start + j, start + j + n * s, n)
+        out += fine[tuple(idx)]
     return out
+
+
+def _shifted(sums: np.ndarray, fine: np.ndarray, n: int, s: int, axis: int, step: int) -> np.ndarray:
+    """The block sums of :func:`_block_sums` (from sample 1) moved by ``step`` (``+1`` or ``-1``)
+    fine samples: each block loses the sample it leaves and gains the one it reaches."""
+    idx = [slice(None)] * fine.ndim
+    first, last = 1, n  # the first and the last sample of block 0
+    drop, gain = (first, last + 1) if step > 0 else (last, first - 1)
+    idx[axis] = slice(drop, drop + n * s, n)
+    out = sums - fine[tuple(idx)]
+    idx[axis] = slice(gain, gain + n * s, n)
+    out += fine[tuple(idx)]
+    return out
+
+
+def _template_means(fine: np.ndarray, n: int, s: int, out: np.ndarray) -> None:
+    """The templates at :data:`TEMPLATE_OFFSETS` as pixel means of the fine grid ``(N, F, F)``
+    (``F = n s + 2``, one spare sample each side), written into ``out`` ``(5, N, s, s)``: block
+    sums along the rows at offsets 0, +1 and -1 fine samples, then along the columns."""
+    rows0 = _block_sums(fine, n, s, -2, 1)  # (N, s, F)
+    by_row = (rows0, _shifted(rows0, fine, n, s, -2, 1), _shifted(rows0, fine, n, s, -2, -1))
+    cols0 = [_block_sums(r, n, s, -1, 1) for r in by_row]  # (N, s, s) each: row offsets 0, +h, -h
+    out[0], out[1], out[2] = cols0
+    out[3] = _shifted(cols0[0], by_row[0], n, s, -1, 1)
+    out[4] = _shifted(cols0[0], by_row[0], n, s, -1, -1)
+    out /= n * n
 
 
 def window_rays(geom: ConeBeamGeometry, win: Windows, offsets_rc=TEMPLATE_OFFSETS, view: int = 0):
@@ -539,25 +582,40 @@ _BODY_SUBPIXELS = 2
 its rims need not be placed to a hundredth of a pixel, and cost a third of the calibration at 4)."""
 
 
-def _pixel_mean_chords(shapes, geom: ConeBeamGeometry, win: Windows, view: int, src, ray) -> np.ndarray:
+def _pixel_mean_chords(shapes, geom: ConeBeamGeometry, view: int, pr, pc) -> np.ndarray:
     """Summed chords of ``shapes`` ``(N, S, S)``: each pixel near a rim or an edge (see
     ``_RIM_TOL_MM``) the mean over ``_BODY_SUBPIXELS``^2 sub-rays, the others the central
-    value. ``ray``: ``(N, S, S, 3)`` the pixel centres' rays."""
-    centre = sum(ray_chords(shape, src, ray) for shape in shapes)  # (N, S, S)
-    pad = np.pad(centre, ((0, 0), (1, 1), (1, 1)), mode="edge")
-    lap = centre - 0.25 * (pad[:, :-2, 1:-1] + pad[:, 2:, 1:-1] + pad[:, 1:-1, :-2] + pad[:, 1:-1, 2:])
-    k, i, j = np.nonzero(np.abs(lap) > _RIM_TOL_MM)
+    value. ``pr``, ``pc``: ``(N, S)`` the windows' pixel rows and columns from the detector
+    centre."""
+    src, det, u, v = geom.src[view], geom.det[view], geom.u[view], geom.v[view]
+    centre = detector_chords(shapes, src, det, u, v, pr[:, :, None], pc[:, None, :])  # (N, S, S)
+    k, i, j = np.nonzero(np.abs(_laplacian(centre)) > _RIM_TOL_MM)
     if k.size:
         n = _BODY_SUBPIXELS
         o = (np.arange(n) + 0.5) / n - 0.5
-        rows_n, cols_n = geom.det_shape
-        pr = win.rows[k, i] - (rows_n - 1) / 2.0
-        pc = win.cols[k, j] - (cols_n - 1) / 2.0
-        e = ((geom.det[view] - src) + (pr[:, None, None] + o[None, :, None])[..., None] * geom.v[view]
-             + (pc[:, None, None] + o[None, None, :])[..., None] * geom.u[view])  # (P, n, n, 3)
-        e /= np.linalg.norm(e, axis=-1, keepdims=True)
-        centre[k, i, j] = sum(ray_chords(shape, src, e) for shape in shapes).mean(axis=(1, 2))
+        p_r, p_c = pr[k, i], pc[k, j]  # (P,)
+        sub = detector_chords(shapes, src, det, u, v, p_r + o[:, None, None], p_c + o[None, :, None])  # (n, n, P)
+        centre[k, i, j] = sub.mean(axis=(0, 1))
     return centre
+
+
+def _laplacian(img: np.ndarray) -> np.ndarray:
+    """``img`` ``(N, S, S)`` minus the mean of its 4 neighbours, the border repeated beyond the edges."""
+    n, h, w = img.shape
+    pad = np.empty((n, h + 2, w + 2))  # (N, S + 2, S + 2); the corners are never read
+    pad[:, 1:-1, 1:-1] = img
+    pad[:, 0, 1:-1], pad[:, -1, 1:-1] = img[:, 0], img[:, -1]
+    pad[:, 1:-1, 0], pad[:, 1:-1, -1] = img[:, :, 0], img[:, :, -1]
+    return img - 0.25 * (pad[:, :-2, 1:-1] + pad[:, 2:, 1:-1] + pad[:, 1:-1, :-2] + pad[:, 1:-1, 2:])
+
+
+def _unit_rays(geom: ConeBeamGeometry, view: int, pr, pc) -> np.ndarray:
+    """Unit rays ``(..., 3)`` from the source through the detector points ``(pr, pc)`` (pixels
+    from the detector centre, arrays of one shape)."""
+    s, d0, u, v = geom.src[view], geom.det[view], geom.u[view], geom.v[view]
+    ray = (d0 - s) + np.asarray(pr)[..., None] * v + np.asarray(pc)[..., None] * u  # (..., 3)
+    ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
+    return ray
 
 
 def render_windows(
@@ -631,13 +689,17 @@ def render_spheres(geom: ConeBeamGeometry, centres_mm, radius_mm: float, win: Wi
     half = int(np.ceil(reach.max() * 1.1 + 2.0)) + pad if len(w) else 0
     lo = max((sz - 1) // 2 - half, 0)
     hi = min((sz - 1) // 2 + half + 1, sz)
+    sharp = max(blurs) <= 0
+    if sharp:  # nothing is blurred in from the pad: the windows themselves suffice
+        lo, hi = max(lo, pad), min(hi, sz - pad)
     sub = hi - lo
     fine = _fine_sphere_chords(geom, centres_mm, radius_mm, big.rows[:, lo:hi], big.cols[:, lo:hi], n, view)  # (N, F, F)
-    by_row = _block_means(fine, n, sub, -2, (0, 1, -1))  # (N, sub, F) each: row offsets 0, +h, -h
-    box = np.stack([*_block_means(by_row[0], n, sub, -1, (0,)), *_block_means(by_row[1], n, sub, -1, (0,)),
-                    *_block_means(by_row[2], n, sub, -1, (0,)), *_block_means(by_row[0], n, sub, -1, (1, -1))])
+    if sharp:
+        spheres = np.zeros((5, len(w), sz - 2 * pad, sz - 2 * pad))  # (5, N, S, S): T at TEMPLATE_OFFSETS
+        _template_means(fine, n, sub, spheres[:, :, lo - pad : hi - pad, lo - pad : hi - pad])
+        return [spheres for _ in blurs]
     spheres = np.zeros((5, len(w), sz, sz))  # (5, N, S', S'): T at the offsets of TEMPLATE_OFFSETS
-    spheres[:, :, lo:hi, lo:hi] = box
+    _template_means(fine, n, sub, spheres[:, :, lo:hi, lo:hi])
     inner = (Ellipsis, slice(pad, -pad), slice(pad, -pad))
     out = []
     for b in blurs:
@@ -656,36 +718,44 @@ def render_body(geom: ConeBeamGeometry, win: Windows, body=(), blurs=(0.0,), vie
     pad = _pad_for(blurs)
     big = _padded(win, pad)
     n_win, sz = big.rows.shape
-    mats = []
-    if len(body) or (others_mm is not None and len(others_mm)):
-        src, ray = window_rays(geom, big, TEMPLATE_OFFSETS[:1], view)  # (1, N, S', S', 3)
-        mats = [_pixel_mean_chords(shapes, geom, big, view, src, ray[0]) for _, shapes in body]
-        if others_mm is not None and len(others_mm):
-            w = np.asarray(centres_mm, dtype=np.float64).reshape(-1, 3) - src  # (N, 3) source to centre
-            o = np.asarray(others_mm, dtype=np.float64).reshape(-1, 3) - src  # (K, 3)
-            own = np.linalg.norm(o[None, :, :] - w[:, None, :], axis=2) < 1e-9  # (N, K)
-            # Only the neighbours whose shadow can reach a window: the distance of their centre
-            # from the window's central ray against the radius plus the window's half-diagonal
-            # (its corner ray's distance at that depth).
-            mid = ray[0][:, sz // 2, sz // 2]  # (N, 3)
-            corner = ray[0][:, 0, 0]
-            along = mid @ o.T  # (N, K)
-            gap = np.sqrt(np.maximum((o * o).sum(axis=1)[None, :] - along**2, 0.0))
-            half = np.linalg.norm(corner - mid, axis=1)[:, None] * along
-            near = (gap < radius_mm + 1.1 * half) & ~own
-            other = np.zeros((n_win, sz, sz))  # (N, S', S')
-            for i, k in zip(*np.nonzero(near)):
-                t = ray[0][i] @ o[k]
-                other[i] += 2.0 * np.sqrt(np.clip(radius_mm**2 - (o[k] @ o[k] - t * t), 0.0, None))
-            mats.append(other)
+    rows_n, cols_n = geom.det_shape
+    pr = big.rows - (rows_n - 1) / 2.0  # (N, S') pixel rows from the detector centre
+    pc = big.cols - (cols_n - 1) / 2.0
+    mats = [_pixel_mean_chords(shapes, geom, view, pr, pc) for _, shapes in body]
+    if others_mm is not None and len(others_mm):
+        src = geom.src[view]
+        w = np.asarray(centres_mm, dtype=np.float64).reshape(-1, 3) - src  # (N, 3) source to centre
+        o = np.asarray(others_mm, dtype=np.float64).reshape(-1, 3) - src  # (K, 3)
+        own = np.linalg.norm(o[None, :, :] - w[:, None, :], axis=2) < 1e-9  # (N, K)
+        # Only the neighbours whose shadow can reach a window: the distance of their centre
+        # from the window's central ray against the radius plus the window's half-diagonal
+        # (its corner ray's distance at that depth).
+        mid = _unit_rays(geom, view, pr[:, sz // 2], pc[:, sz // 2])  # (N, 3)
+        corner = _unit_rays(geom, view, pr[:, 0], pc[:, 0])
+        along = mid @ o.T  # (N, K)
+        gap = np.sqrt(np.maximum((o * o).sum(axis=1)[None, :] - along**2, 0.0))
+        half = np.linalg.norm(corner - mid, axis=1)[:, None] * along
+        near = (gap < radius_mm + 1.1 * half) & ~own
+        other = np.zeros((n_win, sz, sz))  # (N, S', S')
+        win_i, sph_k = np.nonzero(near)
+        if len(win_i):
+            chords = _sphere_grid_chords(geom, np.asarray(others_mm, dtype=np.float64).reshape(-1, 3)[sph_k], radius_mm,
+                                         pr[win_i], pc[win_i], view)  # (P, S', S') at the pixel centres
+            for p, i in enumerate(win_i):
+                other[i] += chords[p]
+        mats.append(other)
     body_img = np.stack(mats) if mats else np.zeros((0, n_win, sz, sz))  # (M, N, S', S')
-    inner = (Ellipsis, slice(pad, -pad), slice(pad, -pad))
+    inner = slice(pad, sz - pad)
+    below, above = slice(pad - 1, sz - pad - 1), slice(pad + 1, sz - pad + 1)  # pad >= 1
     out = []
     for b in blurs:
         bd = body_img
         if b > 0 and len(bd):
             bd = gaussian_filter(bd, b, mode="nearest", truncate=3.0, axes=(-2, -1))
-        d_row = 0.5 * (np.roll(bd, -1, axis=-2) - np.roll(bd, 1, axis=-2))
-        d_col = 0.5 * (np.roll(bd, -1, axis=-1) - np.roll(bd, 1, axis=-1))
-        out.append(np.stack([bd, d_row, d_col], axis=1)[inner])
+        img = np.empty((len(bd), 3, n_win, sz - 2 * pad, sz - 2 * pad))  # (M, 3, N, S, S)
+        img[:, 0] = bd[..., inner, inner]
+        np.subtract(bd[..., above, inner], bd[..., below, inner], out=img[:, 1])  # central differences
+        np.subtract(bd[..., inner, above], bd[..., inner, below], out=img[:, 2])
+        img[:, 1:] *= 0.5
+        out.append(img)
     return out
