@@ -20,6 +20,7 @@ Pixel coordinates are detector ``(row, col)``, pixel centres at integers.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import cv2
@@ -504,18 +505,58 @@ def _sphere_grid_chords(geom: ConeBeamGeometry, centres_mm, radius_mm: float, a,
 
 
 def _fine_sphere_chords(geom: ConeBeamGeometry, centres_mm, radius_mm: float, rows, cols, n: int, view: int = 0):
-    """Chords ``(N, F, F)`` of sphere ``i`` along window ``i``'s fine grid of sub-rays.
+    """Chords ``(N, F_r, F_c)`` of sphere ``i`` along window ``i``'s fine grid of sub-rays.
 
-    ``rows``, ``cols``: ``(N, S)`` consecutive pixel indices; the fine grid has ``n`` sub-rays per
-    pixel at offsets ``(k + 0.5) / n - 0.5`` and one more sub-ray before and after, ``F = n S + 2``
-    (see :func:`_sphere_grid_chords`).
+    ``rows``, ``cols``: ``(N, S_r)``, ``(N, S_c)`` consecutive pixel indices; the fine grid has
+    ``n`` sub-rays per pixel at offsets ``(k + 0.5) / n - 0.5`` and one more sub-ray before and
+    after, ``F = n S + 2`` (see :func:`_sphere_grid_chords`).
     """
     rows_n, cols_n = geom.det_shape
-    f = n * rows.shape[1] + 2
-    k = (np.arange(f) - 0.5) / n - 0.5  # (F,) fine offsets from the first pixel's centre
-    a = rows[:, :1] - (rows_n - 1) / 2.0 + k  # (N, F) row coordinate of each fine sample
-    b = cols[:, :1] - (cols_n - 1) / 2.0 + k
+    k_r = (np.arange(n * rows.shape[1] + 2) - 0.5) / n - 0.5  # (F_r,) fine offsets from the first pixel's centre
+    k_c = (np.arange(n * cols.shape[1] + 2) - 0.5) / n - 0.5
+    a = rows[:, :1] - (rows_n - 1) / 2.0 + k_r  # (N, F_r) row coordinate of each fine sample
+    b = cols[:, :1] - (cols_n - 1) / 2.0 + k_c  # (N, F_c)
     return _sphere_grid_chords(geom, centres_mm, radius_mm, a, b, view)
+
+
+def _shadow_extent(geom: ConeBeamGeometry, centres_mm, radius_mm: float, view: int = 0):
+    """``(rows_lo, rows_hi, cols_lo, cols_hi)``, each a list of ``N`` floats: the detector rows
+    and columns (pixel indices, fractional) between which each sphere's shadow lies, or ``None``
+    if a shadow is not a bounded ellipse ahead of the source.
+
+    The rays ``r = D + a v + b u`` that meet a sphere at ``w`` from the source are those with
+    ``Q(a, b) = (r . w)^2 - (|w|^2 - R^2) |r|^2 >= 0`` (and ``r . w > 0``): an ellipse where the
+    quadratic part of ``Q`` is negative definite. At its extreme rows ``dQ/db = 0``: eliminating
+    ``b`` leaves a quadratic in ``a`` whose roots are the extreme rows; likewise for columns.
+    (Python floats: a few spheres, where NumPy's per-call cost would dominate.)
+    """
+    s = geom.src[view]
+    dd, u, v = (x.tolist() for x in (geom.det[view] - s, geom.u[view], geom.v[view]))
+    dot = lambda x, y: x[0] * y[0] + x[1] * y[1] + x[2] * y[2]
+    uu, vv, uv, du, dv, d2 = dot(u, u), dot(v, v), dot(u, v), dot(dd, u), dot(dd, v), dot(dd, dd)
+    normal = (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])  # u x v
+    d_n = dot(dd, normal)
+    rows_n, cols_n = geom.det_shape
+    r0, c0 = (rows_n - 1) / 2.0, (cols_n - 1) / 2.0
+    out = ([], [], [], [])
+    for w in (np.asarray(centres_mm, dtype=np.float64).reshape(-1, 3) - s).tolist():
+        k = dot(w, w) - radius_mm**2
+        w0, wv, wu = dot(w, dd), dot(w, v), dot(w, u)  # r . w = w0 + a wv + b wu
+        # Q = qaa a^2 + 2 qab a b + qbb b^2 + 2 qa a + 2 qb b + q0
+        qaa, qbb, qab = wv * wv - k * vv, wu * wu - k * uu, wv * wu - k * uv
+        qa, qb, q0 = w0 * wv - k * dv, w0 * wu - k * du, w0 * w0 - k * d2
+        det2 = qab * qab - qaa * qbb  # < 0 for an ellipse
+        if not (det2 < 0 and qaa < 0 and dot(w, normal) * d_n > 0):
+            return None
+        for own, other, other_sq, centre, lo, hi in ((qa, qb, qbb, r0, out[0], out[1]), (qb, qa, qaa, c0, out[2], out[3])):
+            lin = qab * other - other_sq * own  # the extremes: roots of det2 x^2 + 2 lin x + const
+            disc = lin * lin - det2 * (other * other - other_sq * q0)
+            if not disc >= 0:
+                return None
+            sq = math.sqrt(disc)
+            lo.append((-lin + sq) / det2 + centre)  # det2 < 0: the lower root first
+            hi.append((-lin - sq) / det2 + centre)
+    return out
 
 
 def _block_sums(fine: np.ndarray, n: int, s: int, axis: int, start: int) -> np.ndarray:
@@ -543,16 +584,17 @@ def _shifted(sums: np.ndarray, fine: np.ndarray, n: int, s: int, axis: int, step
     return out
 
 
-def _template_means(fine: np.ndarray, n: int, s: int, out: np.ndarray) -> None:
-    """The templates at :data:`TEMPLATE_OFFSETS` as pixel means of the fine grid ``(N, F, F)``
-    (``F = n s + 2``, one spare sample each side), written into ``out`` ``(5, N, s, s)``: block
-    sums along the rows at offsets 0, +1 and -1 fine samples, then along the columns."""
-    rows0 = _block_sums(fine, n, s, -2, 1)  # (N, s, F)
-    by_row = (rows0, _shifted(rows0, fine, n, s, -2, 1), _shifted(rows0, fine, n, s, -2, -1))
-    cols0 = [_block_sums(r, n, s, -1, 1) for r in by_row]  # (N, s, s) each: row offsets 0, +h, -h
+def _template_means(fine: np.ndarray, n: int, out: np.ndarray) -> None:
+    """The templates at :data:`TEMPLATE_OFFSETS` as pixel means of the fine grid ``(N, F_r, F_c)``
+    (``F = n s + 2``, one spare sample each side), written into ``out`` ``(5, N, s_r, s_c)``:
+    block sums along the rows at offsets 0, +1 and -1 fine samples, then along the columns."""
+    s_r, s_c = out.shape[-2:]
+    rows0 = _block_sums(fine, n, s_r, -2, 1)  # (N, s_r, F_c)
+    by_row = (rows0, _shifted(rows0, fine, n, s_r, -2, 1), _shifted(rows0, fine, n, s_r, -2, -1))
+    cols0 = [_block_sums(r, n, s_c, -1, 1) for r in by_row]  # (N, s_r, s_c) each: row offsets 0, +h, -h
     out[0], out[1], out[2] = cols0
-    out[3] = _shifted(cols0[0], by_row[0], n, s, -1, 1)
-    out[4] = _shifted(cols0[0], by_row[0], n, s, -1, -1)
+    out[3] = _shifted(cols0[0], by_row[0], n, s_c, -1, 1)
+    out[4] = _shifted(cols0[0], by_row[0], n, s_c, -1, -1)
     out /= n * n
 
 
@@ -677,29 +719,29 @@ def render_spheres(geom: ConeBeamGeometry, centres_mm, radius_mm: float, win: Wi
     pad = _pad_for(blurs)
     big = _padded(win, pad)
     n, sz = TEMPLATE_SUBPIXELS, big.rows.shape[1]
-    # Only the box around the shadows is rendered finely (the rest of a window is background):
-    # half-width the largest shadow radius (its angular radius times the source-pixel distance)
-    # plus a pixel of pose error and the blur's reach.
-    src = geom.src[view]
-    w = np.asarray(centres_mm, dtype=np.float64).reshape(-1, 3) - src
-    dist = np.linalg.norm(w, axis=1)
-    to_det = np.linalg.norm(geom.det[view] - src)
-    pitch = min(np.linalg.norm(geom.u[view]), np.linalg.norm(geom.v[view]))
-    reach = np.tan(np.arcsin(np.clip(radius_mm / dist, 0.0, 0.999))) * to_det / pitch  # (N,) shadow radius, px
-    half = int(np.ceil(reach.max() * 1.1 + 2.0)) + pad if len(w) else 0
-    lo = max((sz - 1) // 2 - half, 0)
-    hi = min((sz - 1) // 2 + half + 1, sz)
-    sharp = max(blurs) <= 0
-    if sharp:  # nothing is blurred in from the pad: the windows themselves suffice
-        lo, hi = max(lo, pad), min(hi, sz - pad)
-    sub = hi - lo
-    fine = _fine_sphere_chords(geom, centres_mm, radius_mm, big.rows[:, lo:hi], big.cols[:, lo:hi], n, view)  # (N, F, F)
-    if sharp:
-        spheres = np.zeros((5, len(w), sz - 2 * pad, sz - 2 * pad))  # (5, N, S, S): T at TEMPLATE_OFFSETS
-        _template_means(fine, n, sub, spheres[:, :, lo - pad : hi - pad, lo - pad : hi - pad])
+    # Only the box around the shadows is rendered finely (the rest of a window is background,
+    # exactly 0): the pixels whose sub-rays (or the spare sub-rays of the shifted templates,
+    # 0.625 px from their centre) can meet a shadow, within the windows (the padded ones only
+    # where a blur reaches in from the pad).
+    lo, hi = (0, sz) if max(blurs) > 0 else (pad, sz - pad)
+    box = [lo, hi, lo, hi]  # rows, cols
+    ext = _shadow_extent(geom, centres_mm, radius_mm, view) if len(big.rows) else None
+    if ext is not None:
+        first = (big.rows[:, 0].tolist(), big.cols[:, 0].tolist())
+        for axis in (0, 1):
+            start = min(math.floor(e - f) for e, f in zip(ext[2 * axis], first[axis])) - 1
+            stop = max(math.ceil(e - f) for e, f in zip(ext[2 * axis + 1], first[axis])) + 2
+            box[2 * axis] = min(max(lo, start), hi)
+            box[2 * axis + 1] = max(min(hi, stop), box[2 * axis])
+    r_lo, r_hi, c_lo, c_hi = box
+    fine = _fine_sphere_chords(geom, centres_mm, radius_mm, big.rows[:, r_lo:r_hi], big.cols[:, c_lo:c_hi], n, view)  # (N, F_r, F_c)
+    n_win = len(big.rows)
+    if max(blurs) <= 0:
+        spheres = np.zeros((5, n_win, sz - 2 * pad, sz - 2 * pad))  # (5, N, S, S): T at TEMPLATE_OFFSETS
+        _template_means(fine, n, spheres[:, :, r_lo - pad : r_hi - pad, c_lo - pad : c_hi - pad])
         return [spheres for _ in blurs]
-    spheres = np.zeros((5, len(w), sz, sz))  # (5, N, S', S'): T at the offsets of TEMPLATE_OFFSETS
-    _template_means(fine, n, sub, spheres[:, :, lo:hi, lo:hi])
+    spheres = np.zeros((5, n_win, sz, sz))  # (5, N, S', S'): T at the offsets of TEMPLATE_OFFSETS
+    _template_means(fine, n, spheres[:, :, r_lo:r_hi, c_lo:c_hi])
     inner = (Ellipsis, slice(pad, -pad), slice(pad, -pad))
     out = []
     for b in blurs:
@@ -721,8 +763,11 @@ def render_body(geom: ConeBeamGeometry, win: Windows, body=(), blurs=(0.0,), vie
     rows_n, cols_n = geom.det_shape
     pr = big.rows - (rows_n - 1) / 2.0  # (N, S') pixel rows from the detector centre
     pc = big.cols - (cols_n - 1) / 2.0
-    mats = [_pixel_mean_chords(shapes, geom, view, pr, pc) for _, shapes in body]
-    if others_mm is not None and len(others_mm):
+    n_others = 0 if others_mm is None else len(others_mm)
+    body_img = np.zeros((len(body) + (n_others > 0), n_win, sz, sz))  # (M, N, S', S')
+    for m, (_, shapes) in enumerate(body):
+        body_img[m] = _pixel_mean_chords(shapes, geom, view, pr, pc)
+    if n_others:
         src = geom.src[view]
         w = np.asarray(centres_mm, dtype=np.float64).reshape(-1, 3) - src  # (N, 3) source to centre
         o = np.asarray(others_mm, dtype=np.float64).reshape(-1, 3) - src  # (K, 3)
@@ -736,15 +781,13 @@ def render_body(geom: ConeBeamGeometry, win: Windows, body=(), blurs=(0.0,), vie
         gap = np.sqrt(np.maximum((o * o).sum(axis=1)[None, :] - along**2, 0.0))
         half = np.linalg.norm(corner - mid, axis=1)[:, None] * along
         near = (gap < radius_mm + 1.1 * half) & ~own
-        other = np.zeros((n_win, sz, sz))  # (N, S', S')
         win_i, sph_k = np.nonzero(near)
         if len(win_i):
             chords = _sphere_grid_chords(geom, np.asarray(others_mm, dtype=np.float64).reshape(-1, 3)[sph_k], radius_mm,
                                          pr[win_i], pc[win_i], view)  # (P, S', S') at the pixel centres
+            other = body_img[-1]  # (N, S', S')
             for p, i in enumerate(win_i):
                 other[i] += chords[p]
-        mats.append(other)
-    body_img = np.stack(mats) if mats else np.zeros((0, n_win, sz, sz))  # (M, N, S', S')
     inner = slice(pad, sz - pad)
     below, above = slice(pad - 1, sz - pad - 1), slice(pad + 1, sz - pad + 1)  # pad >= 1
     out = []

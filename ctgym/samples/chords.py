@@ -90,8 +90,7 @@ def ray_chords(shape, origin, directions) -> np.ndarray:
 
 
 def _vec(x) -> tuple[float, float, float]:
-    x = np.asarray(x, dtype=np.float64).reshape(3)
-    return float(x[0]), float(x[1]), float(x[2])
+    return tuple(np.asarray(x, dtype=np.float64).reshape(3).tolist())
 
 
 def _dot(a, b) -> float:
@@ -115,7 +114,7 @@ class _DetectorRays:
     """
 
     def __init__(self, d, u, v, rows, cols):
-        self.shape = np.broadcast_shapes(rows.shape, cols.shape)
+        self.shape = np.broadcast(rows, cols).shape
         self.comp = [(d[k] + rows * v[k]) + cols * u[k] for k in range(3)]  # r_x, r_y, r_z
         self._squares = [c * c for c in self.comp]
         self.rr = self._squares[0] + self._squares[1]
