@@ -20,7 +20,6 @@ Pixel coordinates are detector ``(row, col)``, pixel centres at integers.
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import cv2
@@ -477,10 +476,29 @@ def _weighted_lsq(design: np.ndarray, target: np.ndarray, weight: np.ndarray):
     return coef, res, gram * inv_sc[:, :, None] * inv_sc[:, None, :]
 
 
-def _sphere_grid_chords(geom: ConeBeamGeometry, centres_mm, radius_mm: float, a, b, view: int = 0) -> np.ndarray:
-    """Chords ``(P, A, B)`` of sphere ``p`` (``centres_mm`` ``(P, 3)``) along the rays through the
-    detector points at row coordinate ``a[p, i]`` and column coordinate ``b[p, j]`` (``a``
-    ``(P, A)``, ``b`` ``(P, B)``, pixels from the detector centre).
+def _fine_sphere_chords(geom: ConeBeamGeometry, centres_mm, radius_mm: float, rows, cols, n: int, view: int = 0,
+                        scale: float = 2.0):
+    """Chords ``(N, F_r, F_c)`` (times ``scale / 2``) of sphere ``i`` along window ``i``'s fine
+    grid of sub-rays.
+
+    ``rows``, ``cols``: ``(N, S_r)``, ``(N, S_c)`` consecutive pixel indices; the fine grid has
+    ``n`` sub-rays per pixel at offsets ``(k + 0.5) / n - 0.5`` and one more sub-ray before and
+    after, ``F = n S + 2`` (see :func:`_sphere_grid_chords`).
+    """
+    rows_n, cols_n = geom.det_shape
+    k_r = (np.arange(n * rows.shape[1] + 2) - 0.5) / n - 0.5  # (F_r,) fine offsets from the first pixel's centre
+    k_c = (np.arange(n * cols.shape[1] + 2) - 0.5) / n - 0.5
+    a = rows[:, :1] - (rows_n - 1) / 2.0 + k_r  # (N, F_r) row coordinate of each fine sample
+    b = cols[:, :1] - (cols_n - 1) / 2.0 + k_c  # (N, F_c)
+    return _sphere_grid_chords(geom, centres_mm, radius_mm, a, b, view, scale)
+
+
+def _sphere_grid_chords(geom: ConeBeamGeometry, centres_mm, radius_mm: float, a, b, view: int = 0,
+                        scale: float = 2.0) -> np.ndarray:
+    """Chords ``(P, A, B)`` (times ``scale / 2``: half-chords for 1) of sphere ``p``
+    (``centres_mm`` ``(P, 3)``) along the rays through the detector points at row coordinate
+    ``a[p, i]`` and column coordinate ``b[p, j]`` (``a`` ``(P, A)``, ``b`` ``(P, B)``, pixels from
+    the detector centre).
 
     The ray through detector point ``det + b u + a v`` runs along ``D + b u + a v`` (``D`` from
     the source to the detector centre), so the distance of the centre from it is computed from
@@ -500,23 +518,14 @@ def _sphere_grid_chords(geom: ConeBeamGeometry, centres_mm, radius_mm: float, a,
     chord = np.subtract(radius_mm**2, d2, out=ew)
     np.maximum(chord, 0.0, out=chord)
     np.sqrt(chord, out=chord)
-    chord *= 2.0
+    if scale != 1.0:
+        chord *= scale
     return chord
 
 
-def _fine_sphere_chords(geom: ConeBeamGeometry, centres_mm, radius_mm: float, rows, cols, n: int, view: int = 0):
-    """Chords ``(N, F_r, F_c)`` of sphere ``i`` along window ``i``'s fine grid of sub-rays.
-
-    ``rows``, ``cols``: ``(N, S_r)``, ``(N, S_c)`` consecutive pixel indices; the fine grid has
-    ``n`` sub-rays per pixel at offsets ``(k + 0.5) / n - 0.5`` and one more sub-ray before and
-    after, ``F = n S + 2`` (see :func:`_sphere_grid_chords`).
-    """
-    rows_n, cols_n = geom.det_shape
-    k_r = (np.arange(n * rows.shape[1] + 2) - 0.5) / n - 0.5  # (F_r,) fine offsets from the first pixel's centre
-    k_c = (np.arange(n * cols.shape[1] + 2) - 0.5) / n - 0.5
-    a = rows[:, :1] - (rows_n - 1) / 2.0 + k_r  # (N, F_r) row coordinate of each fine sample
-    b = cols[:, :1] - (cols_n - 1) / 2.0 + k_c  # (N, F_c)
-    return _sphere_grid_chords(geom, centres_mm, radius_mm, a, b, view)
+_SPARE_PX = 0.5 + 0.5 / TEMPLATE_SUBPIXELS
+"""How far from a pixel's centre the sub-rays of its shifted templates reach (the outermost
+sub-ray, 0.5 - 0.5 / n, plus one step :data:`_FD_STEP_PX`), pixels."""
 
 
 def _shadow_extent(geom: ConeBeamGeometry, centres_mm, radius_mm: float, view: int = 0):
@@ -553,7 +562,7 @@ def _shadow_extent(geom: ConeBeamGeometry, centres_mm, radius_mm: float, view: i
             disc = lin * lin - det2 * (other * other - other_sq * q0)
             if not disc >= 0:
                 return None
-            sq = math.sqrt(disc)
+            sq = disc**0.5
             lo.append((-lin + sq) / det2 + centre)  # det2 < 0: the lower root first
             hi.append((-lin - sq) / det2 + centre)
     return out
@@ -584,10 +593,11 @@ def _shifted(sums: np.ndarray, fine: np.ndarray, n: int, s: int, axis: int, step
     return out
 
 
-def _template_means(fine: np.ndarray, n: int, out: np.ndarray) -> None:
+def _template_means(fine: np.ndarray, n: int, out: np.ndarray, scale: float = 1.0) -> None:
     """The templates at :data:`TEMPLATE_OFFSETS` as pixel means of the fine grid ``(N, F_r, F_c)``
-    (``F = n s + 2``, one spare sample each side), written into ``out`` ``(5, N, s_r, s_c)``:
-    block sums along the rows at offsets 0, +1 and -1 fine samples, then along the columns."""
+    (``F = n s + 2``, one spare sample each side) times ``scale``, written into ``out``
+    ``(5, N, s_r, s_c)``: block sums along the rows at offsets 0, +1 and -1 fine samples, then
+    along the columns."""
     s_r, s_c = out.shape[-2:]
     rows0 = _block_sums(fine, n, s_r, -2, 1)  # (N, s_r, F_c)
     by_row = (rows0, _shifted(rows0, fine, n, s_r, -2, 1), _shifted(rows0, fine, n, s_r, -2, -1))
@@ -595,7 +605,7 @@ def _template_means(fine: np.ndarray, n: int, out: np.ndarray) -> None:
     out[0], out[1], out[2] = cols0
     out[3] = _shifted(cols0[0], by_row[0], n, s_c, -1, 1)
     out[4] = _shifted(cols0[0], by_row[0], n, s_c, -1, -1)
-    out /= n * n
+    out *= scale / (n * n)
 
 
 def window_rays(geom: ConeBeamGeometry, win: Windows, offsets_rc=TEMPLATE_OFFSETS, view: int = 0):
@@ -721,27 +731,29 @@ def render_spheres(geom: ConeBeamGeometry, centres_mm, radius_mm: float, win: Wi
     n, sz = TEMPLATE_SUBPIXELS, big.rows.shape[1]
     # Only the box around the shadows is rendered finely (the rest of a window is background,
     # exactly 0): the pixels whose sub-rays (or the spare sub-rays of the shifted templates,
-    # 0.625 px from their centre) can meet a shadow, within the windows (the padded ones only
-    # where a blur reaches in from the pad).
+    # up to _SPARE_PX from their centre) can meet a shadow, within the windows (the padded ones
+    # only where a blur reaches in from the pad).
     lo, hi = (0, sz) if max(blurs) > 0 else (pad, sz - pad)
     box = [lo, hi, lo, hi]  # rows, cols
     ext = _shadow_extent(geom, centres_mm, radius_mm, view) if len(big.rows) else None
     if ext is not None:
         first = (big.rows[:, 0].tolist(), big.cols[:, 0].tolist())
+        reach = _SPARE_PX + 1e-6  # and a hair for the extent's rounding
         for axis in (0, 1):
-            start = min(math.floor(e - f) for e, f in zip(ext[2 * axis], first[axis])) - 1
-            stop = max(math.ceil(e - f) for e, f in zip(ext[2 * axis + 1], first[axis])) + 2
+            start = min(-((f - e + reach) // 1) for e, f in zip(ext[2 * axis], first[axis]))  # ceil
+            stop = max((e - f + reach) // 1 for e, f in zip(ext[2 * axis + 1], first[axis])) + 1  # floor
             box[2 * axis] = min(max(lo, start), hi)
             box[2 * axis + 1] = max(min(hi, stop), box[2 * axis])
-    r_lo, r_hi, c_lo, c_hi = box
-    fine = _fine_sphere_chords(geom, centres_mm, radius_mm, big.rows[:, r_lo:r_hi], big.cols[:, c_lo:c_hi], n, view)  # (N, F_r, F_c)
-    n_win = len(big.rows)
+    r_lo, r_hi, c_lo, c_hi = (int(x) for x in box)
+    # half-chords: the factor 2 goes with the means' 1 / n^2 (powers of 2: the same numbers)
+    fine = _fine_sphere_chords(geom, centres_mm, radius_mm, big.rows[:, r_lo:r_hi], big.cols[:, c_lo:c_hi], n, view, 1.0)
+    n_win = len(big.rows)  # fine: (N, F_r, F_c)
     if max(blurs) <= 0:
         spheres = np.zeros((5, n_win, sz - 2 * pad, sz - 2 * pad))  # (5, N, S, S): T at TEMPLATE_OFFSETS
-        _template_means(fine, n, spheres[:, :, r_lo - pad : r_hi - pad, c_lo - pad : c_hi - pad])
+        _template_means(fine, n, spheres[:, :, r_lo - pad : r_hi - pad, c_lo - pad : c_hi - pad], 2.0)
         return [spheres for _ in blurs]
     spheres = np.zeros((5, n_win, sz, sz))  # (5, N, S', S'): T at the offsets of TEMPLATE_OFFSETS
-    _template_means(fine, n, spheres[:, :, r_lo:r_hi, c_lo:c_hi])
+    _template_means(fine, n, spheres[:, :, r_lo:r_hi, c_lo:c_hi], 2.0)
     inner = (Ellipsis, slice(pad, -pad), slice(pad, -pad))
     out = []
     for b in blurs:

@@ -256,15 +256,15 @@ def detector_chords(shapes, source, detector, u, v, rows, cols) -> np.ndarray:
         span = mm = None  # chords per unit of |r| (cylinders, boxes); chords in mm (spheres)
         for shape in shapes:
             name = type(shape).__name__
+            if not supports(shape):
+                raise TypeError(f"detector_chords supports Sphere, Cylinder and Box shapes, got {name}")
             w = tuple(a - b for a, b in zip(s, _vec(shape.centre_mm)))  # centre to source
-            if name in ("Cylinder", "Box"):
-                part = rays.cylinder(shape, w) if name == "Cylinder" else rays.box(shape, w)
-                span = part if span is None else np.add(span, part, out=span)
-            elif name == "Sphere":
+            if name == "Sphere":
                 part = rays.sphere(shape, w)
                 mm = part if mm is None else np.add(mm, part, out=mm)
             else:
-                raise TypeError(f"detector_chords supports Sphere, Cylinder and Box shapes, got {name}")
+                part = rays.cylinder(shape, w) if name == "Cylinder" else rays.box(shape, w)
+                span = part if span is None else np.add(span, part, out=span)
     if span is None:
         return np.zeros(rays.shape) if mm is None else mm
     span *= rays.norm
