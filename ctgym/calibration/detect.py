@@ -661,15 +661,6 @@ def _laplacian(img: np.ndarray) -> np.ndarray:
     return img - 0.25 * (pad[:, :-2, 1:-1] + pad[:, 2:, 1:-1] + pad[:, 1:-1, :-2] + pad[:, 1:-1, 2:])
 
 
-def _unit_rays(geom: ConeBeamGeometry, view: int, pr, pc) -> np.ndarray:
-    """Unit rays ``(..., 3)`` from the source through the detector points ``(pr, pc)`` (pixels
-    from the detector centre, arrays of one shape)."""
-    s, d0, u, v = geom.src[view], geom.det[view], geom.u[view], geom.v[view]
-    ray = (d0 - s) + np.asarray(pr)[..., None] * v + np.asarray(pc)[..., None] * u  # (..., 3)
-    ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
-    return ray
-
-
 def render_windows(
     geom: ConeBeamGeometry, centres_mm, radius_mm: float, win: Windows, body=(), blur_px=0.0, view: int = 0,
     others_mm=None,
@@ -780,24 +771,20 @@ def render_body(geom: ConeBeamGeometry, win: Windows, body=(), blurs=(0.0,), vie
     for m, (_, shapes) in enumerate(body):
         body_img[m] = _pixel_mean_chords(shapes, geom, view, pr, pc)
     if n_others:
-        src = geom.src[view]
-        w = np.asarray(centres_mm, dtype=np.float64).reshape(-1, 3) - src  # (N, 3) source to centre
-        o = np.asarray(others_mm, dtype=np.float64).reshape(-1, 3) - src  # (K, 3)
-        own = np.linalg.norm(o[None, :, :] - w[:, None, :], axis=2) < 1e-9  # (N, K)
-        # Only the neighbours whose shadow can reach a window: the distance of their centre
-        # from the window's central ray against the radius plus the window's half-diagonal
-        # (its corner ray's distance at that depth).
-        mid = _unit_rays(geom, view, pr[:, sz // 2], pc[:, sz // 2])  # (N, 3)
-        corner = _unit_rays(geom, view, pr[:, 0], pc[:, 0])
-        along = mid @ o.T  # (N, K)
-        gap = np.sqrt(np.maximum((o * o).sum(axis=1)[None, :] - along**2, 0.0))
-        half = np.linalg.norm(corner - mid, axis=1)[:, None] * along
-        near = (gap < radius_mm + 1.1 * half) & ~own
+        others = np.asarray(others_mm, dtype=np.float64).reshape(-1, 3)
+        own = np.abs(others[None, :, :] - np.asarray(centres_mm, dtype=np.float64).reshape(-1, 1, 3)).max(axis=2) < 1e-9
+        # Only the neighbours whose shadow reaches a window's pixel centres (its exact extent;
+        # all of them where the extent has no bound).
+        ext = _shadow_extent(geom, others, radius_mm, view)
+        near = ~own  # (N, K)
+        if ext is not None:
+            r_lo, r_hi, c_lo, c_hi = (np.asarray(e)[None, :] for e in ext)
+            near &= ((r_hi >= big.rows[:, :1]) & (r_lo <= big.rows[:, -1:]) & (c_hi >= big.cols[:, :1])
+                     & (c_lo <= big.cols[:, -1:]))
         win_i, sph_k = np.nonzero(near)
         if len(win_i):
-            chords = _sphere_grid_chords(geom, np.asarray(others_mm, dtype=np.float64).reshape(-1, 3)[sph_k], radius_mm,
-                                         pr[win_i], pc[win_i], view)  # (P, S', S') at the pixel centres
-            other = body_img[-1]  # (N, S', S')
+            chords = _sphere_grid_chords(geom, others[sph_k], radius_mm, pr[win_i], pc[win_i], view)  # (P, S', S')
+            other = body_img[-1]  # (N, S', S') at the pixel centres
             for p, i in enumerate(win_i):
                 other[i] += chords[p]
     inner = slice(pad, sz - pad)

@@ -97,6 +97,10 @@ def _dot(a, b) -> float:
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
+def _sub(a, b) -> tuple[float, float, float]:
+    return a[0] - b[0], a[1] - b[1], a[2] - b[2]
+
+
 def _across(x, axis) -> tuple[float, float, float]:
     """The component of ``x`` across the unit ``axis`` (3-tuples of floats)."""
     xa = _dot(x, axis)
@@ -107,8 +111,7 @@ class _DetectorRays:
     """The rays ``r = d + rows v + cols u`` from a source through detector points, unnormalised,
     as their three components (each one operation on the whole grid: a term in ``rows`` plus a
     term in ``cols``); dot products with vectors that have zero components skip those (the
-    holder's axis is ``z``). What several shapes share (coaxial cylinders: the holder's disc and
-    stem) is computed once. Callers hold ``np.errstate(divide="ignore", invalid="ignore")``.
+    holder's axis is ``z``). Callers hold ``np.errstate(divide="ignore", invalid="ignore")``.
 
     ``d``, ``u``, ``v``: 3-tuples of floats; ``rows``, ``cols``: float arrays.
     """
@@ -116,110 +119,105 @@ class _DetectorRays:
     def __init__(self, d, u, v, rows, cols):
         self.shape = np.broadcast(rows, cols).shape
         self.comp = [(d[k] + rows * v[k]) + cols * u[k] for k in range(3)]  # r_x, r_y, r_z
-        self._squares = [c * c for c in self.comp]
-        self.rr = self._squares[0] + self._squares[1]
-        self.rr += self._squares[2]  # |r|^2
+        self.squares = [c * c for c in self.comp]
+        self.rr = self.squares[0] + self.squares[1]
+        self.rr += self.squares[2]  # |r|^2
         self.norm = np.sqrt(self.rr)  # |r|, mm
-        self._memo: dict = {}
+        self.rr_max = float(self.rr.max(initial=0.0))
 
-    def _once(self, key, make):
-        if key not in self._memo:
-            self._memo[key] = make()
-        return self._memo[key]
-
-    def _combine(self, comp, x) -> np.ndarray:
-        """``sum_k x_k comp_k`` over the non-zero ``x_k`` (a new array)."""
+    def dot(self, x) -> np.ndarray:
+        """``r . x`` for a 3-tuple ``x``: a new array, or one of the components (not to be
+        written into) where ``x`` is a coordinate axis."""
+        if sorted(x) == [0.0, 0.0, 1.0]:
+            return self.comp[x.index(1.0)]
         out = None
-        for c, xk in zip(comp, x):
+        for c, xk in zip(self.comp, x):
             if xk != 0.0:
                 out = c * xk if out is None else np.add(out, c * xk, out=out)
         return np.zeros(self.shape) if out is None else out
 
-    def _tube(self, axis):
-        """Across ``axis``: the rays' components ``r_p``, ``|r_p|^2``, its inverse, and where a
-        ray runs along the axis (``None``: nowhere)."""
-        if all(ak == 0.0 or ak == 1.0 for ak in axis):  # a coordinate axis: r_p is r without it
-            r_p = [None if ak else c for c, ak in zip(self.comp, axis)]
-            squares = [sq for sq, ak in zip(self._squares, axis) if not ak]
+    def slab(self, axis, w_x: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Ray parameters ``(t_in, t_out)`` ``(C, ...)`` (per unit of ``r``) of ``C`` slabs
+        ``|w_x + t r . axis| <= half`` across one ``axis`` (``w_x``, ``half``: ``(C, 1, ...)``)."""
+        r_x = self.dot(axis)
+        inv = 1.0 / r_x
+        t0 = inv * (-half - w_x)  # (C, ...)
+        t1 = inv * (half - w_x)
+        lo = np.minimum(t0, t1)
+        hi = np.maximum(t0, t1, out=t1)
+        # A ray parallel to the slabs (as ray_chords: |e . axis| < 1e-15 for the unit ray): inside or not.
+        thr = 1e-15 * self.rr_max**0.5
+        if not (r_x.min(initial=np.inf) > thr or r_x.max(initial=-np.inf) < -thr):
+            parallel = np.abs(r_x) < 1e-15 * self.norm
+            inside = np.abs(w_x) <= half
+            lo = np.where(parallel, np.where(inside, -_INF, _INF), lo)
+            hi = np.where(parallel, np.where(inside, _INF, -_INF), hi)
+        return lo, hi
+
+    def tubes(self, axis, ws, shapes) -> np.ndarray:
+        """Summed chords per unit of ``r`` of coaxial cylinders ``shapes`` (one axis, one line
+        of centres; ``ws`` the source minus each one's centre, 3-tuples). Across the axis,
+        ``|w_p + t r_p|^2 = R^2`` is ``qa t^2 - 2 b t + qc = 0`` (``qa = |r_p|^2``,
+        ``b = -r_p . w_p``): the roots ``t_mid -+ sqrt(b^2 - qa qc) / qa``, ``t_mid = b / qa``."""
+        if sorted(axis) == [0.0, 0.0, 1.0]:  # a coordinate axis: r_p is r without it
+            r_p = [c for c, ak in zip(self.comp, axis) if not ak]
+            squares = [sq for sq, ak in zip(self.squares, axis) if not ak]
+            w_p = [wk for wk, ak in zip(ws[0], axis) if not ak]
             qa = squares[0] + squares[1]
         else:
-            r_a = self._combine(self.comp, axis)
+            r_a = self.dot(axis)
             r_p = [c - r_a * ak if ak != 0.0 else c for c, ak in zip(self.comp, axis)]
+            w_p = list(_across(ws[0], axis))
             qa = r_p[0] * r_p[0]
             qa += r_p[1] * r_p[1]
             qa += r_p[2] * r_p[2]
         inv = 1.0 / qa
-        along = qa <= 1e-15 * self.rr if qa.min(initial=np.inf) <= 1e-15 * self.rr.max(initial=0.0) else None
-        return r_p, qa, inv, along
-
-    def _slab_terms(self, axis):
-        """``1 / (r . axis)`` and where a ray is parallel to the slabs across ``axis`` (as
-        :func:`ray_chords`: ``|e . axis| < 1e-15`` for the unit ray; ``None``: nowhere)."""
-        r_x = self.comp[axis.index(1.0)] if sorted(axis) == [0.0, 0.0, 1.0] else self._combine(self.comp, axis)
-        thr = 1e-15 * self.norm.max(initial=0.0)
-        parallel = None
-        if not (r_x.min(initial=np.inf) > thr or r_x.max(initial=-np.inf) < -thr):
-            parallel = np.abs(r_x) < 1e-15 * self.norm
-        return 1.0 / r_x, parallel
-
-    def slab(self, axis, w_x: float, half: float) -> tuple[np.ndarray, np.ndarray]:
-        """Ray parameters ``(t_in, t_out)`` (per unit of ``r``) of ``|w_x + t r . axis| <= half``."""
-        inv, parallel = self._once(("slab", axis), lambda: self._slab_terms(axis))
-        t0 = inv * (-half - w_x)
-        t1 = inv * (half - w_x)
-        lo = np.minimum(t0, t1)
-        hi = np.maximum(t0, t1, out=t1)
-        if parallel is not None:
-            inside = abs(w_x) <= half
-            lo = np.where(parallel, -_INF if inside else _INF, lo)
-            hi = np.where(parallel, _INF if inside else -_INF, hi)
-        return lo, hi
-
-    def cylinder(self, shape, w) -> np.ndarray:
-        """Chord of a cylinder per unit of ``r`` (``w``: source minus its centre). Across the
-        axis, ``|w_p + t r_p|^2 = R^2`` is ``qa t^2 - 2 b t + qc = 0`` (``qa = |r_p|^2``,
-        ``b = -r_p . w_p``): the roots ``t_mid -+ sqrt(b^2 - qa qc) / qa``, ``t_mid = b / qa``."""
-        ax = tuple(shape.axis)
-        w_p = _across(w, ax)
-        r_p, qa, inv, along = self._once(("tube", ax), lambda: self._tube(ax))
-
-        def offset():
-            b = self._combine([c if c is not None else 0.0 for c in r_p], tuple(-x for x in w_p))
-            return b * b, b * inv
-
-        b2, t_mid = self._once(("offset", ax, w_p), offset)
-        qc = _dot(w_p, w_p) - shape.radius_mm**2
-        half = qa * qc
-        np.subtract(b2, half, out=half)
+        b = None  # -(r_p . w_p)
+        for c, wk in zip(r_p, w_p):
+            if wk != 0.0:
+                b = c * -wk if b is None else np.add(b, c * -wk, out=b)
+        b = np.zeros(self.shape) if b is None else b
+        t_mid = b * inv
+        b *= b
+        # Per cylinder, (C, 1, ...) against the grid's (...)
+        col = (-1,) + (1,) * len(self.shape)
+        qc = np.array([sum(wk * wk for wk in w_p) - sh.radius_mm**2 for sh in shapes]).reshape(col)
+        w_a = np.array([_dot(w, axis) for w in ws]).reshape(col)
+        half_len = np.array([sh.length_mm / 2.0 for sh in shapes]).reshape(col)
+        half = qa * qc  # (C, ...)
+        np.subtract(b, half, out=half)
         np.maximum(half, 0.0, out=half)  # a miss (negative discriminant): lo == hi, no chord
         np.sqrt(half, out=half)
         half *= inv
         lo = t_mid - half
         hi = np.add(t_mid, half, out=half)
-        if along is not None:
-            lo = np.where(along, -_INF if qc <= 0 else _INF, lo)
-            hi = np.where(along, _INF if qc <= 0 else -_INF, hi)
-        s_lo, s_hi = self.slab(ax, _dot(w, ax), shape.length_mm / 2.0)
+        if qa.min(initial=np.inf) <= 1e-15 * self.rr_max:  # rays along the axis: inside the tube or not
+            along = qa <= 1e-15 * self.rr
+            lo = np.where(along, np.where(qc <= 0, -_INF, _INF), lo)
+            hi = np.where(along, np.where(qc <= 0, _INF, -_INF), hi)
+        s_lo, s_hi = self.slab(axis, w_a, half_len)
         np.minimum(hi, s_hi, out=hi)
         np.maximum(lo, s_lo, out=lo)
         hi -= lo
-        return np.maximum(hi, 0.0, out=hi)
+        np.maximum(hi, 0.0, out=hi)
+        return hi[0] if len(hi) == 1 else hi.sum(axis=0)
 
     def box(self, shape, w) -> np.ndarray:
         """Chord of a box per unit of ``r``: the three slabs of its local axes."""
         r = np.eye(3) if shape.rotation is None else np.asarray(shape.rotation, dtype=np.float64)
         lo = hi = None
+        col = np.ones(1 + len(self.shape), dtype=int)
         for i in range(3):  # the local axes are the columns of r
             axis = _vec(r[:, i])
-            s_lo, s_hi = self.slab(axis, _dot(w, axis), shape.size_mm[i] / 2.0)
+            s_lo, s_hi = self.slab(axis, np.full(col, _dot(w, axis)), np.full(col, shape.size_mm[i] / 2.0))
             lo = s_lo if lo is None else np.maximum(lo, s_lo, out=lo)
             hi = s_hi if hi is None else np.minimum(hi, s_hi, out=hi)
         hi -= lo
-        return np.maximum(hi, 0.0, out=hi)
+        return np.maximum(hi, 0.0, out=hi)[0]
 
     def sphere(self, shape, w) -> np.ndarray:
         """Chord of a sphere, mm: ``2 sqrt(R^2 - d^2)`` at the distance ``d`` of its centre."""
-        r_w = self._combine(self.comp, w)
+        r_w = self.dot(w)
         d2 = r_w * r_w
         d2 /= self.rr
         np.subtract(_dot(w, w), d2, out=d2)
@@ -236,8 +234,9 @@ def detector_chords(shapes, source, detector, u, v, rows, cols) -> np.ndarray:
 
     The same chords as :func:`ray_chords` (to rounding), without building a ``(..., 3)`` ray:
     each component of a ray is a term in ``rows`` plus a term in ``cols``, so on a grid only a
-    few operations per shape run on the whole grid (see ``_DetectorRays``). Lay the grid out
-    with its longest axis last (e.g. sub-rays of ``P`` pixels as ``(n, 1, P)`` by ``(1, n, P)``).
+    few operations per shape run on the whole grid (see ``_DetectorRays``), and cylinders on one
+    axis (the holder's disc and stem) share them. Lay the grid out with its longest axis last
+    (e.g. sub-rays of ``P`` pixels as ``(n, 1, P)`` by ``(1, n, P)``).
 
     Args:
         shapes: a sequence of ``Sphere``, ``Cylinder`` or ``Box`` (see :func:`supports`).
@@ -250,25 +249,33 @@ def detector_chords(shapes, source, detector, u, v, rows, cols) -> np.ndarray:
         chord lengths, mm, of the shape ``rows`` and ``cols`` broadcast to (a new array).
     """
     s = _vec(source)
-    d = tuple(a - b for a, b in zip(_vec(detector), s))
+    d = _sub(_vec(detector), s)
+    spheres, boxes, tubes = [], [], {}
+    for shape in shapes:
+        if not supports(shape):
+            raise TypeError(f"detector_chords supports Sphere, Cylinder and Box shapes, got {type(shape).__name__}")
+        w = _sub(s, _vec(shape.centre_mm))  # centre to source
+        name = type(shape).__name__
+        if name == "Cylinder":
+            axis = tuple(shape.axis)
+            tubes.setdefault((axis, _across(w, axis)), []).append((shape, w))  # coaxial: one line of centres
+        else:
+            (spheres if name == "Sphere" else boxes).append((shape, w))
     with np.errstate(divide="ignore", invalid="ignore"):
         rays = _DetectorRays(d, _vec(u), _vec(v), np.asarray(rows, dtype=np.float64), np.asarray(cols, dtype=np.float64))
-        span = mm = None  # chords per unit of |r| (cylinders, boxes); chords in mm (spheres)
-        for shape in shapes:
-            name = type(shape).__name__
-            if not supports(shape):
-                raise TypeError(f"detector_chords supports Sphere, Cylinder and Box shapes, got {name}")
-            w = tuple(a - b for a, b in zip(s, _vec(shape.centre_mm)))  # centre to source
-            if name == "Sphere":
-                part = rays.sphere(shape, w)
-                mm = part if mm is None else np.add(mm, part, out=mm)
-            else:
-                part = rays.cylinder(shape, w) if name == "Cylinder" else rays.box(shape, w)
-                span = part if span is None else np.add(span, part, out=span)
-    if span is None:
-        return np.zeros(rays.shape) if mm is None else mm
-    span *= rays.norm
-    return span if mm is None else np.add(span, mm, out=span)
+        span = None  # chords per unit of |r| (cylinders, boxes)
+        for (axis, _), group in tubes.items():
+            part = rays.tubes(axis, [w for _, w in group], [shape for shape, _ in group])
+            span = part if span is None else np.add(span, part, out=span)
+        for shape, w in boxes:
+            part = rays.box(shape, w)
+            span = part if span is None else np.add(span, part, out=span)
+        if span is not None:
+            span *= rays.norm
+        for shape, w in spheres:  # chords in mm
+            part = rays.sphere(shape, w)
+            span = part if span is None else np.add(span, part, out=span)
+    return np.zeros(rays.shape) if span is None else span
 
 
 def holder_body(sample) -> tuple[tuple[str, tuple], ...]:
