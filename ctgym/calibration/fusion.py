@@ -37,10 +37,18 @@ def rotation_exp(w) -> np.ndarray:
 
 
 def project(cam: PinholeCamera, points_mm, rotation, translation_mm) -> np.ndarray:
-    """Detector ``(row, col)`` ``(N, 2)`` of sample-frame points for the pose ``(R, t)``."""
-    rvec, tvec = cam.pose_to_opencv(rotation, translation_mm)
-    pts, _ = cv2.projectPoints(np.ascontiguousarray(points_mm, dtype=np.float64), rvec, tvec, cam.matrix, None)
-    return cam.to_pixels(pts.reshape(-1, 2))
+    """Detector ``(row, col)`` ``(N, 2)`` of sample-frame points for the pose ``(R, t)``: OpenCV's
+    pinhole model (``cv2.projectPoints`` without distortion), in NumPy."""
+    return cam.to_pixels(_image_points(cam, points_mm, rotation, translation_mm)[0])
+
+
+def _image_points(cam: PinholeCamera, points_mm, rotation, translation_mm):
+    """OpenCV image points ``(N, 2)`` ``K (c_x / c_z, c_y / c_z)``, and the lab-frame ``R p``
+    ``(N, 3)`` and camera-frame ``c = Rc (R p + t - src)`` ``(N, 3)`` they come from."""
+    rp = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3) @ np.asarray(rotation, dtype=np.float64).T
+    c = (rp + np.asarray(translation_mm, dtype=np.float64).reshape(3) - cam.source_mm) @ cam.rotation.T
+    xy = (c[:, :2] / c[:, 2:3]) @ cam.matrix[:2, :2].T + cam.matrix[:2, 2]
+    return xy, rp, c
 
 
 def pose_jacobian(cam: PinholeCamera, points_mm, rotation, translation_mm) -> np.ndarray:
@@ -53,11 +61,9 @@ def _projection_and_jacobian(cam: PinholeCamera, points_mm, rotation, translatio
     """The projections ``(N, 2)`` (as :func:`project`) and their exact :func:`pose_jacobian`.
 
     A lab point ``X = R p + t`` moves by ``w x (R p) + d``; its camera coordinates
-    ``c = Rc (X - src)`` project to ``K (c_x / c_z, c_y / c_z, 1)``, OpenCV's model without
-    distortion.
+    ``c = Rc (X - src)`` project to ``K (c_x / c_z, c_y / c_z, 1)``.
     """
-    rp = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3) @ np.asarray(rotation, dtype=np.float64).T  # (N, 3)
-    c = (rp + np.asarray(translation_mm, dtype=np.float64).reshape(3) - cam.source_mm) @ cam.rotation.T  # (N, 3)
+    xy, rp, c = _image_points(cam, points_mm, rotation, translation_mm)
     n = len(rp)
     d_x = np.zeros((n, 3, 6))  # dX / d(w, d), lab frame: -[R p]x then the identity
     d_x[:, 0, 1], d_x[:, 0, 2] = rp[:, 2], -rp[:, 1]
@@ -66,10 +72,7 @@ def _projection_and_jacobian(cam: PinholeCamera, points_mm, rotation, translatio
     d_x[:, 0, 3] = d_x[:, 1, 4] = d_x[:, 2, 5] = 1.0
     d_c = cam.rotation @ d_x  # (N, 3, 6)
     z = c[:, 2:3]
-    ratio = c[:, :2] / z  # (N, 2)
-    k2 = cam.matrix[:2, :2]
-    xy = ratio @ k2.T + cam.matrix[:2, 2]  # (N, 2) OpenCV image points
-    d_xy = k2 @ ((d_c[:, :2] - ratio[:, :, None] * d_c[:, 2:3]) / z[:, :, None])  # (N, 2, 6)
+    d_xy = cam.matrix[:2, :2] @ ((d_c[:, :2] - (c[:, :2] / z)[:, :, None] * d_c[:, 2:3]) / z[:, :, None])  # (N, 2, 6)
     out = np.empty((n, 2, 6))  # (row, col) per point
     out[:, 0] = d_xy[:, 1]
     out[:, 1] = -d_xy[:, 0] if cam.flip_cols else d_xy[:, 0]

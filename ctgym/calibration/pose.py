@@ -260,6 +260,12 @@ def _judge(fit, used: np.ndarray, reasons: dict[int, str], shape_test: bool = Tr
 
 
 @lru_cache(maxsize=8)
+def _lab_geometry(scanner: ScannerSetup) -> ConeBeamGeometry:
+    """The scanner's raw-pixel view in the lab frame (the sample frame of the identity pose)."""
+    return scanner.geometry(np.eye(3), np.zeros(3), binning=1)
+
+
+@lru_cache(maxsize=8)
 def _holder_model(holder, physics: PhysicsConfig | None):
     """The holder's body (``holder_body``) and its response (``holder_response``; None without a
     spectrum); made once per holder and physics where the holder is hashable (a ``Holder`` is)."""
@@ -327,8 +333,8 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg, phys
     # Work where a shadow is about _WORK_RADIUS_PX across: the raw pixels of a small detector, the
     # raw image binned b x b for a fine one (a 67 px shadow holds little more position than a
     # 22 px one of 9 times the photons, and costs 9 times the pixels). Pixel figures below are working pixels; raw ones are scaled.
-    geom_raw = scanner.geometry(r_cmd, t_cmd, binning=1)
-    raw_axes = shadow_ellipses(geom_raw, centres, radius)[1]
+    # The shadows' sizes in the lab frame, where the view is fixed: the same conics, no new geometry.
+    raw_axes = shadow_ellipses(_lab_geometry(scanner), centres @ r_cmd.T + t_cmd, radius)[1]
     b = _working_binning(scanner, statistics.median(raw_axes[:, 0].tolist()))
     if b > 1:
         img = img.reshape(img.shape[0] // b, b, img.shape[1] // b, b).mean(axis=(1, 3))
