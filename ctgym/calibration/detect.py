@@ -475,14 +475,17 @@ def _weighted_lsq(design: np.ndarray, target: np.ndarray, weight: np.ndarray):
     rhs = xw.transpose(0, 2, 1) @ target[..., None]  # (N, Q, 1)
     # Columns scaled to unit weighted RMS (B^2 reaches 10^3 mm^2, the constant is 1): the Jacobi
     # scaling of the normal equations, the same as scaling the design's columns.
-    diag = np.einsum("nqq->nq", gram0)
-    sc = np.where(diag > 0, 1.0 / np.sqrt(np.where(diag > 0, diag, 1.0)), 0.0)  # (N, Q)
+    diag = gram0.reshape(_n, -1)[:, :: q + 1].copy()  # (N, Q) the diagonals
+    empty = ~(diag > 0)
+    diag[empty] = 1.0
+    sc = 1.0 / np.sqrt(diag)  # (N, Q)
+    sc[empty] = 0.0
     gram = gram0 * sc[:, :, None] * sc[:, None, :]
     # A whisker of ridge keeps a window with an empty column (no body, no shadow) solvable.
-    gram = gram + np.trace(gram, axis1=1, axis2=2)[:, None, None] * (1e-10 * np.eye(q))
+    gram.reshape(_n, -1)[:, :: q + 1] += 1e-10 * np.trace(gram, axis1=1, axis2=2)[:, None]
     coef = np.linalg.solve(gram, sc[..., None] * rhs)[..., 0] * sc  # (N, Q) in the columns' units
     res = target - (design @ coef[..., None])[..., 0]
-    inv_sc = np.where(sc > 0, 1.0 / np.where(sc > 0, sc, 1.0), 1.0)  # empty columns: a unit diagonal
+    inv_sc = np.sqrt(diag)  # 1 / sc; empty columns get a unit diagonal
     return coef, res, gram * inv_sc[:, :, None] * inv_sc[:, None, :]
 
 
