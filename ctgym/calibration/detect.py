@@ -636,10 +636,13 @@ def window_rays(geom: ConeBeamGeometry, win: Windows, offsets_rc=TEMPLATE_OFFSET
     return s, ray
 
 
-_RIM_TOL_MM = 0.01
+_RIM_TOL_MM = 0.05
 """A body pixel whose central path departs from the mean of its 4 neighbours' by more than this
-(mm) is near a rim or an edge: it is averaged over sub-rays; others take the central value (a
-smooth path's pixel mean differs from it by a curvature term the fit's background absorbs)."""
+(mm) is near a rim or an edge: it is averaged over sub-rays; others take the central value. For a
+smooth path that departure ``l`` is a quarter of its Laplacian, and the 2 x 2 sub-rays' mean
+differs from the central value by about ``l / 8``: under 0.006 mm of POM here (2e-4 of ``-log``,
+a smooth term the fit's free body coefficients absorb). A rim departs by millimetres. At 0.01
+mm the disc's gently curved chord was flagged over a third of the pixels, for nothing."""
 
 
 _BODY_SUBPIXELS = 2
