@@ -242,20 +242,21 @@ def _judge(fit, used: np.ndarray, reasons: dict[int, str], shape_test: bool = Tr
     misfit them by their misalignment, not by a hidden part)."""
     amp_ref = float(np.median(fit.amplitude))
     shape = np.sqrt(np.maximum(fit.misfit**2 - fit.noise**2, 0.0))
-    bad = ~np.all(np.isfinite(fit.shift_rc), axis=1)
-    for k, i in enumerate(used):
-        if bad[k]:
-            reasons[int(i)] = "no shadow in its window"
-        elif not (_AMPLITUDE_RANGE[0] * amp_ref <= fit.amplitude[k] <= _AMPLITUDE_RANGE[1] * amp_ref):
-            reasons[int(i)] = f"its shadow is {fit.amplitude[k] / amp_ref:.2f}x as dark as the others' (partly hidden)"
-            bad[k] = True
-        elif fit.kept[k] < _MIN_KEPT:
-            reasons[int(i)] = (f"only {fit.kept[k]:.0%} of its shadow fits a sphere on the holder body "
-                               "(partly hidden, or crossed by another structure)")
-            bad[k] = True
-        elif shape_test and shape[k] > _MAX_SHAPE_MISFIT:
-            reasons[int(i)] = f"its shadow does not have a sphere's shape (misfit {shape[k]:.2f}; partly hidden)"
-            bad[k] = True
+    missing = ~np.all(np.isfinite(fit.shift_rc), axis=1)
+    dim = ~((_AMPLITUDE_RANGE[0] * amp_ref <= fit.amplitude) & (fit.amplitude <= _AMPLITUDE_RANGE[1] * amp_ref))
+    cut = fit.kept < _MIN_KEPT
+    odd = (shape > _MAX_SHAPE_MISFIT) if shape_test else np.zeros(len(used), bool)
+    bad = missing | dim | cut | odd
+    for k in np.flatnonzero(bad):  # the first test a sphere fails gives its reason
+        if missing[k]:
+            reasons[int(used[k])] = "no shadow in its window"
+        elif dim[k]:
+            reasons[int(used[k])] = f"its shadow is {fit.amplitude[k] / amp_ref:.2f}x as dark as the others' (partly hidden)"
+        elif cut[k]:
+            reasons[int(used[k])] = (f"only {fit.kept[k]:.0%} of its shadow fits a sphere on the holder body "
+                                     "(partly hidden, or crossed by another structure)")
+        else:
+            reasons[int(used[k])] = f"its shadow does not have a sphere's shape (misfit {shape[k]:.2f}; partly hidden)"
     return bad
 
 
