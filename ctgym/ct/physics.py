@@ -253,18 +253,18 @@ class LineResponse:
     Args:
         materials: ``M`` material names.
         physics_cfg: the measurement model (spectrum and mode).
-        single: work in float32 (values good to about 3e-7, half the time; the calibration's
-            shadows, against pixel noise of 1e-2), else float64.
+        single: work in float32 (values good to about 3e-7, in under half the time: NumPy's
+            float32 exponential is vectorised; the calibration's shadows, against pixel noise of
+            1e-2), else float64.
     """
 
     def __init__(self, materials, physics_cfg: PhysicsConfig, single: bool = False):
         self.materials = tuple(materials)
         weights = detector_spectrum(physics_cfg).weights
         lit = weights > 0  # energies the detector sees at all (the filtered tube leaves some empty)
-        mu = attenuation_table(self.materials, physics_cfg)[:, lit]  # (M, E)
-        self._dtype = torch.float32 if single else torch.float64
-        self._log_w = torch.as_tensor(np.log(weights[lit]), dtype=self._dtype)  # (E,)
-        self._mu = torch.as_tensor(mu, dtype=self._dtype)
+        self._dtype = np.float32 if single else np.float64
+        self._log_w = np.log(weights[lit]).astype(self._dtype)  # (E,)
+        self._mu = np.ascontiguousarray(attenuation_table(self.materials, physics_cfg)[:, lit], dtype=self._dtype)  # (M, E)
 
     def __call__(self, lengths) -> tuple[np.ndarray, np.ndarray]:
         """``lengths`` ``(M, ...)`` mm -> ``(p (...), dp/dL (M, ...))``."""
@@ -272,16 +272,14 @@ class LineResponse:
         if ln.ndim < 1 or ln.shape[0] != len(self.materials):
             raise GeometryError(f"lengths must be (M, ...) with M = {len(self.materials)} materials "
                                 f"{self.materials}, got shape {ln.shape}")
-        # In torch (CPU): its vectorised exp is about twice NumPy's where the CPU lacks AVX-512,
-        # and the exponentials are most of the cost.
-        flat = torch.from_numpy(np.require(ln.reshape(len(self.materials), -1), requirements=["C", "W"]))
-        a = self._log_w[:, None] - self._mu.T @ flat.to(self._dtype)  # (E, P)
-        top = a.amax(dim=0)
-        e = torch.exp(a - top)
-        total = e.sum(dim=0)
-        value = -(top + torch.log(total))
+        flat = ln.reshape(len(self.materials), -1).astype(self._dtype)  # (M, P)
+        a = self._log_w[:, None] - self._mu.T @ flat  # (E, P)
+        top = a.max(axis=0)
+        e = np.exp(a - top)
+        total = e.sum(axis=0, dtype=np.float64)  # sums over the spectrum in double either way
+        value = -(top + np.log(total))
         grad = (self._mu @ e) / total  # (M, P)
-        return (value.double().numpy().reshape(ln.shape[1:]), grad.double().numpy().reshape(ln.shape))
+        return value.reshape(ln.shape[1:]), grad.reshape(ln.shape)
 
 
 def _bisect(f, lo: float, hi: float, iterations: int = 80) -> float:
