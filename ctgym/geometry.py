@@ -149,7 +149,7 @@ class ConeBeamGeometry:
         shp = tuple(int(s) for s in det_shape)
         if len(shp) != 2 or any(s <= 0 for s in shp):
             raise GeometryError(f"det_shape must be (rows, cols) positive integers, got {det_shape!r}")
-        if np.any(np.linalg.norm(arrays["u"], axis=1) == 0) or np.any(np.linalg.norm(arrays["v"], axis=1) == 0):
+        if not (arrays["u"].any(axis=1).all() and arrays["v"].any(axis=1).all()):  # a zero row: no pixel
             raise GeometryError("detector pixel vectors u and v must be non-zero")
         for n, a in arrays.items():
             object.__setattr__(self, n, a)
@@ -340,15 +340,9 @@ class ScannerSetup:
             raise GeometryError(f"rotation must be (V, 3, 3) and translation (V, 3), got {rot.shape}, {t.shape}")
         t = np.broadcast_to(t, (rot.shape[0], 3))
         src, det, u, v = self.lab_views(rot.shape[0], b)
-        rt = np.transpose(rot, (0, 2, 1))  # lab -> sample
-        # (V, 3): p_sample = R^T (p_lab - t); directions only rotate.
-        return ConeBeamGeometry(
-            src=np.einsum("vij,vj->vi", rt, src - t),
-            det=np.einsum("vij,vj->vi", rt, det - t),
-            u=np.einsum("vij,vj->vi", rt, u),
-            v=np.einsum("vij,vj->vi", rt, v),
-            det_shape=(self.det_rows // b, self.det_cols // b),
-        )
+        # (V, 4, 3): p_sample = R^T (p_lab - t), as row vectors p_lab R; directions only rotate.
+        local = np.stack([src - t, det - t, u, v], axis=1) @ rot
+        return ConeBeamGeometry(*(local[:, k] for k in range(4)), det_shape=(self.det_rows // b, self.det_cols // b))
 
 
 def _perpendicular(d: np.ndarray) -> np.ndarray:
