@@ -45,7 +45,6 @@ __all__ = [
     "render_spheres",
     "render_windows",
     "window_noise",
-    "window_rays",
 ]
 
 _DETECT_RADIUS_PX = 6.0
@@ -619,21 +618,6 @@ def _template_means(fine: np.ndarray, n: int, out: np.ndarray, scale: float = 1.
     out[3] = _shifted(cols0[0], by_row[0], n, s_c, -1, 1)
     out[4] = _shifted(cols0[0], by_row[0], n, s_c, -1, -1)
     out *= scale / (n * n)
-
-
-def window_rays(geom: ConeBeamGeometry, win: Windows, offsets_rc=TEMPLATE_OFFSETS, view: int = 0):
-    """Source ``(3,)`` and unit ray directions ``(K, N, S, S, 3)`` through the window pixels.
-
-    Pixel coordinates are shifted by each of ``offsets_rc`` ``(K, 2)`` ``(row, col)``.
-    """
-    rows, cols = geom.det_shape
-    s, d0, u, v = geom.src[view], geom.det[view], geom.u[view], geom.v[view]
-    off = np.asarray(offsets_rc, dtype=np.float64).reshape(-1, 2)
-    pr = win.rows[None] + off[:, 0, None, None] - (rows - 1) / 2.0  # (K, N, S)
-    pc = win.cols[None] + off[:, 1, None, None] - (cols - 1) / 2.0
-    ray = (d0 - s) + pr[..., :, None, None] * v + pc[..., None, :, None] * u  # (K, N, S, S, 3)
-    ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
-    return s, ray
 
 
 _RIM_TOL_MM = 0.05
