@@ -16,22 +16,22 @@ Conventions (see DESIGN.md):
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
 from ctgym.errors import GeometryError
 
 __all__ = [
-    "VolumeGeometry",
+    "BEAM_AXIS",
     "ConeBeamGeometry",
     "ScannerSetup",
-    "BEAM_AXIS",
-    "rotation_from_direction",
+    "VolumeGeometry",
     "direction_from_rotation",
-    "rotation_matrix",
     "rotation_angle_deg",
+    "rotation_from_direction",
+    "rotation_matrix",
 ]
 
 BEAM_AXIS = np.array([1.0, 0.0, 0.0])
@@ -73,7 +73,7 @@ class VolumeGeometry:
         return f"VolumeGeometry(shape={self.shape!r}, voxel_size={self.voxel_size!r})"
 
     @classmethod
-    def cube(cls, n: int, extent_mm: float) -> "VolumeGeometry":
+    def cube(cls, n: int, extent_mm: float) -> VolumeGeometry:
         """An ``n^3`` grid spanning ``extent_mm`` along each axis."""
         return cls((n, n, n), extent_mm / n)
 
@@ -96,7 +96,7 @@ class VolumeGeometry:
         n, d = self.shape[idx], self.voxel_size[idx]
         return (np.arange(n) - (n - 1) / 2.0) * d
 
-    def refined(self, factor: int) -> "VolumeGeometry":
+    def refined(self, factor: int) -> VolumeGeometry:
         """The same extent on a grid ``factor`` times finer along every axis."""
         if int(factor) != factor or factor < 1:
             raise GeometryError(f"refinement factor must be a positive integer, got {factor!r}")
@@ -180,14 +180,14 @@ class ConeBeamGeometry:
     def n_views(self) -> int:
         return self.src.shape[0]
 
-    def __getitem__(self, index) -> "ConeBeamGeometry":
+    def __getitem__(self, index) -> ConeBeamGeometry:
         """Select views by an int, slice, index array or boolean mask; always returns a geometry."""
         if isinstance(index, (int, np.integer)):
             index = [int(index)]
         return ConeBeamGeometry(self.src[index], self.det[index], self.u[index], self.v[index], self.det_shape)
 
     @staticmethod
-    def concatenate(geoms: Sequence["ConeBeamGeometry"]) -> "ConeBeamGeometry":
+    def concatenate(geoms: Sequence[ConeBeamGeometry]) -> ConeBeamGeometry:
         """Join the views of several geometries with the same detector shape."""
         if not geoms:
             raise GeometryError("cannot concatenate an empty list of geometries")
@@ -204,7 +204,7 @@ class ConeBeamGeometry:
         return np.concatenate([self.src, self.det, self.u, self.v], axis=1)
 
     @classmethod
-    def from_astra_vec(cls, vectors, det_shape: Sequence[int]) -> "ConeBeamGeometry":
+    def from_astra_vec(cls, vectors, det_shape: Sequence[int]) -> ConeBeamGeometry:
         vec = np.asarray(vectors, dtype=np.float64)
         if vec.ndim != 2 or vec.shape[1] != 12:
             raise GeometryError(f"ASTRA cone_vec rows must have shape (V, 12), got {vec.shape}")
@@ -221,7 +221,7 @@ class ConeBeamGeometry:
         pixel_mm: float,
         arc_rad: float = 2 * np.pi,
         tilt_rad: float = 0.0,
-    ) -> "ConeBeamGeometry":
+    ) -> ConeBeamGeometry:
         """A circular trajectory about the sample ``z`` axis, ``n_views`` equal steps over ``arc_rad``.
 
         ``tilt_rad`` tilts the orbit plane (rotation about the sample ``y`` axis), so the
