@@ -25,6 +25,11 @@ sphere:
   loop_nside: 19
   r_deg: 5.0
   s: 20.0
+calibration:
+  # Half a pixel at the resolution the calibration works at, as on the fast scale: it bins these
+  # raw pixels 3 x 3 (shadows of 67 px radius). Half a raw pixel refused 8 of 40 views
+  # (scripts/bench_calibration.py --config paper, CPU, coarse sample grid), this 2.
+  max_reprojection_px: 1.5
 acquisition:
   budget: 760
 env:

@@ -23,6 +23,12 @@ Usage::
 
 ``--pose-error-*`` set the robot's pose error, the calibration's prior and its matching gate.
 
+The paper's detector (2880 x 2880 raw pixels) on the CPU, the sample on a coarse grid (the spheres
+and the holder body are analytic in the simulation either way; about 9 s per simulated view)::
+
+    PYTHONPATH=$PWD python scripts/bench_calibration.py --config paper --trials 40 --no-recon \
+        --set device=cpu --set recon.final_shape=90 --set physics.supersample=1
+
 ``--bound`` adds the Cramér-Rao bound (``ctgym.calibration.bound.pose_bound``) of every view that
 calibrated, at its real pose, with the arm's prior when the calibration has one (image only with
 ``--no-prior``): ``--bound-draws`` draws per view from ``N(0, C_view)`` (a generator of its own,
