@@ -165,3 +165,21 @@ def test_blurred_body_images(scanner, holder):
     ref = gaussian_filter(reference_body(geom, holder, win, pad, others=False), blur, mode="nearest", truncate=3.0,
                           axes=(-2, -1))
     np.testing.assert_allclose(fast, with_derivatives(ref, pad), rtol=0, atol=TOL_MM)
+
+
+@pytest.mark.parametrize("pose", POSES)
+def test_shadow_extent_is_the_bounding_box_of_the_exact_shadow_ellipse(scanner, holder, pose):
+    """``_shadow_extent`` (scalar, for the renders' boxes) and ``shadow_ellipses`` (the conic) are
+    two derivations of the same tangent cone: the extent is the ellipse's centre plus and minus the
+    square roots of the diagonal of its inverse shape matrix."""
+    from ctgym.calibration.detect import _shadow_extent
+
+    geom, _ = setup(scanner, holder, pose, moved_mm=(0.4, -0.3, 0.2))
+    centre, _, q = shadow_ellipses(geom, holder.sphere_centres_mm, holder.sphere_radius_mm)
+    k = q[:, 2, 2] + np.einsum("ni,ni->n", q[:, :2, 2], centre)
+    half = np.sqrt(np.diagonal(np.linalg.inv(-q[:, :2, :2] / k[:, None, None]), axis1=1, axis2=2))  # (N, 2)
+    r_lo, r_hi, c_lo, c_hi = (np.asarray(e) for e in _shadow_extent(geom, holder.sphere_centres_mm, holder.sphere_radius_mm))
+    np.testing.assert_allclose(r_lo, centre[:, 0] - half[:, 0], atol=1e-7)
+    np.testing.assert_allclose(r_hi, centre[:, 0] + half[:, 0], atol=1e-7)
+    np.testing.assert_allclose(c_lo, centre[:, 1] - half[:, 1], atol=1e-7)
+    np.testing.assert_allclose(c_hi, centre[:, 1] + half[:, 1], atol=1e-7)
