@@ -3,7 +3,8 @@
 ``SphereConvExtractor`` treats the per-pixel channels of the observation as a signal on the
 sphere and applies graph convolutions over each pixel and its 8 HEALPix neighbours
 (``healpy.get_all_neighbours``; a missing neighbour, returned as -1 by healpy, is replaced by
-the pixel itself so it can never read the last pixel), then pools globally (mean and max over pixels) and concatenates the scalar inputs.
+the pixel itself so it can never read the last pixel), then pools globally (mean and max over
+pixels) and concatenates the scalar inputs.
 """
 
 from __future__ import annotations

@@ -16,14 +16,14 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-
-from agents.features import SphereConvExtractor
+from ctgym.agents.features import SphereConvExtractor
 
 __all__ = ["MaskedAgent", "make_env_fn", "make_vec_env", "train"]
 
 
-def make_env_fn(config="fast", sample="random", seed: int = 0, torch_threads: int | None = None,
-                **env_kwargs: Any) -> Callable[[], gym.Env]:
+def make_env_fn(
+    config="fast", sample="random", seed: int = 0, torch_threads: int | None = None, **env_kwargs: Any
+) -> Callable[[], gym.Env]:
     """A picklable factory of one ``ctgym/RoboticCT-v0`` (for ``SubprocVecEnv``).
 
     ``torch_threads``: set the torch CPU threads of the process that builds the env (a
@@ -45,8 +45,16 @@ def make_env_fn(config="fast", sample="random", seed: int = 0, torch_threads: in
     return _make
 
 
-def make_vec_env(n_envs: int = 1, *, subprocess: bool = False, config="fast", sample="random", seed: int = 0,
-                 torch_threads: int | None = None, **env_kwargs: Any):
+def make_vec_env(
+    n_envs: int = 1,
+    *,
+    subprocess: bool = False,
+    config="fast",
+    sample="random",
+    seed: int = 0,
+    torch_threads: int | None = None,
+    **env_kwargs: Any,
+):
     """``n_envs`` environments seeded ``seed, seed+1, ...`` in a Dummy- or SubprocVecEnv.
 
     Subprocess workers share the machine's cores: each gets ``torch_threads`` torch threads,
@@ -58,8 +66,10 @@ def make_vec_env(n_envs: int = 1, *, subprocess: bool = False, config="fast", sa
     if subprocess and torch_threads is None:
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
         torch_threads = max(1, cores // n_envs)
-    fns = [make_env_fn(config, sample, seed + i, torch_threads if subprocess else None, **env_kwargs)
-           for i in range(n_envs)]
+    fns = [
+        make_env_fn(config, sample, seed + i, torch_threads if subprocess else None, **env_kwargs)
+        for i in range(n_envs)
+    ]
     return SubprocVecEnv(fns, start_method="spawn") if subprocess else DummyVecEnv(fns)
 
 
@@ -91,8 +101,10 @@ def train(
         seed=seed,
         verbose=verbose,
         tensorboard_log=tensorboard_log,
-        policy_kwargs={"features_extractor_class": SphereConvExtractor,
-                       "features_extractor_kwargs": {"channels": channels}},
+        policy_kwargs={
+            "features_extractor_class": SphereConvExtractor,
+            "features_extractor_kwargs": {"channels": channels},
+        },
     )
     model.learn(total_timesteps=total_timesteps)
     if out is not None:
@@ -115,5 +127,6 @@ class MaskedAgent:
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = False):
         masks = np.asarray(observation["action_mask"]) > 0.5
-        return self.model.predict(observation, state=state, episode_start=episode_start,
-                                  deterministic=deterministic, action_masks=masks)
+        return self.model.predict(
+            observation, state=state, episode_start=episode_start, deterministic=deterministic, action_masks=masks
+        )

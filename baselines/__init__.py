@@ -7,12 +7,12 @@ deterministic) -> (action, state)`` and never returning a masked action.
 
 from __future__ import annotations
 
-from baselines.base import Policy, TourPolicy
-from baselines.circular import Circular
-from baselines.greedy import GreedyMinScore
-from baselines.inverse_power import InversePowerSampler
-from baselines.random_poses import RandomPoses
-from baselines.whole_sphere import WholeSphere
+from ctgym.baselines.base import Policy, TourPolicy
+from ctgym.baselines.circular import Circular
+from ctgym.baselines.greedy import GreedyMinScore
+from ctgym.baselines.inverse_power import InversePowerSampler
+from ctgym.baselines.random_poses import RandomPoses
+from ctgym.baselines.whole_sphere import WholeSphere
 
 __all__ = [
     "POLICIES",

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import healpy as hp
 import numpy as np
+from ctgym.baselines.base import TourPolicy, nearest_pixels, pixel_directions
 
-from baselines.base import TourPolicy, nearest_pixels, pixel_directions
 from ctgym.geometry import rotation_matrix
 
 __all__ = ["Circular"]

@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-
-from baselines.base import Policy, as_generator
+from ctgym.baselines.base import Policy, as_generator
 
 __all__ = ["GreedyMinScore"]
 

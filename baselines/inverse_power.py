@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import numpy as np
+from ctgym.baselines.base import Policy, as_generator
 
-from baselines.base import Policy, as_generator
 from ctgym.sphere import inverse_power_probabilities
 
 __all__ = ["InversePowerSampler"]

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import healpy as hp
 import numpy as np
-
-from baselines.base import TourPolicy, nearest_pixels
+from ctgym.baselines.base import TourPolicy, nearest_pixels
 
 __all__ = ["WholeSphere", "serpentine_rings"]
 

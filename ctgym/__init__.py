@@ -9,14 +9,14 @@ __version__ = "0.1.0"
 register_envs()
 
 __all__ = [
-    "CtGymError",
-    "ConfigError",
-    "SampleError",
-    "GeometryError",
     "CalibrationError",
-    "RobotError",
-    "VolumeGeometry",
     "ConeBeamGeometry",
+    "ConfigError",
+    "CtGymError",
+    "GeometryError",
+    "RobotError",
+    "SampleError",
     "ScannerSetup",
+    "VolumeGeometry",
     "__version__",
 ]

@@ -39,7 +39,7 @@ from ctgym.robot import RobotCell
 from ctgym.samples import Sample
 from ctgym.sphere import Outcome, ScoreMap
 
-__all__ = ["Acquired", "AcquisitionSession", "PoseRecord", "StepResult"]
+__all__ = ["Acquired", "AcquisitionSession", "FinalEvaluation", "PoseRecord", "StepResult"]
 
 
 @dataclass
@@ -70,6 +70,13 @@ class Acquired(NamedTuple):
     loop_geom: ConeBeamGeometry  # one view, calibrated (or commanded if calibration is off)
     final_geom: ConeBeamGeometry
     true_geom: ConeBeamGeometry  # one view at the real pose, scanner binning (for diagnostics)
+
+
+class FinalEvaluation(NamedTuple):
+    """The final reconstruction of an episode and its figures against the ground truth."""
+
+    volume: torch.Tensor  # (nz, ny, nx) 1/mm, on the final grid
+    metrics: dict  # name -> float, see ctgym.metrics
 
 
 class StepResult(NamedTuple):
@@ -143,8 +150,9 @@ class AcquisitionSession:
     def _attempt(self, direction: np.ndarray, phase: str, pixel: int, dense_pixel: int) -> PoseRecord:
         """Plan, move, image and calibrate one direction; append its record."""
         cfg = self.config
-        record = PoseRecord(phase, int(pixel), int(dense_pixel), tuple(float(x) for x in direction),
-                            Outcome.UNREACHABLE)
+        record = PoseRecord(
+            phase, int(pixel), int(dense_pixel), tuple(float(x) for x in direction), Outcome.UNREACHABLE
+        )
         self.records.append(record)
         solution = self.robot.solve(direction, q_start=self.q)
         if solution is None:
@@ -191,8 +199,15 @@ class AcquisitionSession:
         reprojection_px = None
         if cfg.calibration.enabled:
             try:
-                cal = calibrate(measurement.projections[0].cpu().numpy(), self.sample, self.scanner,
-                                solution.rotation, solution.translation_mm, cfg.calibration, physics=cfg.physics)
+                cal = calibrate(
+                    measurement.projections[0].cpu().numpy(),
+                    self.sample,
+                    self.scanner,
+                    solution.rotation,
+                    solution.translation_mm,
+                    cfg.calibration,
+                    physics=cfg.physics,
+                )
             except CalibrationError:
                 return None, None
             rot_used, t_used = cal.rotation, cal.translation_mm
@@ -223,7 +238,7 @@ class AcquisitionSession:
         sph = self.config.sphere
         directions = self.coarse.directions()  # (npix_coarse, 3)
         dense_pixels = ScoreMap(sph.loop_nside).pixel_of(directions)
-        for pix, (direction, dense_pix) in enumerate(zip(directions, dense_pixels)):
+        for pix, (direction, dense_pix) in enumerate(zip(directions, dense_pixels, strict=True)):
             rec = self._attempt(direction, "scout", pix, int(dense_pix))
             self.coarse.set_outcome(pix, rec.outcome)
             if progress is not None:
@@ -262,8 +277,16 @@ class AcquisitionSession:
         rc = self.config.recon
         if rc.method != "cg":
             images, weights, geom = self.pool.stack("loop")
-            self.volume = reconstruct(images, self.loop_vol, geom, iterations=iterations, method=rc.method,
-                                      tikhonov=rc.tikhonov, weights=weights if rc.weighted else None, x0=self.volume)
+            self.volume = reconstruct(
+                images,
+                self.loop_vol,
+                geom,
+                iterations=iterations,
+                method=rc.method,
+                tikhonov=rc.tikhonov,
+                weights=weights if rc.weighted else None,
+                x0=self.volume,
+            )
             return
         if self._recon is None:
             self._recon = IncrementalCG(self.loop_vol, self.device, tikhonov=rc.tikhonov)
@@ -274,8 +297,14 @@ class AcquisitionSession:
     def _rescore(self) -> None:
         """Segment the loop reconstruction and re-score every acquired pose in one projection."""
         sph = self.config.sphere
-        seg = segment(self.volume, self.sample, self.loop_vol, min_fraction=sph.segment_min_fraction,
-                      n_thresholds=sph.segment_thresholds, regions=self._regions())
+        seg = segment(
+            self.volume,
+            self.sample,
+            self.loop_vol,
+            min_fraction=sph.segment_min_fraction,
+            n_thresholds=sph.segment_thresholds,
+            regions=self._regions(),
+        )
         _, _, geom = self.pool.stack("loop")
         scores = l0_scores(seg.volume, self.loop_vol, geom)
         for rec in self.records:
@@ -318,9 +347,21 @@ class AcquisitionSession:
         images, weights, geom = self.pool.stack("final")
         rc = self.config.recon
         return reconstruct(
-            images, self.final_vol, geom, iterations=iterations or rc.iterations, method=rc.method,
-            tikhonov=rc.tikhonov, weights=weights if rc.weighted else None,
+            images,
+            self.final_vol,
+            geom,
+            iterations=iterations or rc.iterations,
+            method=rc.method,
+            tikhonov=rc.tikhonov,
+            weights=weights if rc.weighted else None,
         )
+
+    def evaluate_final(self, *, with_ssim: bool = True) -> FinalEvaluation:
+        """The final reconstruction of the pool and its quality figures on the final grid."""
+        volume = self.final_reconstruction()
+        truth = ground_truth_volume(self.sample, self.final_vol, self.config.physics)
+        metrics = reconstruction_quality(volume, truth, self.sample, self.final_vol, with_ssim=with_ssim)
+        return FinalEvaluation(volume, metrics)
 
 
 def _weights(m: Measurement) -> torch.Tensor:

@@ -9,6 +9,7 @@ the value and what is allowed. Angles are in degrees at this surface (``*_deg``)
 from __future__ import annotations
 
 import hashlib
+import importlib.resources
 import json
 import os
 from collections.abc import Mapping
@@ -101,17 +102,23 @@ class PhysicsConfig(_Section):
     mono_energy_kev: float = Field(45.0, gt=0, description="energy of the monochromatic mode, keV")
     window_be_mm: float = Field(0.5, ge=0, description="beryllium exit window of the tube, mm")
     antialias_mm: float = Field(
-        0.25, ge=0, description="sub-sample spacing for material fractions of the simulation grid, mm; 0: voxel centres only"
+        0.25,
+        ge=0,
+        description="sub-sample spacing for material fractions of the simulation grid, mm; 0: voxel centres only",
     )
 
 
 class RobotConfig(_Section):
     """Arm, solver and motion settings."""
 
-    isocentre_m: tuple[float, float, float] = Field((0.5, 0.0, 0.45), description="isocentre in the robot base frame, m")
+    isocentre_m: tuple[float, float, float] = Field(
+        (0.5, 0.0, 0.45), description="isocentre in the robot base frame, m"
+    )
     flange_to_sample_mm: float = Field(
-        253.4, gt=0, description="flange to sample origin along the flange z axis (hand 103.4 mm + the holder's "
-        "150 mm stem below the sample origin, ctgym.samples.GRIP_Z_MM)"
+        253.4,
+        gt=0,
+        description="flange to sample origin along the flange z axis (hand 103.4 mm + the holder's "
+        "150 mm stem below the sample origin, ctgym.samples.GRIP_Z_MM)",
     )
     n_rolls: int = Field(8, ge=1, le=72, description="rolls about the beam tried per direction")
     n_seeds: int = Field(3, ge=1, le=32, description="IK seeds per roll")
@@ -130,17 +137,23 @@ class CalibrationConfig(_Section):
     max_reprojection_px: float = Field(0.5, gt=0, description="reject a calibration above this RMS error")
     min_spheres: int = Field(4, ge=4, description="spheres needed for a pose")
     gate_mm: float = Field(
-        1.5, gt=0, description="matching gate: a blob farther than this (at the isocentre) from its predicted sphere is not it"
+        1.5,
+        gt=0,
+        description="matching gate: a blob farther than this (at the isocentre) from its predicted sphere is not it",
     )
     refine_iterations: int = Field(
         2, ge=0, le=20, description="re-render the shadow templates at the new pose and re-fit this many times"
     )
     blur_px: float | None = Field(
-        0.0, ge=0, description="the system's blur beyond the pixel area (Gaussian std, raw px) in the shadow "
-        "templates; None: estimated from each image (slower)"
+        0.0,
+        ge=0,
+        description="the system's blur beyond the pixel area (Gaussian std, raw px) in the shadow "
+        "templates; None: estimated from each image (slower)",
     )
     max_correction_deg: float = Field(2.0, gt=0, description="reject a calibrated rotation this far from the commanded")
-    max_correction_mm: float = Field(5.0, gt=0, description="reject a calibrated translation this far from the commanded")
+    max_correction_mm: float = Field(
+        5.0, gt=0, description="reject a calibrated translation this far from the commanded"
+    )
     model_error_px: float = Field(
         0.05, ge=0, description="systematic error of a sphere centre beyond its noise (raw px), in the fusion's weights"
     )
@@ -257,8 +270,11 @@ def _validate(data: Any, source: str) -> Config:
 
 
 def config_dir() -> Path:
-    """The folder of the built-in configs: ``$CTGYM_CONFIG_DIR``, else the checkout's ``configs/``."""
-    return Path(os.environ.get("CTGYM_CONFIG_DIR", Path(__file__).resolve().parents[1] / "configs"))
+    """The folder of the built-in configs: ``$CTGYM_CONFIG_DIR``, else the ``ctgym.configs`` package data."""
+    override = os.environ.get("CTGYM_CONFIG_DIR")
+    if override:
+        return Path(override)
+    return Path(str(importlib.resources.files("ctgym.configs")))
 
 
 def builtin_config_names() -> list[str]:
@@ -301,6 +317,7 @@ def load_config(config: str | Path | Config | None = "fast", overrides: Mapping[
 
 def config_hash(*parts: Any) -> str:
     """A short stable hash of config sections and other JSON-able parts, for cache keys."""
+
     def enc(p):
         return p.model_dump(mode="json") if isinstance(p, BaseModel) else p
 

@@ -8,12 +8,12 @@ internal invariants only.
 from __future__ import annotations
 
 __all__ = [
-    "CtGymError",
-    "ConfigError",
-    "SampleError",
-    "GeometryError",
     "CalibrationError",
+    "ConfigError",
+    "CtGymError",
+    "GeometryError",
     "RobotError",
+    "SampleError",
 ]
 
 

@@ -64,7 +64,7 @@ class VolumeGeometry:
 
     def __init__(self, shape: Sequence[int], voxel_size: float | Sequence[float]):
         shp = tuple(int(s) for s in shape)
-        if len(shp) != 3 or any(s <= 0 for s in shp) or any(s != v for s, v in zip(shp, shape)):
+        if len(shp) != 3 or any(s <= 0 for s in shp) or any(s != v for s, v in zip(shp, shape, strict=True)):
             raise GeometryError(f"shape must be three positive integers (nz, ny, nx), got {shape!r}")
         object.__setattr__(self, "shape", shp)
         object.__setattr__(self, "voxel_size", _as_triple(voxel_size, "voxel_size"))
@@ -80,7 +80,7 @@ class VolumeGeometry:
     @property
     def extent_mm(self) -> tuple[float, float, float]:
         """Edge lengths ``(z, y, x)`` in mm."""
-        return tuple(n * d for n, d in zip(self.shape, self.voxel_size))  # type: ignore[return-value]
+        return tuple(n * d for n, d in zip(self.shape, self.voxel_size, strict=True))  # type: ignore[return-value]
 
     @property
     def n_voxels(self) -> int:
@@ -229,8 +229,9 @@ class ConeBeamGeometry:
         """
         if n_views < 1:
             raise GeometryError(f"n_views must be >= 1, got {n_views}")
-        scanner = ScannerSetup(sod_mm=sod_mm, sdd_mm=sdd_mm, det_rows=det_shape[0], det_cols=det_shape[1],
-                               pixel_mm=pixel_mm)
+        scanner = ScannerSetup(
+            sod_mm=sod_mm, sdd_mm=sdd_mm, det_rows=det_shape[0], det_cols=det_shape[1], pixel_mm=pixel_mm
+        )
         angles = np.arange(n_views) * (arc_rad / n_views)
         ct, st = np.cos(tilt_rad), np.sin(tilt_rad)
         tilt = np.array([[ct, 0, st], [0, 1, 0], [-st, 0, ct]])

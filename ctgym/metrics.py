@@ -71,7 +71,7 @@ def reconstruction_quality(volume, truth, sample, vol_geom: VolumeGeometry, *, w
     if with_ssim:
         idx = np.argwhere(region)
         lo, hi = idx.min(0), idx.max(0) + 1
-        box = tuple(slice(a, b) for a, b in zip(lo, hi))
+        box = tuple(slice(a, b) for a, b in zip(lo, hi, strict=True))
         data_range = float(gt.max() - gt.min()) or 1.0
         out["ssim"] = float(structural_similarity(gt[box], vol[box], data_range=data_range))
     return out

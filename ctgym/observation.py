@@ -43,10 +43,12 @@ def observation_space(npix: int, with_recon: bool = False) -> spaces.Dict:
 def build_observation(session, budget: int, with_recon: bool = False) -> dict[str, np.ndarray]:
     """The observation of an ``AcquisitionSession`` after its scout scan."""
     obs = session.dense.observation()  # the per-pixel maps, float32 (npix,)
-    obs.update({
-        "budget_used": np.array([min(1.0, session.n_acquired / budget)], np.float32),
-        "time_used": np.array([min(MAX_HOURS, session.measurement_time_s / 3600.0)], np.float32),
-    })
+    obs.update(
+        {
+            "budget_used": np.array([min(1.0, session.n_acquired / budget)], np.float32),
+            "time_used": np.array([min(MAX_HOURS, session.measurement_time_s / 3600.0)], np.float32),
+        }
+    )
     if with_recon:
         obs["recon"] = _recon_summary(session.volume)
     return obs

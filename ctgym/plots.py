@@ -41,8 +41,10 @@ def _draw_map(ax, session, title: str) -> None:
     ax.axis("off")
     plt.colorbar(im, ax=ax, orientation="horizontal", fraction=0.05, pad=0.02, label="L0 absorption score")
     proj = hp.projector.MollweideProj(xsize=img.shape[1])
-    for outcome, style in ((Outcome.ACQUIRED, {"c": "red", "s": 6}),
-                           (Outcome.UNREACHABLE, {"c": "k", "s": 3, "marker": "x"})):
+    for outcome, style in (
+        (Outcome.ACQUIRED, {"c": "red", "s": 6}),
+        (Outcome.UNREACHABLE, {"c": "k", "s": 3, "marker": "x"}),
+    ):
         lon, lat = _directions_lonlat(dense, outcome)
         if lon.size:
             x, y = proj.ang2xy(lon, lat, lonlat=True)
@@ -73,7 +75,7 @@ def slices_figure(volume, path: Path, title: str = "") -> None:
     vol = volume.detach().cpu().numpy() if isinstance(volume, torch.Tensor) else np.asarray(volume)
     fig, axes = plt.subplots(1, 3, figsize=(10, 3.6))
     vmax = float(np.percentile(vol, 99.9)) or 1.0
-    for ax, (name, img) in zip(axes, _slices(vol).items()):
+    for ax, (name, img) in zip(axes, _slices(vol).items(), strict=True):
         ax.imshow(img, cmap="gray", vmin=0, vmax=vmax, origin="lower")
         ax.set_title(name, fontsize=9)
         ax.axis("off")
@@ -86,8 +88,9 @@ def episode_frame(session, robot_view: np.ndarray | None = None) -> np.ndarray:
     """``(H, W, 3)`` uint8: the score map with acquired poses beside a slice of the loop
     reconstruction, and ``robot_view`` ``(h, w, 3)`` uint8 (the cell, rendered) beside them if given."""
     ratios = [2, 1] + ([1.3] if robot_view is not None else [])
-    fig, axes = plt.subplots(1, len(ratios), figsize=(8 + 3.5 * (robot_view is not None), 3.2),
-                             gridspec_kw={"width_ratios": ratios})
+    fig, axes = plt.subplots(
+        1, len(ratios), figsize=(8 + 3.5 * (robot_view is not None), 3.2), gridspec_kw={"width_ratios": ratios}
+    )
     ax_map, ax_slice = axes[0], axes[1]
     _draw_map(ax_map, session, f"{session.n_acquired} images")
     if session.volume is not None:

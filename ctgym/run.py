@@ -55,10 +55,8 @@ def run_episode(
 
     Returns the report written to ``report.json``.
     """
-    from baselines import make_policy
-    from ctgym.ct.physics import ground_truth_volume
+    from ctgym.baselines import make_policy
     from ctgym.envs.robotic_ct_v0 import RoboticCTEnv
-    from ctgym.metrics import reconstruction_quality
     from ctgym.plots import slices_figure, trajectory_figure
 
     out_dir = Path(out_dir)
@@ -88,9 +86,7 @@ def run_episode(
         bar.close()
     loop_s = time.perf_counter() - t0
 
-    volume = session.final_reconstruction()
-    truth = ground_truth_volume(session.sample, session.final_vol, cfg.physics)
-    quality = reconstruction_quality(volume, truth, session.sample, session.final_vol, with_ssim=True)
+    volume, quality = session.evaluate_final(with_ssim=True)
     report = _report(session, cfg, policy, seed, quality, loop_s, time.perf_counter() - t0)
 
     out_dir.parent.mkdir(parents=True, exist_ok=True)
@@ -101,8 +97,13 @@ def run_episode(
         acquired = [a.final_geom for a in session.pool.items]
         np.save(tmp / "geometry.npy", np.concatenate([g.to_astra_vec() for g in acquired]))
         _write_joints(session, tmp / "joints.csv")
-        hp.write_map(str(tmp / "scores.fits"), np.where(np.isfinite(session.dense.scores), session.dense.scores,
-                                                        hp.UNSEEN), nest=False, overwrite=True, dtype=np.float64)
+        hp.write_map(
+            str(tmp / "scores.fits"),
+            np.where(np.isfinite(session.dense.scores), session.dense.scores, hp.UNSEEN),
+            nest=False,
+            overwrite=True,
+            dtype=np.float64,
+        )
         trajectory_figure(session, tmp / "trajectory.png")
         slices_figure(volume, tmp / "slices.png", title=f"{session.sample.name}, {policy}, {session.n_acquired} images")
         if out_dir.exists():
@@ -122,18 +123,20 @@ def run_episode(
 def _report(session, cfg, policy: str, seed: int, quality: dict, loop_s: float, total_s: float) -> dict:
     poses = []
     for r in session.records:
-        poses.append({
-            "phase": r.phase,
-            "pixel": r.pixel,
-            "dense_pixel": r.dense_pixel,
-            "direction": list(r.direction),
-            "outcome": Outcome(r.outcome).name.lower(),
-            "roll_deg": None if r.roll_rad is None else float(np.degrees(r.roll_rad)),
-            "score": r.score,
-            "move_s": r.move_s,
-            "exposure_s": r.exposure_s,
-            "reprojection_px": r.reprojection_px,
-        })
+        poses.append(
+            {
+                "phase": r.phase,
+                "pixel": r.pixel,
+                "dense_pixel": r.dense_pixel,
+                "direction": list(r.direction),
+                "outcome": Outcome(r.outcome).name.lower(),
+                "roll_deg": None if r.roll_rad is None else float(np.degrees(r.roll_rad)),
+                "score": r.score,
+                "move_s": r.move_s,
+                "exposure_s": r.exposure_s,
+                "reprojection_px": r.reprojection_px,
+            }
+        )
     counts = {o.name.lower(): sum(1 for r in session.records if r.outcome == o) for o in Outcome if o}
     return {
         "config": cfg.name,
@@ -160,5 +163,6 @@ def _write_joints(session, path: Path) -> None:
         writer.writerow(["pool_index", "phase", "pixel", "roll_deg"] + [f"q{i}" for i in range(1, 8)])
         for r in session.records:
             if r.pool_index is not None:
-                writer.writerow([r.pool_index, r.phase, r.pixel, f"{np.degrees(r.roll_rad):.6f}"]
-                                + [f"{q:.8f}" for q in r.q])
+                writer.writerow(
+                    [r.pool_index, r.phase, r.pixel, f"{np.degrees(r.roll_rad):.6f}"] + [f"{q:.8f}" for q in r.q]
+                )

@@ -73,16 +73,34 @@ def _reason_kinds(message: str) -> list[str]:
     return kinds
 
 
-def run(config="fast", trials=100, sample="paper-1", seed=0, recon=True, pose_error=None, prior=True, log=None,
-        overrides=None, bound=False, bound_draws=200, bound_parts="spheres"):
+def run(
+    config="fast",
+    trials=100,
+    sample="paper-1",
+    seed=0,
+    recon=True,
+    pose_error=None,
+    prior=True,
+    log=None,
+    overrides=None,
+    bound=False,
+    bound_draws=200,
+    bound_parts="spheres",
+):
     user = dict(overrides or {})
     overrides = dict(user)
     if pose_error is not None:
         deg, mm = pose_error
-        overrides.update({"robot.pose_error_deg": deg, "robot.pose_error_mm": mm,
-                          "calibration.prior_deg": deg, "calibration.prior_mm": mm,
-                          # the matching gate must hold the arm's error (4 sigma across the beam)
-                          "calibration.gate_mm": max(1.5, 4.0 * mm)})
+        overrides.update(
+            {
+                "robot.pose_error_deg": deg,
+                "robot.pose_error_mm": mm,
+                "calibration.prior_deg": deg,
+                "calibration.prior_mm": mm,
+                # the matching gate must hold the arm's error (4 sigma across the beam)
+                "calibration.gate_mm": max(1.5, 4.0 * mm),
+            }
+        )
     if not prior:
         overrides.update({"calibration.prior_deg": None, "calibration.prior_mm": None})
     cfg = load_config(config, overrides)
@@ -115,8 +133,15 @@ def run(config="fast", trials=100, sample="paper-1", seed=0, recon=True, pose_er
         cmd_tr.append(float(np.linalg.norm(sol.translation_mm - t_real)))
         t0 = time.perf_counter()
         try:
-            res = calibrate(meas.projections[0], smp, scanner, sol.rotation, sol.translation_mm, cfg.calibration,
-                            physics=cfg.physics)
+            res = calibrate(
+                meas.projections[0],
+                smp,
+                scanner,
+                sol.rotation,
+                sol.translation_mm,
+                cfg.calibration,
+                physics=cfg.physics,
+            )
         except CalibrationError as exc:
             t_cal.append(time.perf_counter() - t0)
             failures += 1
@@ -139,8 +164,14 @@ def run(config="fast", trials=100, sample="paper-1", seed=0, recon=True, pose_er
                 bound_err.append(pb.draw_errors(bound_rng, bound_draws))
             t_bound.append(time.perf_counter() - t0)
         if recon:
-            views.append((bin_measurement(meas, scanner.binning), res.geometry,
-                          scanner.geometry(sol.rotation, sol.translation_mm), scanner.geometry(r_real, t_real)))
+            views.append(
+                (
+                    bin_measurement(meas, scanner.binning),
+                    res.geometry,
+                    scanner.geometry(sol.rotation, sol.translation_mm),
+                    scanner.geometry(r_real, t_real),
+                )
+            )
         if log and len(t_sim) % 10 == 0:
             print(f"  {len(t_sim)}/{trials} views, {failures} failed", file=log, flush=True)
 
@@ -148,30 +179,49 @@ def run(config="fast", trials=100, sample="paper-1", seed=0, recon=True, pose_er
         return float(np.percentile(a, p)) if len(a) else float("nan")
 
     out = {
-        "config": str(config), "sample": sample, "trials": trials, "seed": seed,
-        "pose_error_deg": cfg.robot.pose_error_deg, "pose_error_mm": cfg.robot.pose_error_mm,
-        "prior": prior, "overrides": user,
-        "rotation_deg_median": q(rot_err, 50), "rotation_deg_p95": q(rot_err, 95),
-        "translation_mm_median": q(tr_err, 50), "translation_mm_p95": q(tr_err, 95),
-        "translation_across_beam_mm_median": q(across, 50), "translation_along_beam_mm_median": q(along, 50),
-        "commanded_rotation_deg_median": q(cmd_rot, 50), "commanded_rotation_deg_p95": q(cmd_rot, 95),
-        "commanded_translation_mm_median": q(cmd_tr, 50), "commanded_translation_mm_p95": q(cmd_tr, 95),
-        "failure_rate": failures / trials, "failure_reasons": dict(reasons.most_common()),
+        "config": str(config),
+        "sample": sample,
+        "trials": trials,
+        "seed": seed,
+        "pose_error_deg": cfg.robot.pose_error_deg,
+        "pose_error_mm": cfg.robot.pose_error_mm,
+        "prior": prior,
+        "overrides": user,
+        "rotation_deg_median": q(rot_err, 50),
+        "rotation_deg_p95": q(rot_err, 95),
+        "translation_mm_median": q(tr_err, 50),
+        "translation_mm_p95": q(tr_err, 95),
+        "translation_across_beam_mm_median": q(across, 50),
+        "translation_along_beam_mm_median": q(along, 50),
+        "commanded_rotation_deg_median": q(cmd_rot, 50),
+        "commanded_rotation_deg_p95": q(cmd_rot, 95),
+        "commanded_translation_mm_median": q(cmd_tr, 50),
+        "commanded_translation_mm_p95": q(cmd_tr, 95),
+        "failure_rate": failures / trials,
+        "failure_reasons": dict(reasons.most_common()),
         "unreachable_directions": unreachable,
         "spheres_used": dict(sorted(Counter(n_sph).items())),
-        "ms_per_image": 1e3 * float(np.median(t_cal)), "ms_per_image_mean": 1e3 * float(np.mean(t_cal)),
+        "ms_per_image": 1e3 * float(np.median(t_cal)),
+        "ms_per_image_mean": 1e3 * float(np.mean(t_cal)),
         "ms_per_simulation": 1e3 * float(np.median(t_sim)),
     }
     if bound:
-        pooled = [np.concatenate(a) for a in zip(*bound_err)] if bound_err else [np.array([])] * 4  # 4 error sizes
-        out.update({
-            "bound_rotation_deg_median": q(pooled[0], 50), "bound_translation_mm_median": q(pooled[1], 50),
-            "bound_translation_along_beam_mm_median": q(pooled[2], 50),
-            "bound_translation_across_beam_mm_median": q(pooled[3], 50),
-            "bound_views": len(bound_err), "bound_failures": bound_failures, "bound_draws_per_view": bound_draws,
-            "bound_parts": bound_parts, "bound_prior": bound_prior is not None,
-            "ms_per_bound": 1e3 * float(np.median(t_bound)) if t_bound else float("nan"),
-        })
+        # 4 error sizes
+        pooled = [np.concatenate(a) for a in zip(*bound_err, strict=True)] if bound_err else [np.array([])] * 4
+        out.update(
+            {
+                "bound_rotation_deg_median": q(pooled[0], 50),
+                "bound_translation_mm_median": q(pooled[1], 50),
+                "bound_translation_along_beam_mm_median": q(pooled[2], 50),
+                "bound_translation_across_beam_mm_median": q(pooled[3], 50),
+                "bound_views": len(bound_err),
+                "bound_failures": bound_failures,
+                "bound_draws_per_view": bound_draws,
+                "bound_parts": bound_parts,
+                "bound_prior": bound_prior is not None,
+                "ms_per_bound": 1e3 * float(np.median(t_bound)) if t_bound else float("nan"),
+            }
+        )
     if recon and views:
         vol = cfg.recon.final_geometry()
         proj = torch.cat([v[0].projections for v in views])  # (V, rows, cols)
@@ -180,8 +230,15 @@ def run(config="fast", trials=100, sample="paper-1", seed=0, recon=True, pose_er
         norm = float(torch.linalg.norm(truth))
         for name, k in (("calibrated", 1), ("commanded", 2), ("real", 3)):
             geom = ConeBeamGeometry.concatenate([v[k] for v in views])
-            x = reconstruct(proj, vol, geom, iterations=cfg.recon.iterations, method=cfg.recon.method,
-                            tikhonov=cfg.recon.tikhonov, weights=weights)
+            x = reconstruct(
+                proj,
+                vol,
+                geom,
+                iterations=cfg.recon.iterations,
+                method=cfg.recon.method,
+                tikhonov=cfg.recon.tikhonov,
+                weights=weights,
+            )
             out[f"recon_error_{name}"] = float(torch.linalg.norm(x - truth)) / norm
         out["recon_views"] = len(views)
         out["recon_grid"] = list(vol.shape)
@@ -202,61 +259,101 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     ap.add_argument("--bound", action="store_true", help="add the Cramer-Rao bound of each calibrated view")
     ap.add_argument("--bound-draws", type=int, default=200, help="draws per view from the bound's covariance")
-    ap.add_argument("--bound-parts", choices=("spheres", "holder"), default="spheres",
-                    help="what moves with the pose in the bound's model: the spheres, or the whole holder")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="config override (YAML value), e.g. physics.noise=false or physics.photons_per_pixel=2e5")
+    ap.add_argument(
+        "--bound-parts",
+        choices=("spheres", "holder"),
+        default="spheres",
+        help="what moves with the pose in the bound's model: the spheres, or the whole holder",
+    )
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config override (YAML value), e.g. physics.noise=false or physics.photons_per_pixel=2e5",
+    )
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     pose_error = None
     if args.pose_error_deg is not None or args.pose_error_mm is not None:
         base = load_config(args.config).robot
-        pose_error = (args.pose_error_deg if args.pose_error_deg is not None else base.pose_error_deg,
-                      args.pose_error_mm if args.pose_error_mm is not None else base.pose_error_mm)
+        pose_error = (
+            args.pose_error_deg if args.pose_error_deg is not None else base.pose_error_deg,
+            args.pose_error_mm if args.pose_error_mm is not None else base.pose_error_mm,
+        )
     overrides = {}
     for item in args.set:
         key, sep, value = item.partition("=")
         if not sep:
             ap.error(f"--set takes KEY=VALUE, got {item!r}")
         overrides[key.strip()] = yaml.safe_load(value)
-    out = run(args.config, args.trials, args.sample, args.seed, not args.no_recon, pose_error, not args.no_prior,
-              log=None if args.json else sys.stderr, overrides=overrides, bound=args.bound,
-              bound_draws=args.bound_draws, bound_parts=args.bound_parts)
+    out = run(
+        args.config,
+        args.trials,
+        args.sample,
+        args.seed,
+        not args.no_recon,
+        pose_error,
+        not args.no_prior,
+        log=None if args.json else sys.stderr,
+        overrides=overrides,
+        bound=args.bound,
+        bound_draws=args.bound_draws,
+        bound_parts=args.bound_parts,
+    )
     if args.json:
         print(json.dumps(out, indent=1))
         return 0
-    print(f"calibration on {out['sample']}, config {out['config']}, {out['trials']} reachable views "
-          f"(pose error {out['pose_error_deg']} deg, {out['pose_error_mm']} mm; prior {'on' if out['prior'] else 'off'})")
+    print(
+        f"calibration on {out['sample']}, config {out['config']}, {out['trials']} reachable views "
+        f"(pose error {out['pose_error_deg']} deg, {out['pose_error_mm']} mm; prior {'on' if out['prior'] else 'off'})"
+    )
     has_bound = "bound_rotation_deg_median" in out
 
     def bnd(key):
         return f"{out[key]:10.4f}" if has_bound else ""
 
     print(f"{'':28s}{'median':>10s}{'p95':>10s}" + (f"{'bound':>10s}" if has_bound else ""))
-    print(f"{'rotation, calibrated (deg)':28s}{out['rotation_deg_median']:10.4f}{out['rotation_deg_p95']:10.4f}"
-          + bnd("bound_rotation_deg_median"))
-    print(f"{'rotation, commanded (deg)':28s}{out['commanded_rotation_deg_median']:10.4f}"
-          f"{out['commanded_rotation_deg_p95']:10.4f}")
-    print(f"{'translation, calibrated (mm)':28s}{out['translation_mm_median']:10.4f}{out['translation_mm_p95']:10.4f}"
-          + bnd("bound_translation_mm_median"))
-    print(f"{'  across the beam (mm)':28s}{out['translation_across_beam_mm_median']:10.4f}"
-          + (f"{'':10s}" + bnd("bound_translation_across_beam_mm_median") if has_bound else ""))
-    print(f"{'  along the beam (mm)':28s}{out['translation_along_beam_mm_median']:10.4f}"
-          + (f"{'':10s}" + bnd("bound_translation_along_beam_mm_median") if has_bound else ""))
-    print(f"{'translation, commanded (mm)':28s}{out['commanded_translation_mm_median']:10.4f}"
-          f"{out['commanded_translation_mm_p95']:10.4f}")
+    print(
+        f"{'rotation, calibrated (deg)':28s}{out['rotation_deg_median']:10.4f}{out['rotation_deg_p95']:10.4f}"
+        + bnd("bound_rotation_deg_median")
+    )
+    print(
+        f"{'rotation, commanded (deg)':28s}{out['commanded_rotation_deg_median']:10.4f}"
+        f"{out['commanded_rotation_deg_p95']:10.4f}"
+    )
+    print(
+        f"{'translation, calibrated (mm)':28s}{out['translation_mm_median']:10.4f}{out['translation_mm_p95']:10.4f}"
+        + bnd("bound_translation_mm_median")
+    )
+    print(
+        f"{'  across the beam (mm)':28s}{out['translation_across_beam_mm_median']:10.4f}"
+        + (f"{'':10s}" + bnd("bound_translation_across_beam_mm_median") if has_bound else "")
+    )
+    print(
+        f"{'  along the beam (mm)':28s}{out['translation_along_beam_mm_median']:10.4f}"
+        + (f"{'':10s}" + bnd("bound_translation_along_beam_mm_median") if has_bound else "")
+    )
+    print(
+        f"{'translation, commanded (mm)':28s}{out['commanded_translation_mm_median']:10.4f}"
+        f"{out['commanded_translation_mm_p95']:10.4f}"
+    )
     print(f"failure rate {out['failure_rate']:.1%}; spheres used {out['spheres_used']}")
     for k, v in out["failure_reasons"].items():
         print(f"  {v:4d}  {k}")
     print(f"{out['ms_per_image']:.1f} ms per calibration (median), {out['ms_per_simulation']:.0f} ms per simulation")
     if has_bound:
-        print(f"bound ({out['bound_parts']}, prior {'on' if out['bound_prior'] else 'off'}): {out['bound_views']} "
-              f"calibrated views x {out['bound_draws_per_view']} draws pooled, {out['bound_failures']} singular; "
-              f"{out['ms_per_bound']:.0f} ms per bound (median, not in the calibration's time)")
+        print(
+            f"bound ({out['bound_parts']}, prior {'on' if out['bound_prior'] else 'off'}): {out['bound_views']} "
+            f"calibrated views x {out['bound_draws_per_view']} draws pooled, {out['bound_failures']} singular; "
+            f"{out['ms_per_bound']:.0f} ms per bound (median, not in the calibration's time)"
+        )
     if "recon_error_calibrated" in out:
-        print(f"reconstruction ({out['recon_views']} views, grid {out['recon_grid']}), relative L2 error: calibrated "
-              f"{out['recon_error_calibrated']:.5f}, commanded {out['recon_error_commanded']:.5f}, "
-              f"real {out['recon_error_real']:.5f}")
+        print(
+            f"reconstruction ({out['recon_views']} views, grid {out['recon_grid']}), relative L2 error: calibrated "
+            f"{out['recon_error_calibrated']:.5f}, commanded {out['recon_error_commanded']:.5f}, "
+            f"real {out['recon_error_real']:.5f}"
+        )
     return 0
 
 

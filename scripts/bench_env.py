@@ -56,12 +56,16 @@ def _single(config: str, sample: str, steps: int) -> dict:
     episode()  # warm the caches
     reset_s, steps_s, n = episode()
     env.close()
-    return {"steps_per_s": n / steps_s, "reset_s": reset_s, "episode_steps_per_s": n / (reset_s + steps_s),
-            "steps_timed": n}
+    return {
+        "steps_per_s": n / steps_s,
+        "reset_s": reset_s,
+        "episode_steps_per_s": n / (reset_s + steps_s),
+        "steps_timed": n,
+    }
 
 
 def _vectorised(config: str, sample: str, steps: int, n_envs: int) -> dict:
-    from agents.train import make_vec_env
+    from ctgym.agents.train import make_vec_env
 
     vec = make_vec_env(n_envs, subprocess=True, config=config, sample=sample, seed=0)
 
@@ -78,15 +82,15 @@ def _vectorised(config: str, sample: str, steps: int, n_envs: int) -> dict:
             _, _, dones, _ = vec.step(actions)
             n += n_envs
             if dones.any():
-                raise RuntimeError(f"an episode ended within {steps} steps (auto-reset in the timed loop): "
-                                   "lower --steps")
+                raise RuntimeError(
+                    f"an episode ended within {steps} steps (auto-reset in the timed loop): lower --steps"
+                )
         return t1 - t0, time.perf_counter() - t1, n
 
     episode()
     reset_s, steps_s, n = episode()
     vec.close()
-    return {"steps_per_s_vec": n / steps_s, "reset_s_vec": reset_s,
-            "episode_steps_per_s_vec": n / (reset_s + steps_s)}
+    return {"steps_per_s_vec": n / steps_s, "reset_s_vec": reset_s, "episode_steps_per_s_vec": n / (reset_s + steps_s)}
 
 
 def main() -> None:

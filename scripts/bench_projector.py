@@ -45,7 +45,8 @@ def spread_views(n_views: int, det: int, seed: int = 0) -> ConeBeamGeometry:
     z = 1 - 2 * k / n_views
     phi = np.pi * (1 + 5**0.5) * k
     dirs = np.stack([np.sqrt(1 - z**2) * np.cos(phi), np.sqrt(1 - z**2) * np.sin(phi), z], 1)
-    rots = np.stack([rotation_from_direction(d, r) for d, r in zip(dirs, rng.uniform(0, 2 * np.pi, n_views))])
+    rolls = rng.uniform(0, 2 * np.pi, n_views)
+    rots = np.stack([rotation_from_direction(d, r) for d, r in zip(dirs, rolls, strict=True)])
     pixel = FOV_MM * SDD_MM / SOD_MM / det
     return ScannerSetup(SOD_MM, SDD_MM, det, det, pixel).geometry(rots, np.zeros(3))
 
@@ -69,7 +70,11 @@ def blob_integrals(geom: ConeBeamGeometry) -> np.ndarray:
     """Analytic line integrals of the blobs (infinite lines; the blobs sit well inside), ``(V, rows, cols)``."""
     rows, cols = geom.det_shape
     cc, rr = np.meshgrid(np.arange(cols) - (cols - 1) / 2, np.arange(rows) - (rows - 1) / 2)
-    pix = geom.det[:, None, None] + cc[None, ..., None] * geom.u[:, None, None] + rr[None, ..., None] * geom.v[:, None, None]
+    pix = (
+        geom.det[:, None, None]
+        + cc[None, ..., None] * geom.u[:, None, None]
+        + rr[None, ..., None] * geom.v[:, None, None]
+    )
     d = pix - geom.src[:, None, None]
     d /= np.linalg.norm(d, axis=-1, keepdims=True)
     out = np.zeros(pix.shape[:-1])
@@ -88,7 +93,11 @@ class NaiveMarcher:
         self.vol_geom, self.geom, self.device = vol_geom, geom, torch.device(device)
         rows, cols = geom.det_shape
         cc, rr = np.meshgrid(np.arange(cols) - (cols - 1) / 2, np.arange(rows) - (rows - 1) / 2)
-        pix = geom.det[:, None, None] + cc[None, ..., None] * geom.u[:, None, None] + rr[None, ..., None] * geom.v[:, None, None]
+        pix = (
+            geom.det[:, None, None]
+            + cc[None, ..., None] * geom.u[:, None, None]
+            + rr[None, ..., None] * geom.v[:, None, None]
+        )
         src = np.broadcast_to(geom.src[:, None, None], pix.shape).reshape(-1, 3)
         d = pix.reshape(-1, 3) - src
         d /= np.linalg.norm(d, axis=1, keepdims=True)
@@ -100,6 +109,7 @@ class NaiveMarcher:
         tmax = np.maximum(tmax, tmin)
         self.h = step_voxels * min(vol_geom.voxel_size)
         self.n_steps = int(np.ceil((tmax - tmin).max() / self.h))
+
         def to(a):
             return torch.as_tensor(a, dtype=torch.float32, device=self.device)
 
@@ -138,14 +148,20 @@ class DiffctProjector:
 
         pu, pv = np.linalg.norm(geom.u, axis=1), np.linalg.norm(geom.v, axis=1)
         assert np.allclose(pu, pu[0]) and np.allclose(pv, pu[0]), "diffct here needs square, equal pixels"
+
         def to(a):
             return torch.tensor(a, dtype=torch.float32, device=device)
 
         traj = (to(geom.src), to(geom.det), to(geom.u / pu[:, None]), to(geom.v / pv[:, None]))
         rows, cols = geom.det_shape
         self.op = diffct.Projector(
-            traj, vol_geom.shape, (cols, rows), beam="cone", detector_spacing=float(pu[0]),
-            voxel_spacing=tuple(vol_geom.voxel_size), backend="torch",
+            traj,
+            vol_geom.shape,
+            (cols, rows),
+            beam="cone",
+            detector_spacing=float(pu[0]),
+            voxel_spacing=tuple(vol_geom.voxel_size),
+            backend="torch",
         )
 
     def forward(self, volume: torch.Tensor) -> torch.Tensor:
@@ -235,15 +251,26 @@ def run_paper_scale(device, repeats: int) -> dict:
     y = torch.ones((760, 288, 288), device=device)
     t_f = _best_time(op.forward, phantom, repeats, device)
     t_b = _best_time(op.adjoint, y, repeats, device)
-    out = {"volume": 288, "detector": 288, "views": 760, "setup_s": t_setup, "forward_s": t_f, "back_s": t_b,
-           "forward_rays_per_s": 760 * 288 * 288 / t_f, "back_rays_per_s": 760 * 288 * 288 / t_b}
+    out = {
+        "volume": 288,
+        "detector": 288,
+        "views": 760,
+        "setup_s": t_setup,
+        "forward_s": t_f,
+        "back_s": t_b,
+        "forward_rays_per_s": 760 * 288 * 288 / t_f,
+        "back_rays_per_s": 760 * 288 * 288 / t_b,
+    }
     if torch.device(device).type == "cuda":
         out["peak_gpu_mem_gb"] = torch.cuda.max_memory_allocated() / 2**30
     return out
 
 
 def _table(cases: list[dict]) -> str:
-    head = f"{'case':<22}{'method':<8}{'fwd rays/s':>12}{'back rays/s':>13}{'fwd x':>8}{'back x':>8}{'rel err':>10}{'adj mism':>10}"
+    head = (
+        f"{'case':<22}{'method':<8}{'fwd rays/s':>12}{'back rays/s':>13}"
+        f"{'fwd x':>8}{'back x':>8}{'rel err':>10}{'adj mism':>10}"
+    )
     lines = [head, "-" * len(head)]
     for c in cases:
         label = f"{c['volume']}^3 {c['detector']}^2 {c['views']}v"
@@ -298,7 +325,8 @@ def main(argv=None) -> int:
         print(_table(cases))
         if paper:
             print(
-                f"paper scale 288^3, 760 views 288x288: set-up {paper['setup_s']:.2f} s, forward {paper['forward_s']:.2f} s,"
+                f"paper scale 288^3, 760 views 288x288: set-up {paper['setup_s']:.2f} s, "
+                f"forward {paper['forward_s']:.2f} s,"
                 f" back {paper['back_s']:.2f} s, peak GPU memory {paper.get('peak_gpu_mem_gb', float('nan')):.1f} GB"
             )
     return 0

@@ -76,7 +76,9 @@ def test_same_seed_same_episode_and_cache_changes_nothing(robot, sample):
     c = _session(robot, sample, seed=3)  # no cache
     assert len(cache) > 0
     for other in (b, c):
-        assert [(r.pixel, r.outcome, r.score) for r in a.records] == [(r.pixel, r.outcome, r.score) for r in other.records]
+        assert [(r.pixel, r.outcome, r.score) for r in a.records] == [
+            (r.pixel, r.outcome, r.score) for r in other.records
+        ]
         assert torch.equal(a.volume, other.volume)
 
 

@@ -45,8 +45,15 @@ def test_run_writes_every_output_and_refuses_to_overwrite(tmp_path, capsys):
     out = tmp_path / "ep"
     assert main(["run", "--config", "tiny", "--sample", "paper-1", "--out", str(out), "--seed", "3", "--quiet"]) == 0
     names = {p.name for p in out.iterdir()}
-    assert {"report.json", "trajectory.png", "slices.png", "recon.npy", "geometry.npy", "joints.csv",
-            "scores.fits"} <= names
+    assert {
+        "report.json",
+        "trajectory.png",
+        "slices.png",
+        "recon.npy",
+        "geometry.npy",
+        "joints.csv",
+        "scores.fits",
+    } <= names
     report = json.loads((out / "report.json").read_text())
     n = report["totals"]["acquired"]
     assert n == np.load(out / "geometry.npy").shape[0] and np.load(out / "geometry.npy").shape[1] == 12

@@ -24,11 +24,14 @@ def _random_rotations(rng, n):
     q = rng.normal(size=(n, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     w, x, y, z = q.T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-    ], 1)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        1,
+    )
 
 
 @pytest.fixture
@@ -47,7 +50,11 @@ def geom(scanner):
 
 @pytest.mark.parametrize(
     "vg",
-    [VolumeGeometry((32, 32, 32), 3.125), VolumeGeometry((5, 7, 9), (0.1, 1.0 / 3.0, 2.5e-3)), VolumeGeometry.cube(48, 100.0)],
+    [
+        VolumeGeometry((32, 32, 32), 3.125),
+        VolumeGeometry((5, 7, 9), (0.1, 1.0 / 3.0, 2.5e-3)),
+        VolumeGeometry.cube(48, 100.0),
+    ],
 )
 def test_volume_geometry_repr_round_trips(vg):
     back = eval(repr(vg), NAMESPACE)
@@ -70,8 +77,15 @@ def test_volume_geometry_axes_are_centred_and_refine_keeps_the_extent():
 
 @pytest.mark.parametrize(
     "shape, voxel",
-    [((32, 32), 1.0), ((0, 4, 4), 1.0), ((4, 4, 4.5), 1.0), ((4, 4, 4), 0.0), ((4, 4, 4), (1.0, 1.0)),
-     ((4, 4, 4), float("nan")), ((4, 4, 4), (1.0, -1.0, 1.0))],
+    [
+        ((32, 32), 1.0),
+        ((0, 4, 4), 1.0),
+        ((4, 4, 4.5), 1.0),
+        ((4, 4, 4), 0.0),
+        ((4, 4, 4), (1.0, 1.0)),
+        ((4, 4, 4), float("nan")),
+        ((4, 4, 4), (1.0, -1.0, 1.0)),
+    ],
 )
 def test_volume_geometry_rejects_bad_input(shape, voxel):
     with pytest.raises(GeometryError):
@@ -153,8 +167,13 @@ def test_cone_beam_geometry_is_immutable(geom):
     ],
 )
 def test_cone_beam_geometry_rejects_bad_input(kwargs, match):
-    args = {"src": np.zeros((2, 3)), "det": np.ones((2, 3)), "u": np.eye(3)[[1, 1]], "v": np.eye(3)[[2, 2]],
-            "det_shape": (4, 5)}
+    args = {
+        "src": np.zeros((2, 3)),
+        "det": np.ones((2, 3)),
+        "u": np.eye(3)[[1, 1]],
+        "v": np.eye(3)[[2, 2]],
+        "det_shape": (4, 5),
+    }
     args.update(kwargs)
     with pytest.raises(GeometryError, match=match):
         ConeBeamGeometry(**args)
@@ -239,8 +258,9 @@ def test_circular_orbit():
     np.testing.assert_allclose(g.src[:, 2], 0.0, atol=1e-9)
     angles = np.unwrap(np.arctan2(g.src[:, 1], g.src[:, 0]))
     np.testing.assert_allclose(np.diff(angles), 2 * np.pi / 12)
-    tilted = ConeBeamGeometry.circular(n_views=12, sod_mm=300.0, sdd_mm=1200.0, det_shape=(16, 16), pixel_mm=2.0,
-                                       tilt_rad=0.3)
+    tilted = ConeBeamGeometry.circular(
+        n_views=12, sod_mm=300.0, sdd_mm=1200.0, det_shape=(16, 16), pixel_mm=2.0, tilt_rad=0.3
+    )
     normal = np.cross(tilted.src[0], tilted.src[3])
     normal /= np.linalg.norm(normal)
     assert np.degrees(np.arccos(abs(normal[2]))) == pytest.approx(np.degrees(0.3))

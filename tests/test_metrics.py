@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from ctgym.ct.physics import ground_truth_volume
 from ctgym.config import load_config
+from ctgym.ct.physics import ground_truth_volume
 from ctgym.geometry import VolumeGeometry
 from ctgym.metrics import profile_sharpness, quality_masks, reconstruction_quality
 from ctgym.samples import get_sample

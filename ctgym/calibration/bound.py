@@ -198,12 +198,17 @@ class _Model:
         self.centres = np.asarray(sample.sphere_centres_mm, dtype=np.float64).reshape(-1, 3)
 
         def is_sphere(shape) -> bool:
-            return isinstance(shape, Sphere) and len(self.centres) > 0 and float(
-                np.min(np.linalg.norm(self.centres - np.asarray(shape.centre_mm), axis=1))) < 1e-9
+            return (
+                isinstance(shape, Sphere)
+                and len(self.centres) > 0
+                and float(np.min(np.linalg.norm(self.centres - np.asarray(shape.centre_mm), axis=1))) < 1e-9
+            )
 
         self.moving = tuple(p for p in exact if parts == "holder" or is_sphere(p[0]))
         if not any(is_sphere(p[0]) for p in self.moving):
-            raise GeometryError(f"sample {sample.name!r} has no exactly rendered calibration sphere to bound the pose by")
+            raise GeometryError(
+                f"sample {sample.name!r} has no exactly rendered calibration sphere to bound the pose by"
+            )
         still = tuple(p for p in exact if p not in self.moving)
         # The background, composed as simulate composes it: voxelised paths, the stem below the
         # grid, the exact parts that do not move.
@@ -211,11 +216,15 @@ class _Model:
         names, fixed = material_paths(rest, grid, geom, config.physics, "cpu")
         names, fixed = _add_paths(names, fixed, _outside_grid_paths(rest, grid, geom))
         names, fixed = _add_paths(names, fixed, analytic_paths(still, geom))
-        new = [m for m in dict.fromkeys(m for _, mat, host in self.moving for m in (mat, host))
-               if m is not None and m != "air" and m not in names]
+        new = [
+            m
+            for m in dict.fromkeys(m for _, mat, host in self.moving for m in (mat, host))
+            if m is not None and m != "air" and m not in names
+        ]
         self.names = tuple(names) + tuple(new)
-        self.fixed = torch.cat([fixed[:, 0].to(torch.float64),
-                                torch.zeros((len(new), *geom.det_shape), dtype=torch.float64)])  # (M, rows, cols)
+        self.fixed = torch.cat(
+            [fixed[:, 0].to(torch.float64), torch.zeros((len(new), *geom.det_shape), dtype=torch.float64)]
+        )  # (M, rows, cols)
         self.n0 = _photons_for(geom, config)
 
     def geometry(self, theta: np.ndarray):

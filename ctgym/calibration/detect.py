@@ -107,8 +107,11 @@ def detect_blobs(
     query = query - origin
     rows, cols = img.shape
     if factor > 1:
-        img = cv2.resize(img[: rows - rows % factor, : cols - cols % factor], (cols // factor, rows // factor),
-                         interpolation=cv2.INTER_AREA)
+        img = cv2.resize(
+            img[: rows - rows % factor, : cols - cols % factor],
+            (cols // factor, rows // factor),
+            interpolation=cv2.INTER_AREA,
+        )
     a = shadow_radius_px / factor  # shadow radius at the working scale
     response = blob_response(img, a)  # (h, w)
 
@@ -246,7 +249,7 @@ def make_windows(centres_rc, radius_px, others_rc=None, others_px=None) -> Windo
         o_px = np.broadcast_to(np.asarray(others_px, dtype=np.float64), (len(o),))
         gap = np.linalg.norm(c[:, None, :] - o[None, :, :], axis=2)  # (N, K)
         reach = (gap > 1e-6) & (gap < radius_px[:, None] + o_px[None, :] + 1.0)  # a neighbour, not itself
-        for i, k in zip(*np.nonzero(reach)):
+        for i, k in zip(*np.nonzero(reach), strict=True):
             mask[i] &= np.hypot(rows[i][:, None] - o[k, 0], cols[i][None, :] - o[k, 1]) >= o_px[k]
     return Windows(c, rows, cols, mask, dr, dc)
 
@@ -290,7 +293,9 @@ _FD_STEP_PX = 1.0 / TEMPLATE_SUBPIXELS
 """Step of the central differences of the template, pixels: one sub-ray, so the shifted
 templates are block means of the same fine grid."""
 
-TEMPLATE_OFFSETS = np.array([[0.0, 0.0], [_FD_STEP_PX, 0.0], [-_FD_STEP_PX, 0.0], [0.0, _FD_STEP_PX], [0.0, -_FD_STEP_PX]])
+TEMPLATE_OFFSETS = np.array(
+    [[0.0, 0.0], [_FD_STEP_PX, 0.0], [-_FD_STEP_PX, 0.0], [0.0, _FD_STEP_PX], [0.0, -_FD_STEP_PX]]
+)
 """``(5, 2)`` pixel-coordinate offsets ``(row, col)`` at which :func:`fit_shadows` wants ``T``."""
 
 
@@ -328,7 +333,12 @@ _REJECT_FLOOR = 0.02
 
 
 def fit_shadows(
-    values: np.ndarray, templates: np.ndarray, win: Windows, body=None, slack_px: float = 0.0, passes: int = 2,
+    values: np.ndarray,
+    templates: np.ndarray,
+    win: Windows,
+    body=None,
+    slack_px: float = 0.0,
+    passes: int = 2,
     shadow=None,
 ) -> ShadowFit:
     """Fit ``values ~ background + a T + a dr dT/dr + a dc dT/dc`` in each window.
@@ -346,7 +356,8 @@ def fit_shadows(
     hardening. The shadow is ``T (a + b B + c T)`` (beam hardening to second order: the sphere's
     contrast drops behind more body). A first pass finds ``a, b, c``; the second fits the shift
     with the columns ``(a + b B + 2 c T) dT/dr`` and ``... dT/dc``, the derivative of that shadow,
-    whose coefficients are the shift in pixels. Pixels are weighted as the ``-log`` of Poisson counts (``exp(-value)``), and pixels
+    whose coefficients are the shift in pixels. Pixels are weighted as the ``-log`` of Poisson
+    counts (``exp(-value)``), and pixels
     the model cannot explain (residual beyond ``_REJECT_SIGMAS`` noise sigmas or ``_REJECT_FLOOR``
     of the shadow's peak: the edge of an unknown sample or absorber) are left out, three times.
 
@@ -391,7 +402,9 @@ def fit_shadows(
     target = values.reshape(n, -1)
     mask0 = win.mask.reshape(n, -1)
     inside0 = (t.reshape(n, -1) > 0) & mask0
-    flat = lambda cols: np.stack(cols, axis=-1).reshape(n, target.shape[1], len(cols))
+
+    def flat(cols):
+        return np.stack(cols, axis=-1).reshape(n, target.shape[1], len(cols))
 
     if shadow is not None:
         # The exact shadow a G and its exact derivative a dG/dT dT: one fit, whose shift
@@ -424,7 +437,9 @@ def fit_shadows(
     noise = window_noise(res.reshape(values.shape), win.mask)  # (N,)
     fitted = target - res
     weight = np.exp(-np.clip(fitted - fitted.max(axis=1, keepdims=True), -30.0, 0.0))
-    weight /= np.maximum((weight * mask0).sum(axis=1, keepdims=True) / np.maximum(mask0.sum(axis=1, keepdims=True), 1), 1e-300)
+    weight /= np.maximum(
+        (weight * mask0).sum(axis=1, keepdims=True) / np.maximum(mask0.sum(axis=1, keepdims=True), 1), 1e-300
+    )
     peak = np.abs(shadow).reshape(n, -1).max(axis=1)
     grad = (np.abs(slope) * np.hypot(t_r, t_c)).reshape(n, -1)
     keep = mask0
@@ -488,8 +503,9 @@ def _weighted_lsq(design: np.ndarray, target: np.ndarray, weight: np.ndarray):
     return coef, res, gram * inv_sc[:, :, None] * inv_sc[:, None, :]
 
 
-def _fine_sphere_chords(geom: ConeBeamGeometry, centres_mm, radius_mm: float, rows, cols, n: int, view: int = 0,
-                        scale: float = 2.0):
+def _fine_sphere_chords(
+    geom: ConeBeamGeometry, centres_mm, radius_mm: float, rows, cols, n: int, view: int = 0, scale: float = 2.0
+):
     """Chords ``(N, F_r, F_c)`` (times ``scale / 2``) of sphere ``i`` along window ``i``'s fine
     grid of sub-rays.
 
@@ -505,8 +521,9 @@ def _fine_sphere_chords(geom: ConeBeamGeometry, centres_mm, radius_mm: float, ro
     return _sphere_grid_chords(geom, centres_mm, radius_mm, a, b, view, scale)
 
 
-def _sphere_grid_chords(geom: ConeBeamGeometry, centres_mm, radius_mm: float, a, b, view: int = 0,
-                        scale: float = 2.0) -> np.ndarray:
+def _sphere_grid_chords(
+    geom: ConeBeamGeometry, centres_mm, radius_mm: float, a, b, view: int = 0, scale: float = 2.0
+) -> np.ndarray:
     """Chords ``(P, A, B)`` (times ``scale / 2``: half-chords for 1) of sphere ``p``
     (``centres_mm`` ``(P, 3)``) along the rays through the detector points at row coordinate
     ``a[p, i]`` and column coordinate ``b[p, j]`` (``a`` ``(P, A)``, ``b`` ``(P, B)``, pixels from
@@ -553,7 +570,10 @@ def _shadow_extent(geom: ConeBeamGeometry, centres_mm, radius_mm: float, view: i
     """
     s = geom.src[view]
     dd, u, v = (x.tolist() for x in (geom.det[view] - s, geom.u[view], geom.v[view]))
-    dot = lambda x, y: x[0] * y[0] + x[1] * y[1] + x[2] * y[2]
+
+    def dot(x, y):
+        return x[0] * y[0] + x[1] * y[1] + x[2] * y[2]
+
     uu, vv, uv, du, dv, d2 = dot(u, u), dot(v, v), dot(u, v), dot(dd, u), dot(dd, v), dot(dd, dd)
     normal = (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])  # u x v
     d_n = dot(dd, normal)
@@ -569,7 +589,10 @@ def _shadow_extent(geom: ConeBeamGeometry, centres_mm, radius_mm: float, view: i
         det2 = qab * qab - qaa * qbb  # < 0 for an ellipse
         if not (det2 < 0 and qaa < 0 and dot(w, normal) * d_n > 0):
             return None
-        for own, other, other_sq, centre, lo, hi in ((qa, qb, qbb, r0, out[0], out[1]), (qb, qa, qaa, c0, out[2], out[3])):
+        for own, other, other_sq, centre, lo, hi in (
+            (qa, qb, qbb, r0, out[0], out[1]),
+            (qb, qa, qaa, c0, out[2], out[3]),
+        ):
             lin = qab * other - other_sq * own  # the extremes: roots of det2 x^2 + 2 lin x + const
             disc = lin * lin - det2 * (other * other - other_sq * q0)
             if not disc >= 0:
@@ -662,7 +685,13 @@ def _laplacian(img: np.ndarray) -> np.ndarray:
 
 
 def render_windows(
-    geom: ConeBeamGeometry, centres_mm, radius_mm: float, win: Windows, body=(), blur_px=0.0, view: int = 0,
+    geom: ConeBeamGeometry,
+    centres_mm,
+    radius_mm: float,
+    win: Windows,
+    body=(),
+    blur_px=0.0,
+    view: int = 0,
     others_mm=None,
 ):
     """Exact line integrals (chord lengths, mm) over the windows, optionally blurred.
@@ -695,7 +724,7 @@ def render_windows(
     blurs = [float(blur_px)] if np.ndim(blur_px) == 0 else [float(b) for b in blur_px]
     spheres = render_spheres(geom, centres_mm, radius_mm, win, blurs, view)
     body_img = render_body(geom, win, body, blurs, view, others_mm, centres_mm, radius_mm)
-    out = list(zip(spheres, body_img))
+    out = list(zip(spheres, body_img, strict=True))
     return out[0] if np.ndim(blur_px) == 0 else out
 
 
@@ -731,13 +760,15 @@ def render_spheres(geom: ConeBeamGeometry, centres_mm, radius_mm: float, win: Wi
         first = (big.rows[:, 0].tolist(), big.cols[:, 0].tolist())
         reach = _SPARE_PX + 1e-6  # and a hair for the extent's rounding
         for axis in (0, 1):
-            start = min(-((f - e + reach) // 1) for e, f in zip(ext[2 * axis], first[axis]))  # ceil
-            stop = max((e - f + reach) // 1 for e, f in zip(ext[2 * axis + 1], first[axis])) + 1  # floor
+            start = min(-((f - e + reach) // 1) for e, f in zip(ext[2 * axis], first[axis], strict=True))  # ceil
+            stop = max((e - f + reach) // 1 for e, f in zip(ext[2 * axis + 1], first[axis], strict=True)) + 1  # floor
             box[2 * axis] = min(max(lo, start), hi)
             box[2 * axis + 1] = max(min(hi, stop), box[2 * axis])
     r_lo, r_hi, c_lo, c_hi = (int(x) for x in box)
     # half-chords: the factor 2 goes with the means' 1 / n^2 (powers of 2: the same numbers)
-    fine = _fine_sphere_chords(geom, centres_mm, radius_mm, big.rows[:, r_lo:r_hi], big.cols[:, c_lo:c_hi], n, view, 1.0)
+    fine = _fine_sphere_chords(
+        geom, centres_mm, radius_mm, big.rows[:, r_lo:r_hi], big.cols[:, c_lo:c_hi], n, view, 1.0
+    )
     n_win = len(big.rows)  # fine: (N, F_r, F_c)
     if max(blurs) <= 0:
         spheres = np.zeros((5, n_win, sz - 2 * pad, sz - 2 * pad))  # (5, N, S, S): T at TEMPLATE_OFFSETS
@@ -753,8 +784,16 @@ def render_spheres(geom: ConeBeamGeometry, centres_mm, radius_mm: float, win: Wi
     return out
 
 
-def render_body(geom: ConeBeamGeometry, win: Windows, body=(), blurs=(0.0,), view: int = 0, others_mm=None,
-                centres_mm=None, radius_mm: float = 0.0):
+def render_body(
+    geom: ConeBeamGeometry,
+    win: Windows,
+    body=(),
+    blurs=(0.0,),
+    view: int = 0,
+    others_mm=None,
+    centres_mm=None,
+    radius_mm: float = 0.0,
+):
     """The body's chord images ``(M, 3, N, S, S)`` (value, d/d row, d/d col), one per blur of
     ``blurs``; the other spheres (``others_mm`` but each window's own, ``centres_mm``) as one more
     material (see :func:`render_windows`). The body's pixels are means over sub-rays where its
@@ -779,8 +818,12 @@ def render_body(geom: ConeBeamGeometry, win: Windows, body=(), blurs=(0.0,), vie
         near = ~own  # (N, K)
         if ext is not None:
             r_lo, r_hi, c_lo, c_hi = (np.asarray(e)[None, :] for e in ext)
-            near &= ((r_hi >= big.rows[:, :1]) & (r_lo <= big.rows[:, -1:]) & (c_hi >= big.cols[:, :1])
-                     & (c_lo <= big.cols[:, -1:]))
+            near &= (
+                (r_hi >= big.rows[:, :1])
+                & (r_lo <= big.rows[:, -1:])
+                & (c_hi >= big.cols[:, :1])
+                & (c_lo <= big.cols[:, -1:])
+            )
         win_i, sph_k = np.nonzero(near)
         if len(win_i):
             chords = _sphere_grid_chords(geom, others[sph_k], radius_mm, pr[win_i], pc[win_i], view)  # (P, S', S')

@@ -71,7 +71,7 @@ def holder_response(body, sample, physics: PhysicsConfig) -> HolderResponse | No
     if len(hosts) != 1:
         return None
     host = hosts.pop()
-    response = _line_response(tuple(m for m, _ in body) + (sample.sphere_material,), physics)
+    response = _line_response((*(m for m, _ in body), sample.sphere_material), physics)
     return HolderResponse(response, host, max(host, 0))
 
 

@@ -34,7 +34,6 @@ where a shadow is about 20 pixels in radius at most (raw pixels of the fast scal
 image binned 3 x 3 at the paper's scale, 67 / 3 px). The returned geometry has the scanner's binning.
 """
 
-
 from __future__ import annotations
 
 import statistics
@@ -165,7 +164,9 @@ def _as_image(image, scanner: ScannerSetup) -> np.ndarray:
         img = img[0]
     shape = (scanner.det_rows, scanner.det_cols)
     if img.shape != shape:
-        raise GeometryError(f"calibration needs the raw-resolution image of shape {shape} (rows, cols), got {img.shape}")
+        raise GeometryError(
+            f"calibration needs the raw-resolution image of shape {shape} (rows, cols), got {img.shape}"
+        )
     finite = np.isfinite(img)
     if not finite.all():
         # Photon starvation: an infinite -log is "very attenuated"; it must not poison the fits.
@@ -176,8 +177,14 @@ def _as_image(image, scanner: ScannerSetup) -> np.ndarray:
 def _solve(cam, obj, img_rc, rvec, tvec) -> tuple[np.ndarray, np.ndarray]:
     pts = np.ascontiguousarray(cam.to_image_points(img_rc))
     ok, rvec, tvec = cv2.solvePnP(
-        np.ascontiguousarray(obj), pts, cam.matrix, None, rvec.reshape(3, 1).copy(), tvec.reshape(3, 1).copy(),
-        useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE,
+        np.ascontiguousarray(obj),
+        pts,
+        cam.matrix,
+        None,
+        rvec.reshape(3, 1).copy(),
+        tvec.reshape(3, 1).copy(),
+        useExtrinsicGuess=True,
+        flags=cv2.SOLVEPNP_ITERATIVE,
     )
     if not ok:
         raise CalibrationError("cv2.solvePnP found no pose for the matched spheres")
@@ -251,10 +258,14 @@ def _judge(fit, used: np.ndarray, reasons: dict[int, str], shape_test: bool = Tr
         if missing[k]:
             reasons[int(used[k])] = "no shadow in its window"
         elif dim[k]:
-            reasons[int(used[k])] = f"its shadow is {fit.amplitude[k] / amp_ref:.2f}x as dark as the others' (partly hidden)"
+            reasons[int(used[k])] = (
+                f"its shadow is {fit.amplitude[k] / amp_ref:.2f}x as dark as the others' (partly hidden)"
+            )
         elif cut[k]:
-            reasons[int(used[k])] = (f"only {fit.kept[k]:.0%} of its shadow fits a sphere on the holder body "
-                                     "(partly hidden, or crossed by another structure)")
+            reasons[int(used[k])] = (
+                f"only {fit.kept[k]:.0%} of its shadow fits a sphere on the holder body "
+                "(partly hidden, or crossed by another structure)"
+            )
         else:
             reasons[int(used[k])] = f"its shadow does not have a sphere's shape (misfit {shape[k]:.2f}; partly hidden)"
     return bad
@@ -333,7 +344,8 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg, phys
 
     # Work where a shadow is about _WORK_RADIUS_PX across: the raw pixels of a small detector, the
     # raw image binned b x b for a fine one (a 67 px shadow holds little more position than a
-    # 22 px one of 9 times the photons, and costs 9 times the pixels). Pixel figures below are working pixels; raw ones are scaled.
+    # 22 px one of 9 times the photons, and costs 9 times the pixels).
+    # Pixel figures below are working pixels; raw ones are scaled.
     # The shadows' sizes in the lab frame, where the view is fixed: the same conics, no new geometry.
     raw_axes = shadow_ellipses(_lab_geometry(scanner), centres @ r_cmd.T + t_cmd, radius)[1]
     b = _working_binning(scanner, statistics.median(raw_axes[:, 0].tolist()))
@@ -360,7 +372,7 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg, phys
     # window is in the fit's model (rendered at the current pose).
     dist = np.linalg.norm(pred[:, None] - pred[None], axis=2)  # (N, N)
     clear = a_major[:, None] + a_major[None, :] - _OVERLAP_DEPTH_PX
-    for i, j in zip(*np.nonzero(np.triu(dist < clear, k=1))):
+    for i, j in zip(*np.nonzero(np.triu(dist < clear, k=1)), strict=True):
         msg = "its shadow overlaps sphere {} ({:.1f} px apart, need {:.1f})"
         reasons.setdefault(int(i), msg.format(j, dist[i, j], clear[i, j]))
         reasons.setdefault(int(j), msg.format(i, dist[i, j], clear[i, j]))
@@ -377,7 +389,7 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg, phys
     # Every blob may be a sphere's: one merged with the body's rim or the sample is judged by the
     # shadow fit, which knows the body (merges of two spheres were excluded above).
     match = match_blobs(pred[cand], blobs.centre_rc, gate)
-    for i, m in zip(cand, match):
+    for i, m in zip(cand, match, strict=True):
         if m < 0:
             reasons[i] = f"no sphere shadow within {gate:.1f} {unit} of its predicted centre (hidden or missing)"
     used = np.array([i for i in cand if i not in reasons], dtype=int)
@@ -467,7 +479,9 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg, phys
         moved += step
         left = step**2 / a_typical  # the misalignment the step leaves, px
         # (An unknown blur is estimated in the second round: it always comes.)
-        if left < max(_CONVERGED_PX, _CONVERGED_SIGMAS * statistics.median(sigma.tolist())) and (blur is not None or it > 0):
+        if left < max(_CONVERGED_PX, _CONVERGED_SIGMAS * statistics.median(sigma.tolist())) and (
+            blur is not None or it > 0
+        ):
             break
     if obs is None:  # no refinement asked for: the blob centres, as detected
         obs, sigma = blob_rc, np.full(len(used), np.inf)
@@ -479,18 +493,24 @@ def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg, phys
     if np.any(score > 1.0):
         worst = int(np.argmax(score))
         limit = res[worst] / score[worst]
-        fail(f"sphere {used[worst]} misses its reprojection by {res[worst] * b:.3f} raw px (limit "
-             f"{limit * b:.3f}) and with {len(used)} spheres left, min_spheres={need}, none can be spared to find "
-             "the culprit")
+        fail(
+            f"sphere {used[worst]} misses its reprojection by {res[worst] * b:.3f} raw px (limit "
+            f"{limit * b:.3f}) and with {len(used)} spheres left, min_spheres={need}, none can be spared to find "
+            "the culprit"
+        )
     rms_img = float(np.sqrt(np.mean(res**2))) * b
     if rms_img > cfg.max_reprojection_px:
-        fail(f"RMS reprojection error {rms_img:.3f} raw px over {len(used)} spheres exceeds max_reprojection_px="
-             f"{cfg.max_reprojection_px}")
+        fail(
+            f"RMS reprojection error {rms_img:.3f} raw px over {len(used)} spheres exceeds max_reprojection_px="
+            f"{cfg.max_reprojection_px}"
+        )
     r_img, t_img = cam.pose_from_opencv(rvec, tvec)
     d_deg, d_mm = rotation_angle_deg(r_cmd, r_img), float(np.linalg.norm(t_img - t_cmd))
     if d_deg > cfg.max_correction_deg or d_mm > cfg.max_correction_mm:
-        fail(f"the spheres put the pose {d_deg:.3f} deg and {d_mm:.3f} mm from the commanded one, beyond "
-             f"max_correction_deg={cfg.max_correction_deg} / max_correction_mm={cfg.max_correction_mm}")
+        fail(
+            f"the spheres put the pose {d_deg:.3f} deg and {d_mm:.3f} mm from the commanded one, beyond "
+            f"max_correction_deg={cfg.max_correction_deg} / max_correction_mm={cfg.max_correction_mm}"
+        )
     rms = float(np.sqrt(np.mean(np.sum((project(cam, centres[used], rot, trans) - obs) ** 2, axis=1)))) * b
     return CalibratedPose(rot, trans, scanner.geometry(rot, trans), rms, len(used), tuple(int(i) for i in used))
 

@@ -7,7 +7,8 @@ that material, estimated from sub-samples no more than ``physics.antialias_mm`` 
 the 1 mm plate of paper sample 2 is not lost between the voxel centres of a 1 mm grid; with
 ``antialias_mm = 0`` the fraction is 0 or 1 from the voxel centre). The holder's calibration
 spheres and body are not voxelised: their path lengths are added analytically (see **Exact
-holder** below). Each material volume is cropped to the box it occupies and cut into slabs of bounded size before projection: the
+holder** below). Each material volume is cropped to the box it occupies and cut into slabs of bounded size before
+projection: the
 projector is linear and zero outside its grid, so the sum over crops is the projection of the
 whole grid. The result ``L`` is ``(M, V, rows, cols)`` mm.
 
@@ -163,7 +164,9 @@ class Measurement:
             )
 
     def __repr__(self) -> str:
-        return f"Measurement(shape={tuple(self.projections.shape)}, flat={self.flat:g}, device={self.projections.device})"
+        return (
+            f"Measurement(shape={tuple(self.projections.shape)}, flat={self.flat:g}, device={self.projections.device})"
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -199,7 +202,7 @@ def _tube_spectrum(kvp: float, filter_al_mm: float, energy_bin_kev: float, windo
         u, u100 = kvp / W_K_EDGE_KEV, 100.0 / W_K_EDGE_KEV
         above = energies >= 10.0
         total_k = _K_FRACTION_AT_100KVP * ((u - 1) / (u100 - 1)) ** 1.63 * photons[above].sum()
-        for line, share in zip(W_K_LINES_KEV, W_K_LINE_SHARES):
+        for line, share in zip(W_K_LINES_KEV, W_K_LINE_SHARES, strict=True):
             i = int(np.argmin(np.abs(energies - line)))
             photons[i] += share * total_k
     filt = np.exp(-mu_per_mm("aluminium", energies) * filter_al_mm - mu_per_mm("beryllium", energies) * window_be_mm)
@@ -219,7 +222,9 @@ def _tube_spectrum(kvp: float, filter_al_mm: float, energy_bin_kev: float, windo
 def tube_spectrum(physics_cfg: PhysicsConfig) -> Spectrum:
     """The filtered tungsten spectrum of ``physics_cfg`` (see the module docstring), cached."""
     return _tube_spectrum(
-        float(physics_cfg.kvp), float(physics_cfg.filter_al_mm), float(physics_cfg.energy_bin_kev),
+        float(physics_cfg.kvp),
+        float(physics_cfg.filter_al_mm),
+        float(physics_cfg.energy_bin_kev),
         float(physics_cfg.window_be_mm),
     )
 
@@ -264,14 +269,18 @@ class LineResponse:
         lit = weights > 0  # energies the detector sees at all (the filtered tube leaves some empty)
         self._dtype = np.float32 if single else np.float64
         self._log_w = np.log(weights[lit]).astype(self._dtype)  # (E,)
-        self._mu = np.ascontiguousarray(attenuation_table(self.materials, physics_cfg)[:, lit], dtype=self._dtype)  # (M, E)
+        self._mu = np.ascontiguousarray(
+            attenuation_table(self.materials, physics_cfg)[:, lit], dtype=self._dtype
+        )  # (M, E)
 
     def __call__(self, lengths) -> tuple[np.ndarray, np.ndarray]:
         """``lengths`` ``(M, ...)`` mm -> ``(p (...), dp/dL (M, ...))``."""
         ln = np.asarray(lengths, dtype=np.float64)
         if ln.ndim < 1 or ln.shape[0] != len(self.materials):
-            raise GeometryError(f"lengths must be (M, ...) with M = {len(self.materials)} materials "
-                                f"{self.materials}, got shape {ln.shape}")
+            raise GeometryError(
+                f"lengths must be (M, ...) with M = {len(self.materials)} materials "
+                f"{self.materials}, got shape {ln.shape}"
+            )
         flat = ln.reshape(len(self.materials), -1).astype(self._dtype)  # (M, P)
         a = self._log_w[:, None] - self._mu.T @ flat  # (E, P)
         top = a.max(axis=0)
@@ -315,7 +324,9 @@ def effective_energy_kev(physics_cfg: PhysicsConfig) -> float:
     if not physics_cfg.polychromatic:
         return float(physics_cfg.mono_energy_kev)
     return _effective_energy(
-        float(physics_cfg.kvp), float(physics_cfg.filter_al_mm), float(physics_cfg.energy_bin_kev),
+        float(physics_cfg.kvp),
+        float(physics_cfg.filter_al_mm),
+        float(physics_cfg.energy_bin_kev),
         float(physics_cfg.window_be_mm),
     )
 
@@ -385,7 +396,9 @@ def measure_from_paths(
     mu = torch.as_tensor(attenuation_table(materials, physics_cfg), dtype=work, device=dev)  # (M, E)
     shape = tuple(lengths.shape[1:])
     if not physics_cfg.polychromatic or spec.energies_kev.size == 1:
-        line = torch.einsum("m,mvrc->vrc", mu[:, 0], lengths) if materials else torch.zeros(shape, dtype=work, device=dev)
+        line = (
+            torch.einsum("m,mvrc->vrc", mu[:, 0], lengths) if materials else torch.zeros(shape, dtype=work, device=dev)
+        )
         proj = line  # (V, rows, cols), exactly sum_m mu_m L_m
     else:
         # -log sum_E w_E exp(-sum_m mu_mE L_m): the exponents of all energies as one (E, M) x (M, P)
@@ -394,10 +407,14 @@ def measure_from_paths(
         log_w = torch.as_tensor(np.log(spec.weights), dtype=work, device=dev)  # (E,)
         flat_l = lengths.reshape(len(materials), -1)  # (M, P)
         proj = (-torch.logsumexp(log_w, dim=0)).expand(flat_l.shape[1]).clone()  # (P,)
-        hit = torch.nonzero((flat_l != 0).any(dim=0)).view(-1) if materials else torch.zeros(0, dtype=torch.int64, device=dev)
+        hit = (
+            torch.nonzero((flat_l != 0).any(dim=0)).view(-1)
+            if materials
+            else torch.zeros(0, dtype=torch.int64, device=dev)
+        )
         block = max(1, _LSE_ELEMENTS // log_w.numel())
         for lo in range(0, hit.numel(), block):
-            idx = hit[lo:lo + block]
+            idx = hit[lo : lo + block]
             a = log_w[:, None] - mu.T @ flat_l[:, idx]  # (E, p)
             proj[idx] = -torch.logsumexp(a, dim=0)
         proj = proj.view(shape)  # (V, rows, cols)
@@ -476,7 +493,9 @@ def _index_span(axis: np.ndarray, lo: float, hi: float, half: float) -> tuple[in
 
 
 def _crops(sample: Sample, vol_geom: VolumeGeometry, physics_cfg: PhysicsConfig, device: torch.device):
-    """The non-air materials' fraction slabs: ``(names, [(fractions, slab grid, centre offset xyz mm, (k, j, i) start)])``.
+    """The non-air materials' fraction slabs.
+
+    Returns ``(names, [(fractions, slab grid, centre offset xyz mm, (k, j, i) start)])``.
 
     One crop holds all materials: the union of the bounding boxes of every non-air part (a
     conservative box: voxels of other materials inside it simply get fraction 0), cut into
@@ -511,11 +530,16 @@ def _crops(sample: Sample, vol_geom: VolumeGeometry, physics_cfg: PhysicsConfig,
             continue
         present |= here
         slab = VolumeGeometry((kk - k, ny, nx), vol_geom.voxel_size)
-        offset = np.array([
-            axes[0][x0] + axes[0][x1 - 1],
-            axes[1][y0] + axes[1][y1 - 1],
-            axes[2][k] + axes[2][kk - 1],
-        ]) / 2
+        offset = (
+            np.array(
+                [
+                    axes[0][x0] + axes[0][x1 - 1],
+                    axes[1][y0] + axes[1][y1 - 1],
+                    axes[2][k] + axes[2][kk - 1],
+                ]
+            )
+            / 2
+        )
         slabs.append((frac, slab, offset, (k, y0, x0)))
     keep = torch.nonzero(present).view(-1).tolist()
     if not keep:
@@ -563,7 +587,9 @@ def material_paths(
         if nbytes <= _FRACTION_CACHE_BYTES:
             _FRACTIONS.put(key, crops)
     names, slabs = crops
-    paths = torch.zeros((len(names), geom.n_views, *geom.det_shape), dtype=torch.float32, device=dev)  # (M, V, rows, cols)
+    paths = torch.zeros(
+        (len(names), geom.n_views, *geom.det_shape), dtype=torch.float32, device=dev
+    )  # (M, V, rows, cols)
     for frac, slab, offset, _ in slabs:  # every material of a slab in one pass: one plan, shared grids
         paths += Projector(slab, _shifted(geom, offset), dev).forward(frac)
     return tuple(names), paths
@@ -646,8 +672,11 @@ def analytic_holder(sample: Sample) -> tuple[Sample, tuple[tuple[object, str, st
     centres = holder.sphere_centres_mm
 
     def is_cal(part) -> bool:
-        return (isinstance(part.shape, Sphere) and len(centres) > 0
-                and float(np.min(np.linalg.norm(centres - np.asarray(part.shape.centre_mm), axis=1))) < 1e-9)
+        return (
+            isinstance(part.shape, Sphere)
+            and len(centres) > 0
+            and float(np.min(np.linalg.norm(centres - np.asarray(part.shape.centre_mm), axis=1))) < 1e-9
+        )
 
     def without(parts_out) -> Sample:
         h = replace(holder, parts=tuple(p for p in holder.parts if p not in parts_out))
@@ -655,8 +684,9 @@ def analytic_holder(sample: Sample) -> tuple[Sample, tuple[tuple[object, str, st
 
     cal = [p for p in holder.parts if is_cal(p)]
     no_spheres = without(cal) if cal else sample
-    dirs = np.concatenate([np.eye(3), -np.eye(3),
-                           np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T / np.sqrt(3)])
+    dirs = np.concatenate(
+        [np.eye(3), -np.eye(3), np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T / np.sqrt(3)]
+    )
     chosen: list = []
     for part in cal:
         shape = part.shape
@@ -672,8 +702,10 @@ def analytic_holder(sample: Sample) -> tuple[Sample, tuple[tuple[object, str, st
         box = part.shape.bounds()
         if not any(q is not part and _boxes_overlap(box, q.shape.bounds()) for q in others):
             chosen.append((part, None))
-    out = (without([p for p, _ in chosen]) if chosen else sample,
-           tuple((p.shape, p.material, host) for p, host in chosen))
+    out = (
+        without([p for p, _ in chosen]) if chosen else sample,
+        tuple((p.shape, p.material, host) for p, host in chosen),
+    )
     _ANALYTIC.put(sample.key, out)
     return out
 
@@ -710,16 +742,18 @@ def analytic_paths(parts, geom: ConeBeamGeometry, subpixels: int = SPHERE_SUBPIX
             rc = np.arange(r0, r1) - (rows - 1) / 2.0
             cc = np.arange(c0, c1) - (cols - 1) / 2.0
             centre = _unit_rays(s, d0, u, v, *np.meshgrid(rc, cc, indexing="ij"))  # (h, w, 3)
-            corner = _unit_rays(s, d0, u, v, *np.meshgrid(np.r_[rc - 0.5, rc[-1] + 0.5], np.r_[cc - 0.5, cc[-1] + 0.5],
-                                                          indexing="ij"))
+            corner = _unit_rays(
+                s, d0, u, v, *np.meshgrid(np.r_[rc - 0.5, rc[-1] + 0.5], np.r_[cc - 0.5, cc[-1] + 0.5], indexing="ij")
+            )
             lc = ray_chords(shape, s, centre)  # (h, w)
             lk = ray_chords(shape, s, corner)  # (h + 1, w + 1)
             mean4 = 0.25 * (lk[:-1, :-1] + lk[1:, :-1] + lk[:-1, 1:] + lk[1:, 1:])
             ii, jj = np.nonzero(np.abs(lc - mean4) > _LINEAR_TOL_MM)
             path = lc
             if ii.size:
-                e = _unit_rays(s, d0, u, v, rc[ii][:, None, None] + sub[None, :, None],
-                               cc[jj][:, None, None] + sub[None, None, :])  # (P, n, n, 3)
+                e = _unit_rays(
+                    s, d0, u, v, rc[ii][:, None, None] + sub[None, :, None], cc[jj][:, None, None] + sub[None, None, :]
+                )  # (P, n, n, 3)
                 path[ii, jj] = ray_chords(shape, s, e).mean(axis=(1, 2))
             for name, sign in ((material, 1.0), (host, -1.0)):
                 if name is None or name == "air":
@@ -740,7 +774,7 @@ def _pixel_box(shape, src, det, u, v, det_shape) -> tuple[tuple[int, int], tuple
     box reaches behind the source's plane."""
     rows, cols = det_shape
     lo, hi = shape.bounds()
-    corners = np.array(np.meshgrid(*zip(lo, hi), indexing="ij")).reshape(3, -1).T  # (8, 3)
+    corners = np.array(np.meshgrid(*zip(lo, hi, strict=True), indexing="ij")).reshape(3, -1).T  # (8, 3)
     normal = np.cross(u, v)
     depth = (corners - src) @ normal
     if not np.all(depth * ((det - src) @ normal) > 0):
@@ -796,7 +830,9 @@ def simulate(
     names, paths = material_paths(rest, grid, geom, config.physics, dev)
     names, paths = _add_paths(names, paths, _outside_grid_paths(rest, grid, geom))
     names, paths = _add_paths(names, paths, analytic_paths(exact, geom))
-    return measure_from_paths(paths, names, config.physics, rng, photons_per_pixel=_photons_for(geom, config), device=dev)
+    return measure_from_paths(
+        paths, names, config.physics, rng, photons_per_pixel=_photons_for(geom, config), device=dev
+    )
 
 
 def ground_truth_volume(
@@ -819,8 +855,9 @@ def ground_truth_volume(
         return hit.clone()
     f = max(2, antialias_factor(vol_geom, physics_cfg))
     fine = vol_geom.refined(f)
-    lut = torch.tensor([0.0 if m == "air" else effective_mu(m, physics_cfg) for m in sample.materials],
-                       dtype=torch.float32, device=dev)
+    lut = torch.tensor(
+        [0.0 if m == "air" else effective_mu(m, physics_cfg) for m in sample.materials], dtype=torch.float32, device=dev
+    )
     labels = _device_labels(sample, fine, dev)
     out = torch.empty(vol_geom.shape, dtype=torch.float32, device=dev)  # (nz, ny, nx)
     step = max(1, _SLAB_VOXELS // (fine.shape[1] * fine.shape[2] * f))

@@ -236,8 +236,9 @@ class Projector:
         self.proj_shape = (geom.n_views, *geom.det_shape)
         rows, cols = geom.det_shape
         self._views_per_block = max(1, _BLOCK_RAYS[kind] // (rows * cols))
-        self._blocks = [(lo, min(geom.n_views, lo + self._views_per_block))
-                        for lo in range(0, geom.n_views, self._views_per_block)]
+        self._blocks = [
+            (lo, min(geom.n_views, lo + self._views_per_block)) for lo in range(0, geom.n_views, self._views_per_block)
+        ]
         n_rays = geom.n_views * rows * cols
         self._plans: list[list[_Chunk]] | None = None
         self._grids: list[list[torch.Tensor]] | None = None
@@ -309,7 +310,7 @@ class Projector:
             raise GeometryError("a detector pixel centre coincides with its source")
         delta = [vg.voxel_size[_ZYX[i]] for i in range(3)]  # (dx, dy, dz) mm
         n_vox = [vg.shape[_ZYX[i]] for i in range(3)]  # (nx, ny, nz)
-        half = [n * dd / 2.0 for n, dd in zip(n_vox, delta)]  # half extents, mm
+        half = [n * dd / 2.0 for n, dd in zip(n_vox, delta, strict=True)]  # half extents, mm
         ax, ay, az = (d_xyz[i].abs() / delta[i] for i in range(3))
         # Dominant axis (xyz index), ties to the lower index as argmax does.
         a = torch.where((ax >= ay) & (ax >= az), 0, torch.where(ay >= az, 1, 2))  # (N,)
@@ -354,8 +355,20 @@ class Projector:
         keep = torch.nonzero(k_in <= k_out).view(-1)
         if keep.numel() == 0:
             return None
-        return (keep, a[keep], k_in[keep], k_out[keep], base_w[keep], base_h[keep], slope_w[keep], slope_h[keep],
-                step[keep], t_lo[keep], t_hi[keep], needs_mask[keep])
+        return (
+            keep,
+            a[keep],
+            k_in[keep],
+            k_out[keep],
+            base_w[keep],
+            base_h[keep],
+            slope_w[keep],
+            slope_h[keep],
+            step[keep],
+            t_lo[keep],
+            t_hi[keep],
+            needs_mask[keep],
+        )
 
     def _plan_block(self, v_lo: int, v_hi: int) -> list[_Chunk]:
         """Plan the rays of views ``v_lo .. v_hi - 1`` (float64 on the device, stored float32).
@@ -377,7 +390,7 @@ class Projector:
             missing = [j for j, t in enumerate(tables) if t is None]
             if missing:
                 new = self._ray_table(views[missing])
-                for j, t in zip(missing, _split_views(new, len(missing), n_px)):
+                for j, t in zip(missing, _split_views(new, len(missing), n_px), strict=True):
                     tables[j] = t
                     _VIEW_PLANS.put(keys[j], t)
             table = _join_views(tables, n_px)
@@ -428,18 +441,20 @@ class Projector:
         else:
             masked = [False] * len(parts)
         chunks: list[_Chunk] = []
-        for (lo_i, hi_i, axis, b_k0, n_k), with_mask in zip(parts, masked):
+        for (lo_i, hi_i, axis, b_k0, n_k), with_mask in zip(parts, masked, strict=True):
             sl = slice(lo_i, hi_i)
-            chunks.append(_Chunk(
-                axis=axis,
-                k0=b_k0,
-                n_k=n_k,
-                rays=rays_k[sl],
-                base=base_k[sl],
-                slope=slope_k[sl],
-                step=step_k[sl],
-                t_range=t_k[sl] if with_mask else None,
-            ))
+            chunks.append(
+                _Chunk(
+                    axis=axis,
+                    k0=b_k0,
+                    n_k=n_k,
+                    rays=rays_k[sl],
+                    base=base_k[sl],
+                    slope=slope_k[sl],
+                    step=step_k[sl],
+                    t_range=t_k[sl] if with_mask else None,
+                )
+            )
         return chunks
 
     def _grid(self, chunk: _Chunk) -> torch.Tensor:
@@ -489,14 +504,16 @@ class Projector:
         n_c = self._channels(volume, self.vol_geom.shape, "volume")
         vols = volume.unsqueeze(0) if n_c is None else volume  # (C, nz, ny, nx)
         c = vols.shape[0]
-        out = torch.zeros((c, int(np.prod(self.proj_shape))), dtype=torch.float32, device=volume.device)  # (C, V*rows*cols)
+        out = torch.zeros(
+            (c, int(np.prod(self.proj_shape))), dtype=torch.float32, device=volume.device
+        )  # (C, V*rows*cols)
         with torch.no_grad():
             slices: dict[int, torch.Tensor] = {}
             for chunk, grid in self._iter_chunks():
                 if chunk.axis not in slices:  # (n_a, C, H, W), the slices along the dominant axis
                     perm = tuple(1 + i for i in _AXIS_LAYOUT[chunk.axis][0])
                     slices[chunk.axis] = vols.permute(perm[0], 0, *perm[1:]).contiguous()
-                vol_k = slices[chunk.axis][chunk.k0:chunk.k0 + chunk.n_k]  # (n_k, C, H, W)
+                vol_k = slices[chunk.axis][chunk.k0 : chunk.k0 + chunk.n_k]  # (n_k, C, H, W)
                 samples = F.grid_sample(vol_k, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
                 # (n_k, C, R, 1) -> (C, R)
                 out[:, chunk.rays] = samples.sum(dim=0).view(c, -1) * chunk.step
@@ -518,15 +535,18 @@ class Projector:
                 perm, _, _ = _AXIS_LAYOUT[chunk.axis]
                 shape_a = tuple(self.vol_geom.shape[i] for i in perm)  # (n_a, H, W)
                 if chunk.axis not in acc:
-                    acc[chunk.axis] = torch.zeros((shape_a[0], c, *shape_a[1:]), dtype=torch.float32,
-                                                  device=projections.device)
+                    acc[chunk.axis] = torch.zeros(
+                        (shape_a[0], c, *shape_a[1:]), dtype=torch.float32, device=projections.device
+                    )
                 weights = flat[:, chunk.rays] * chunk.step  # (C, R)
                 grad_out = weights.view(1, c, -1, 1).expand(chunk.n_k, c, weights.shape[1], 1)
                 dummy = zero.expand(chunk.n_k, c, *shape_a[1:])
                 # Transpose of grid_sample w.r.t. its input (bilinear=0, zeros=0, align_corners=False).
                 grad_in, _ = torch.ops.aten.grid_sampler_2d_backward(grad_out, dummy, grid, 0, 0, False, [True, False])
-                acc[chunk.axis][chunk.k0:chunk.k0 + chunk.n_k] += grad_in
-            out = torch.zeros((c, *self.vol_geom.shape), dtype=torch.float32, device=projections.device)  # (C, nz, ny, nx)
+                acc[chunk.axis][chunk.k0 : chunk.k0 + chunk.n_k] += grad_in
+            out = torch.zeros(
+                (c, *self.vol_geom.shape), dtype=torch.float32, device=projections.device
+            )  # (C, nz, ny, nx)
             for a, vol_a in acc.items():  # (n_a, C, H, W) -> (C, n_a, H, W) -> (C, z, y, x)
                 out += vol_a.transpose(0, 1).permute(0, *(1 + i for i in _AXIS_UNPERMUTE[a]))
         return out[0] if n_c is None else out

@@ -53,8 +53,9 @@ def _dot(a: torch.Tensor, b: torch.Tensor) -> float:
     return float(torch.dot(a.reshape(-1).double(), b.reshape(-1).double()))
 
 
-def _projector(projections, vol_geom, geom, projector: Projector | None, check: bool = True,
-               keep: int | None = None) -> Projector:
+def _projector(
+    projections, vol_geom, geom, projector: Projector | None, check: bool = True, keep: int | None = None
+) -> Projector:
     """``projector``, checked, or a new one that keeps its grids if they fit ``keep`` bytes
     (default ``_GRID_BYTES``; 0 or False: never)."""
     if not isinstance(projections, torch.Tensor):
@@ -148,7 +149,11 @@ class IncrementalCG:
         if x0 is None:
             self.x = torch.zeros(vol_geom.shape, dtype=torch.float32, device=self.device)  # (nz, ny, nx)
         else:
-            if not isinstance(x0, torch.Tensor) or tuple(x0.shape) != tuple(vol_geom.shape) or x0.dtype != torch.float32:
+            if (
+                not isinstance(x0, torch.Tensor)
+                or tuple(x0.shape) != tuple(vol_geom.shape)
+                or x0.dtype != torch.float32
+            ):
                 raise GeometryError(f"x0 must be a float32 tensor of shape {tuple(vol_geom.shape)}")
             self.x = x0.to(self.device).clone()
         self._g = torch.zeros_like(self.x)  # A^T W r
@@ -178,9 +183,13 @@ class IncrementalCG:
         each (one when ``x`` is still the zero start or, forward, without Tikhonov).
         """
         last = self._groups[-1] if self._groups else None
-        merge = (projector is None and last is not None and not last.sealed
-                 and last.op.geom.det_shape == geom.det_shape
-                 and last.op.geom.n_views + geom.n_views <= self.group_views)
+        merge = (
+            projector is None
+            and last is not None
+            and not last.sealed
+            and last.op.geom.det_shape == geom.det_shape
+            and last.op.geom.n_views + geom.n_views <= self.group_views
+        )
         if projector is not None:
             op_new = _projector(projections, self.vol_geom, geom, projector)
         else:  # a view about to join the open group plans its rays but keeps no grids
@@ -202,8 +211,16 @@ class IncrementalCG:
         if merge:
             self._groups.pop()
             merged = ConeBeamGeometry.concatenate([last.op.geom, geom])
-            w_all = None if (last.w is None and w is None) else torch.cat([
-                last.w if last.w is not None else torch.ones_like(last.r), w if w is not None else torch.ones_like(r)])
+            w_all = (
+                None
+                if (last.w is None and w is None)
+                else torch.cat(
+                    [
+                        last.w if last.w is not None else torch.ones_like(last.r),
+                        w if w is not None else torch.ones_like(r),
+                    ]
+                )
+            )
             op = _projector(projections, self.vol_geom, merged, None, check=False, keep=self._grid_budget())
             self._groups.append(_Group(op, torch.cat([last.r, r]), w_all, sealed=False))
         else:
@@ -232,13 +249,13 @@ class IncrementalCG:
             if gamma <= stop or gamma == 0.0:
                 break
             qs = [grp.op.forward(p) for grp in self._groups]  # (V_g, rows, cols) each
-            delta = sum(_dot(q, grp.weighted(q)) for q, grp in zip(qs, self._groups)) + lam * _dot(p, p)
+            delta = sum(_dot(q, grp.weighted(q)) for q, grp in zip(qs, self._groups, strict=True)) + lam * _dot(p, p)
             if delta <= 0.0:
                 break
             alpha = gamma / delta
             x.add_(p, alpha=alpha)
             g = torch.zeros_like(x)
-            for q, grp in zip(qs, self._groups):
+            for q, grp in zip(qs, self._groups, strict=True):
                 grp.r.sub_(q, alpha=alpha)
                 g += grp.op.adjoint(grp.weighted(grp.r))
             self._g = g
@@ -402,9 +419,28 @@ def reconstruct(
         ``(nz, ny, nx)`` float32 tensor on the projections' device.
     """
     if method == "cg":
-        return cg(projections, vol_geom, geom, iterations=iterations, tikhonov=tikhonov, weights=weights, x0=x0,
-                  callback=callback, nonneg=nonneg, projector=projector)
+        return cg(
+            projections,
+            vol_geom,
+            geom,
+            iterations=iterations,
+            tikhonov=tikhonov,
+            weights=weights,
+            x0=x0,
+            callback=callback,
+            nonneg=nonneg,
+            projector=projector,
+        )
     if method == "sirt":
-        return sirt(projections, vol_geom, geom, iterations=iterations, weights=weights, x0=x0, callback=callback,
-                    nonneg=nonneg, projector=projector)
+        return sirt(
+            projections,
+            vol_geom,
+            geom,
+            iterations=iterations,
+            weights=weights,
+            x0=x0,
+            callback=callback,
+            nonneg=nonneg,
+            projector=projector,
+        )
     raise ConfigError(f"method must be one of {', '.join(METHODS)}, got {method!r}")

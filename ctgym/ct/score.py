@@ -36,8 +36,8 @@ def _crop_symmetric(volume: torch.Tensor, vol_geom: VolumeGeometry) -> tuple[tor
     nz = torch.nonzero(volume)  # (N, 3) (k, j, i)
     lo = nz.min(dim=0).values.tolist()
     hi = nz.max(dim=0).values.tolist()
-    cut = [max(0, min(a, n - 1 - b) - 1) for a, b, n in zip(lo, hi, volume.shape)]
-    cropped = volume[tuple(slice(c, n - c) for c, n in zip(cut, volume.shape))]
+    cut = [max(0, min(a, n - 1 - b) - 1) for a, b, n in zip(lo, hi, volume.shape, strict=True)]
+    cropped = volume[tuple(slice(c, n - c) for c, n in zip(cut, volume.shape, strict=True))]
     return cropped.contiguous(), VolumeGeometry(tuple(cropped.shape), vol_geom.voxel_size)
 
 

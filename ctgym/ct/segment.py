@@ -91,7 +91,7 @@ def _ball_mask(vol_geom: VolumeGeometry, centres_mm: np.ndarray, radius_mm: floa
     out = np.zeros(vol_geom.shape, dtype=bool)
     for centre in centres_mm:
         box, coords = [], []
-        for ax, c in zip(axes, centre[::-1]):  # z, y, x
+        for ax, c in zip(axes, centre[::-1], strict=True):  # z, y, x
             lo, hi = np.searchsorted(ax, c - radius_mm, "left"), np.searchsorted(ax, c + radius_mm, "right")
             box.append(slice(lo, hi))
             coords.append(ax[lo:hi] - c)

@@ -13,5 +13,4 @@ def register_envs() -> None:
         register(
             id="ctgym/RoboticCT-v0",
             entry_point="ctgym.envs.robotic_ct_v0:RoboticCTEnv",
-            max_episode_steps=1000,
-        )
+        )  # the env truncates itself at the config's env.max_episode_steps

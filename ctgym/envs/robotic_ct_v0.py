@@ -70,8 +70,8 @@ class RoboticCTEnv(gym.Env):
 
     ## Episode end
     Terminated when the image pool reaches ``budget`` (scout included; the paper acquired
-    about 760) or no valid pixel remains. Truncated by the registered ``TimeLimit``
-    (``max_episode_steps``, default 1000) or after ``max_invalid_in_row`` invalid actions.
+    about 760) or no valid pixel remains. Truncated after the config's ``env.max_episode_steps``
+    steps (invalid ones included) or after ``max_invalid_in_row`` invalid actions in a row.
 
     ## Arguments
     | argument | default | meaning |
@@ -125,6 +125,7 @@ class RoboticCTEnv(gym.Env):
         self.session: AcquisitionSession | None = None
         self._quality = 0.0
         self._invalid_in_row = 0
+        self._steps = 0
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -142,8 +143,9 @@ class RoboticCTEnv(gym.Env):
         if self._robot is None:
             self._robot = RobotCell(self.config)
         cache = self._caches.setdefault(sample.key, {}) if sample is self._fixed_sample else None
-        self.session = AcquisitionSession(self.config, sample, self.np_random, robot=self._robot,
-                                          measurement_cache=cache)
+        self.session = AcquisitionSession(
+            self.config, sample, self.np_random, robot=self._robot, measurement_cache=cache
+        )
         self.session.scout()
         if not self.action_masks().any():
             raise CtGymError(
@@ -152,6 +154,7 @@ class RoboticCTEnv(gym.Env):
             )
         self._quality = 0.0
         self._invalid_in_row = 0
+        self._steps = 0
         return self._obs(), self._info(None, invalid=False, terms={})
 
     def step(self, action):
@@ -159,6 +162,8 @@ class RoboticCTEnv(gym.Env):
             raise RuntimeError("call reset() before step()")
         pixel = _as_pixel(action, self.action_space.n)
         cfg = self.config.env
+        self._steps += 1
+        out_of_steps = self._steps >= cfg.max_episode_steps
         mask = self.action_masks()
         if not mask[pixel]:
             if cfg.invalid_action == "raise":
@@ -166,7 +171,7 @@ class RoboticCTEnv(gym.Env):
                 raise ValueError(f"action {pixel} is masked ({reason}); valid actions are where action_masks() is True")
             self._invalid_in_row += 1
             terms = {"invalid": -cfg.invalid_penalty}
-            truncated = self._invalid_in_row >= cfg.max_invalid_in_row
+            truncated = self._invalid_in_row >= cfg.max_invalid_in_row or out_of_steps
             return self._obs(), -cfg.invalid_penalty, False, truncated, self._info(None, invalid=True, terms=terms)
         self._invalid_in_row = 0
         result = self.session.step(pixel)
@@ -177,14 +182,13 @@ class RoboticCTEnv(gym.Env):
         elif cfg.reward == "absorption" and result.record.score is not None:
             rows, cols = self.session.pool.items[-1].loop_image.shape
             terms["absorption"] = -result.record.score / (rows * cols)
-        terminated = (
-            self.session.n_acquired >= self.config.acquisition.budget or not self.action_masks().any()
-        )
-        if cfg.reward == "final" and terminated:
+        terminated = self.session.n_acquired >= self.config.acquisition.budget or not self.action_masks().any()
+        truncated = out_of_steps and not terminated
+        if cfg.reward == "final" and (terminated or truncated):
             terms["final"] = self.final_quality()
         reward = float(sum(terms.values()))
         info = self._info(result, invalid=False, terms=terms)
-        return self._obs(), reward, terminated, False, info
+        return self._obs(), reward, terminated, truncated, info
 
     def action_masks(self) -> np.ndarray:
         """``(npix,)`` bool, True where the pixel is a valid action (sb3-contrib's MaskablePPO reads this)."""
@@ -206,13 +210,7 @@ class RoboticCTEnv(gym.Env):
     # ------------------------------------------------------------------ helpers
     def final_quality(self) -> float:
         """Quality of the full reconstruction of the pool on the final grid (30 CG iterations)."""
-        from ctgym.ct.physics import ground_truth_volume
-        from ctgym.metrics import reconstruction_quality
-
-        s = self.session
-        volume = s.final_reconstruction()
-        truth = ground_truth_volume(s.sample, s.final_vol, self.config.physics)
-        return float(reconstruction_quality(volume, truth, s.sample, s.final_vol)["quality"])
+        return float(self.session.evaluate_final(with_ssim=False).metrics["quality"])
 
     def _obs(self) -> dict[str, np.ndarray]:
         return build_observation(self.session, self.config.acquisition.budget, self.config.env.coarse_recon_obs)

@@ -66,9 +66,7 @@ class RobotCell:
         )
 
     # -- poses ------------------------------------------------------------------------------
-    def solve(
-        self, direction, q_start=None, *, max_solutions: int | None = None, rolls=None
-    ) -> PoseSolution | None:
+    def solve(self, direction, q_start=None, *, max_solutions: int | None = None, rolls=None) -> PoseSolution | None:
         """A valid pose for the viewing ``direction`` (sample frame), or ``None`` if unreachable.
 
         With ``q_start`` (the current configuration) the closer (in slowest-joint travel time) of

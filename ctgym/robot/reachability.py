@@ -68,7 +68,9 @@ class ReachabilityMap:
         for name, shape in shapes.items():
             arr = np.array(getattr(self, name), dtype=bool if name == "reachable" else np.float64)
             if arr.shape != shape:
-                raise RobotError(f"ReachabilityMap.{name} must have shape {shape} for nside {self.nside}, got {arr.shape}")
+                raise RobotError(
+                    f"ReachabilityMap.{name} must have shape {shape} for nside {self.nside}, got {arr.shape}"
+                )
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
 
@@ -165,7 +167,9 @@ def _compute(cell, nside: int, n_workers: int) -> tuple[np.ndarray, np.ndarray, 
     else:
         ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
         with ctx.Pool(
-            n_workers, initializer=_init_worker, initargs=(cell.config.model_dump_json(), cell.scene.params.sample_radius_mm)
+            n_workers,
+            initializer=_init_worker,
+            initargs=(cell.config.model_dump_json(), cell.scene.params.sample_radius_mm),
         ) as pool:
             results = pool.map(_solve_ring, tasks, chunksize=1)
     for pix, r, roll, q in results:
@@ -173,7 +177,9 @@ def _compute(cell, nside: int, n_workers: int) -> tuple[np.ndarray, np.ndarray, 
     return reachable, rolls, qs
 
 
-def reachability_map(cell, nside: int, cache_dir: str | Path | None = None, n_workers: int | None = None) -> ReachabilityMap:
+def reachability_map(
+    cell, nside: int, cache_dir: str | Path | None = None, n_workers: int | None = None
+) -> ReachabilityMap:
     """The reachability map of ``cell`` on a HEALPix sphere of ``nside`` (RING), cached on disk.
 
     Args:

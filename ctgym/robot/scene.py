@@ -98,7 +98,9 @@ def panda_asset_dir() -> Path:
     """
     spec = importlib.util.find_spec("gymnasium_robotics")
     if spec is None or not spec.submodule_search_locations:
-        raise RobotError("gymnasium-robotics is not installed; it ships the Panda model (pip install gymnasium-robotics)")
+        raise RobotError(
+            "gymnasium-robotics is not installed; it ships the Panda model (pip install gymnasium-robotics)"
+        )
     path = Path(next(iter(spec.submodule_search_locations))) / "envs" / "assets" / "kitchen_franka" / "franka_assets"
     if not (path / "chain.xml").is_file():
         raise RobotError(f"no Panda model at {path}; expected gymnasium-robotics >= 1.2 with kitchen_franka assets")
@@ -164,9 +166,7 @@ class SceneParams:
         """``(5, 3)``: the focal spot and the detector's four sensitive corners, lab mm."""
         xd = self.sdd_mm - self.sod_mm
         hw, hh = self.det_width_mm / 2, self.det_height_mm / 2
-        return np.array(
-            [[-self.sod_mm, 0, 0], [xd, -hw, -hh], [xd, hw, -hh], [xd, hw, hh], [xd, -hw, hh]], dtype=float
-        )
+        return np.array([[-self.sod_mm, 0, 0], [xd, -hw, -hh], [xd, hw, -hh], [xd, hw, hh], [xd, -hw, hh]], dtype=float)
 
 
 def _quat_from_matrix(rot: np.ndarray) -> np.ndarray:
@@ -207,7 +207,7 @@ def _fix_panda(spec: mujoco.MjSpec) -> None:
         body.alt.type = mujoco.mjtOrientation.mjORIENTATION_QUAT
         body.alt.euler = np.zeros(3)
         body.quat = _RX90
-    for name, (lo, hi) in zip(ARM_JOINTS, JOINT_LIMITS):
+    for name, (lo, hi) in zip(ARM_JOINTS, JOINT_LIMITS, strict=True):
         joint = spec.joint(name)
         joint.range = np.array([lo, hi])
         joint.limited = mujoco.mjtLimited.mjLIMITED_TRUE
@@ -216,7 +216,7 @@ def _fix_panda(spec: mujoco.MjSpec) -> None:
     for i in range(8):
         body = spec.body(f"link{i}")
         kinds = ["viz", "col"] if i < 7 else ["viz", "col", "hand_viz", "hand_col"]
-        for geom, kind in zip(body.geoms, kinds):
+        for geom, kind in zip(body.geoms, kinds, strict=True):
             geom.name = f"link{i}_{kind}" if not kind.startswith("hand") else kind
     # Fingers: delete the kitchen's elongated stand-ins (joints and geoms), keep the bodies fixed.
     finger_mesh = spec.add_mesh(name="finger_true", file=spec.mesh("finger_col").file)
@@ -420,7 +420,10 @@ class Scene:
             raise RobotError(f"could not compile the cell model: {exc}") from None
         self.xml = spec.to_xml()
         m = self.model
-        name = lambda kind, i: mujoco.mj_id2name(m, kind, i) or ""
+
+        def name(kind, i):
+            return mujoco.mj_id2name(m, kind, i) or ""
+
         g_body = [name(mujoco.mjtObj.mjOBJ_BODY, m.geom_bodyid[g]) for g in range(m.ngeom)]
         colliding = (m.geom_contype != 0) | (m.geom_conaffinity != 0)
         self.arm_geoms = np.array(
@@ -504,9 +507,10 @@ class Scene:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # GLFW warns before it fails without a display
                 renderer = mujoco.Renderer(self.model, height=height, width=width)
-        except Exception as exc:  # noqa: BLE001 - any GL failure means the same to the caller
-            _GL_FAILURE = (f"no OpenGL backend: set MUJOCO_GL=egl or osmesa; rendering is optional "
-                           f"({type(exc).__name__}: {exc})")
+        except Exception as exc:
+            _GL_FAILURE = (
+                f"no OpenGL backend: set MUJOCO_GL=egl or osmesa; rendering is optional ({type(exc).__name__}: {exc})"
+            )
             raise RobotError(_GL_FAILURE) from None
         try:
             mujoco.mj_forward(self.model, data)

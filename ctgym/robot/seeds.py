@@ -157,6 +157,7 @@ def _refine(x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, residual, equations)
     then along the stretch of equal margin to the point nearest the middle of the ranges; rounded
     to 1e-4 rad. Falls back to the previous point when SLSQP fails."""
     from scipy.optimize import minimize
+
     mid = (lo + hi) / 2
     on_family = {"type": "eq", "fun": lambda z: equations(z[:6])}
     # Epigraph form: maximise t subject to equations(x) = 0 and t <= every distance to a limit.

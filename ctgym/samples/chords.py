@@ -104,7 +104,7 @@ def _sub(a, b) -> tuple[float, float, float]:
 def _across(x, axis) -> tuple[float, float, float]:
     """The component of ``x`` across the unit ``axis`` (3-tuples of floats)."""
     xa = _dot(x, axis)
-    return tuple(xk - xa * ak if ak != 0.0 else xk for xk, ak in zip(x, axis))
+    return tuple(xk - xa * ak if ak != 0.0 else xk for xk, ak in zip(x, axis, strict=True))
 
 
 class _DetectorRays:
@@ -131,7 +131,7 @@ class _DetectorRays:
         if sorted(x) == [0.0, 0.0, 1.0]:
             return self.comp[x.index(1.0)]
         out = None
-        for c, xk in zip(self.comp, x):
+        for c, xk in zip(self.comp, x, strict=True):
             if xk != 0.0:
                 out = c * xk if out is None else np.add(out, c * xk, out=out)
         return np.zeros(self.shape) if out is None else out
@@ -160,20 +160,20 @@ class _DetectorRays:
         ``|w_p + t r_p|^2 = R^2`` is ``qa t^2 - 2 b t + qc = 0`` (``qa = |r_p|^2``,
         ``b = -r_p . w_p``): the roots ``t_mid -+ sqrt(b^2 - qa qc) / qa``, ``t_mid = b / qa``."""
         if sorted(axis) == [0.0, 0.0, 1.0]:  # a coordinate axis: r_p is r without it
-            r_p = [c for c, ak in zip(self.comp, axis) if not ak]
-            squares = [sq for sq, ak in zip(self.squares, axis) if not ak]
-            w_p = [wk for wk, ak in zip(ws[0], axis) if not ak]
+            r_p = [c for c, ak in zip(self.comp, axis, strict=True) if not ak]
+            squares = [sq for sq, ak in zip(self.squares, axis, strict=True) if not ak]
+            w_p = [wk for wk, ak in zip(ws[0], axis, strict=True) if not ak]
             qa = squares[0] + squares[1]
         else:
             r_a = self.dot(axis)
-            r_p = [c - r_a * ak if ak != 0.0 else c for c, ak in zip(self.comp, axis)]
+            r_p = [c - r_a * ak if ak != 0.0 else c for c, ak in zip(self.comp, axis, strict=True)]
             w_p = list(_across(ws[0], axis))
             qa = r_p[0] * r_p[0]
             qa += r_p[1] * r_p[1]
             qa += r_p[2] * r_p[2]
         inv = 1.0 / qa
         b = None  # -(r_p . w_p)
-        for c, wk in zip(r_p, w_p):
+        for c, wk in zip(r_p, w_p, strict=True):
             if wk != 0.0:
                 b = c * -wk if b is None else np.add(b, c * -wk, out=b)
         b = np.zeros(self.shape) if b is None else b
@@ -262,7 +262,9 @@ def detector_chords(shapes, source, detector, u, v, rows, cols) -> np.ndarray:
         else:
             (spheres if name == "Sphere" else boxes).append((shape, w))
     with np.errstate(divide="ignore", invalid="ignore"):
-        rays = _DetectorRays(d, _vec(u), _vec(v), np.asarray(rows, dtype=np.float64), np.asarray(cols, dtype=np.float64))
+        rays = _DetectorRays(
+            d, _vec(u), _vec(v), np.asarray(rows, dtype=np.float64), np.asarray(cols, dtype=np.float64)
+        )
         span = None  # chords per unit of |r| (cylinders, boxes)
         for (axis, _), group in tubes.items():
             part = rays.tubes(axis, [w for _, w in group], [shape for shape, _ in group])

@@ -89,7 +89,9 @@ class Holder:
             if p.role != "holder":
                 raise SampleError(f"holder {self.name!r}: every part must have role 'holder', got {p.role!r}")
         if len(self.sphere_centres) < 4:
-            raise SampleError(f"holder {self.name!r} needs at least 4 calibration spheres, got {len(self.sphere_centres)}")
+            raise SampleError(
+                f"holder {self.name!r} needs at least 4 calibration spheres, got {len(self.sphere_centres)}"
+            )
 
     @property
     def sphere_centres_mm(self) -> np.ndarray:
@@ -114,9 +116,13 @@ def standard_holder() -> Holder:
     parts = (
         Part(Cylinder((0.0, 0.0, _DISC_BOTTOM_Z_MM + disc_len / 2), _DISC_RADIUS_MM, disc_len), "pom", "holder"),
         Part(
-            Cylinder((0.0, 0.0, STEM_END_Z_MM + stem_len / 2), _STEM_RADIUS_MM, stem_len), "pom", "holder", bounded=False
+            Cylinder((0.0, 0.0, STEM_END_Z_MM + stem_len / 2), _STEM_RADIUS_MM, stem_len),
+            "pom",
+            "holder",
+            bounded=False,
         ),
-    ) + tuple(Part(Sphere(c, _SPHERE_RADIUS_MM), "aluminium", "holder") for c in centres)
+        *(Part(Sphere(c, _SPHERE_RADIUS_MM), "aluminium", "holder") for c in centres),
+    )
     return Holder(
         name="standard",
         parts=parts,

@@ -49,14 +49,18 @@ __all__ = [
 
 IMPORT_SUFFIXES = (".npz", ".npy", ".tif", ".tiff", ".stl")
 _READ_ERRORS = (OSError, ValueError, KeyError, IndexError, EOFError, AttributeError, zipfile.BadZipFile)
-_VOLUME_HELP = "labels: integer (z, y, x); voxel_size: mm, a scalar or (dz, dy, dx); materials: names, index = label, 0 = air"
+_VOLUME_HELP = (
+    "labels: integer (z, y, x); voxel_size: mm, a scalar or (dz, dy, dx); materials: names, index = label, 0 = air"
+)
 
 
 def default_absorbers(materials) -> tuple[str, ...]:
     """The materials attenuating at least as much as aluminium at the reference energy."""
     ref = float(mu_per_mm("aluminium", REFERENCE_ENERGY_KEV))
     return tuple(
-        m for m in dict.fromkeys(materials) if m != "air" and float(mu_per_mm(m, REFERENCE_ENERGY_KEV)) >= ref * (1 - 1e-9)
+        m
+        for m in dict.fromkeys(materials)
+        if m != "air" and float(mu_per_mm(m, REFERENCE_ENERGY_KEV)) >= ref * (1 - 1e-9)
     )
 
 
@@ -121,7 +125,8 @@ def mount_shapes(
     if reach > MAX_RADIUS_MM:
         ext = hi - lo
         raise SampleError(
-            f"{source or name}: content of {ext[0]:.1f} x {ext[1]:.1f} x {ext[2]:.1f} mm (x, y, z) does not fit: centred "
+            f"{source or name}: content of {ext[0]:.1f} x {ext[1]:.1f} x {ext[2]:.1f} mm (x, y, z) "
+            "does not fit: centred "
             f"on the holder and resting on its top face at z = {holder.top_z_mm} mm it reaches {reach:.1f} mm from the "
             f"isocentre; allowed at most {MAX_RADIUS_MM} mm (samples are never scaled)"
         )
@@ -129,7 +134,9 @@ def mount_shapes(
     absorbers = default_absorbers(materials) if absorber_materials is None else tuple(absorber_materials)
     for a in absorbers:
         if a not in materials:
-            raise SampleError(f"{source or name}: absorber material {a!r} is not in the sample ({', '.join(materials)})")
+            raise SampleError(
+                f"{source or name}: absorber material {a!r} is not in the sample ({', '.join(materials)})"
+            )
     return Sample(name, [Part(s, m) for s, m in placed], absorber_materials=absorbers, holder=holder)
 
 
@@ -171,8 +178,10 @@ def sample_from_labels(
     crop = np.ascontiguousarray(lab[k0:k1, j0:j1, i0:i1]).astype(np.uint8 if len(names) <= 256 else np.uint16)
     crop.setflags(write=False)
     dz, dy, dx = vs
-    shapes = [(VoxelShape(crop, vs, (crop.shape[2] * dx / 2, crop.shape[1] * dy / 2, crop.shape[0] * dz / 2), k),
-               names[k]) for k in used]
+    shapes = [
+        (VoxelShape(crop, vs, (crop.shape[2] * dx / 2, crop.shape[1] * dy / 2, crop.shape[0] * dz / 2), k), names[k])
+        for k in used
+    ]
     return mount_shapes(name, shapes, absorber_materials=absorber_materials, holder=holder, source=src)
 
 
@@ -190,8 +199,13 @@ def sample_from_mesh(
     get_material(material)
     if material == "air":
         raise SampleError(f"{source or name}: a mesh sample cannot be made of 'air'")
-    return mount_shapes(name, [(MeshShape(vertices, faces), material)], absorber_materials=absorber_materials,
-                        holder=holder, source=source or name)
+    return mount_shapes(
+        name,
+        [(MeshShape(vertices, faces), material)],
+        absorber_materials=absorber_materials,
+        holder=holder,
+        source=source or name,
+    )
 
 
 def _sidecar(path: Path, required: bool) -> dict:
@@ -199,7 +213,8 @@ def _sidecar(path: Path, required: bool) -> dict:
     if not side.is_file():
         if required:
             raise SampleError(
-                f"{path}: needs a sidecar {side.name} with voxel_size (mm) and materials (names, index = label, 0 = air)"
+                f"{path}: needs a sidecar {side.name} with voxel_size (mm) and materials "
+                "(names, index = label, 0 = air)"
             )
         return {}
     try:
@@ -250,11 +265,20 @@ def load_sample(
         if mesh.faces.size == 0:
             raise SampleError(f"{p}: the mesh has no faces")
         if not mesh.is_watertight:
-            raise SampleError(f"{p}: the mesh is not watertight; a solid needs a closed surface (fix it, e.g. in a mesh repair tool)")
+            raise SampleError(
+                f"{p}: the mesh is not watertight; a solid needs a closed surface (fix it, e.g. in a mesh repair tool)"
+            )
         mat = material if material is not None else str(side.get("material", "pmma"))
         absorbers = absorber_materials if absorber_materials is not None else side.get("absorber_materials")
-        return sample_from_mesh(mesh.vertices, mesh.faces, material=mat, name=name or side.get("name") or p.stem,
-                                absorber_materials=absorbers, holder=holder, source=src)
+        return sample_from_mesh(
+            mesh.vertices,
+            mesh.faces,
+            material=mat,
+            name=name or side.get("name") or p.stem,
+            absorber_materials=absorbers,
+            holder=holder,
+            source=src,
+        )
     if material is not None:
         raise SampleError(f"{p}: the material keyword is for meshes; a labelled volume names its materials")
     if suffix == ".npz":
@@ -269,7 +293,9 @@ def load_sample(
             labels = data["labels"]
             vs = data["voxel_size"] if "voxel_size" in keys else None
             mats = data["materials"] if "materials" in keys else None
-            file_abs = [str(a) for a in data["absorber_materials"].reshape(-1)] if "absorber_materials" in keys else None
+            file_abs = (
+                [str(a) for a in data["absorber_materials"].reshape(-1)] if "absorber_materials" in keys else None
+            )
         side = {}
     else:
         side = _sidecar(p, required=True)
@@ -287,5 +313,12 @@ def load_sample(
                 raise SampleError(f"{p}: cannot read the TIFF stack ({exc})") from None
         vs, mats, file_abs = side.get("voxel_size"), side.get("materials"), side.get("absorber_materials")
     absorbers = absorber_materials if absorber_materials is not None else file_abs
-    return sample_from_labels(labels, vs, mats, name=name or side.get("name") or p.stem,
-                              absorber_materials=absorbers, holder=holder, source=src)
+    return sample_from_labels(
+        labels,
+        vs,
+        mats,
+        name=name or side.get("name") or p.stem,
+        absorber_materials=absorbers,
+        holder=holder,
+        source=src,
+    )

@@ -150,7 +150,8 @@ def random_sample(
     get_material(absorber_material)
     if object_material == absorber_material or "air" in (object_material, absorber_material):
         raise SampleError(
-            f"object and absorber materials must differ and not be 'air', got {object_material!r}, {absorber_material!r}"
+            "object and absorber materials must differ and not be 'air', "
+            f"got {object_material!r}, {absorber_material!r}"
         )
     n_obj = int(rng.integers(1, 5)) if n_objects is None else int(n_objects)
     n_abs = int(rng.integers(1, 3)) if n_absorbers is None else int(n_absorbers)

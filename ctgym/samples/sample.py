@@ -68,7 +68,8 @@ class Part:
     def __post_init__(self):
         if not isinstance(self.shape, Shape):
             raise SampleError(
-                f"a part's shape must be a Box, Cylinder, Sphere, VoxelShape or MeshShape, got {type(self.shape).__name__}"
+                "a part's shape must be a Box, Cylinder, Sphere, VoxelShape or MeshShape, "
+                f"got {type(self.shape).__name__}"
             )
         get_material(self.material)
         if self.role not in ("sample", "holder"):

@@ -3,8 +3,8 @@
 import healpy as hp
 import numpy as np
 import torch
+from ctgym.agents.features import SphereConvExtractor, neighbour_table
 
-from agents.features import SphereConvExtractor, neighbour_table
 from ctgym.observation import observation_space
 
 
@@ -25,7 +25,7 @@ def test_extractor_is_rotation_aware_not_constant():
     space = observation_space(48)
     ext = SphereConvExtractor(space, channels=8)
     torch.manual_seed(0)
-    a = {k: torch.zeros((1,) + s.shape) for k, s in space.spaces.items()}
+    a = {k: torch.zeros((1, *s.shape)) for k, s in space.spaces.items()}
     b = {k: v.clone() for k, v in a.items()}
     b["score"][0, 5] = 1.0
     fa, fb = ext(a), ext(b)
@@ -34,12 +34,22 @@ def test_extractor_is_rotation_aware_not_constant():
 
 
 def test_maskable_ppo_smoke_run_respects_masks(tmp_path):
-    from agents.train import MaskedAgent, train
+    from ctgym.agents.train import MaskedAgent, train
+
     from ctgym.envs.robotic_ct_v0 import RoboticCTEnv
 
     # invalid_action="raise": any masked action during learning fails the test.
-    model = train(config="tiny", sample="paper-1", total_timesteps=256, n_steps=64, batch_size=32, channels=8,
-                  seed=0, out=tmp_path / "agent.zip", invalid_action="raise")
+    model = train(
+        config="tiny",
+        sample="paper-1",
+        total_timesteps=256,
+        n_steps=64,
+        batch_size=32,
+        channels=8,
+        seed=0,
+        out=tmp_path / "agent.zip",
+        invalid_action="raise",
+    )
     assert (tmp_path / "agent.zip").exists()
     agent = MaskedAgent(model)
     env = RoboticCTEnv(config="tiny", sample="paper-1", invalid_action="raise")

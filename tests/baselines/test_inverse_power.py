@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from ctgym.baselines import InversePowerSampler
 from scipy import stats
 
-from baselines import InversePowerSampler
 from ctgym.sphere import Outcome, ScoreMap
 
 
@@ -51,8 +51,14 @@ def test_empirical_frequencies_match_weights():
 def test_s20_paper_scores_and_large_scores_draw_sensibly():
     m = ScoreMap(1)
     m.set_scores(np.arange(12), np.r_[118.0, np.full(11, 558.0)])
-    draws = np.concatenate([InversePowerSampler(s=20, rng=s).predict(
-        {k: np.repeat(v[None], 50, 0) for k, v in _observation(m).items()})[0] for s in range(4)])
+    draws = np.concatenate(
+        [
+            InversePowerSampler(s=20, rng=s).predict(
+                {k: np.repeat(v[None], 50, 0) for k, v in _observation(m).items()}
+            )[0]
+            for s in range(4)
+        ]
+    )
     assert np.all(draws == 0)  # 11 * 3.2e-14 of the mass elsewhere
     m2 = ScoreMap(1)
     m2.set_scores(np.arange(12), 1e3 + np.arange(12.0))

@@ -4,8 +4,16 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from ctgym.baselines import (
+    POLICIES,
+    Circular,
+    GreedyMinScore,
+    InversePowerSampler,
+    RandomPoses,
+    WholeSphere,
+    make_policy,
+)
 
-from baselines import POLICIES, Circular, GreedyMinScore, InversePowerSampler, RandomPoses, WholeSphere, make_policy
 from ctgym.sphere import Outcome, ScoreMap
 
 
@@ -82,7 +90,7 @@ def test_policies_never_play_a_masked_pixel_batched(policy):
         actions, _ = policy.predict(batch, deterministic=bool(step % 2))
         assert isinstance(actions, np.ndarray) and actions.dtype == np.int64 and actions.shape == (4,)
         assert np.all(batch["action_mask"][np.arange(4), actions] == 1)
-        for m, a in zip(maps[:-1], actions[:-1]):
+        for m, a in zip(maps[:-1], actions[:-1], strict=True):
             m.set_outcome(int(a), Outcome.ACQUIRED)
     assert actions[-1] == np.flatnonzero(last.valid)[0]
 

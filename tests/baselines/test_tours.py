@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import healpy as hp
 import numpy as np
+from ctgym.baselines import Circular, WholeSphere
+from ctgym.baselines.whole_sphere import serpentine_rings
 
-from baselines import Circular, WholeSphere
-from baselines.whole_sphere import serpentine_rings
 from ctgym.sphere import Outcome, ScoreMap
 
 

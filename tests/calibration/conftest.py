@@ -142,6 +142,11 @@ def bare_holder(holder):
 def oracle():
     """The analytic image and pose helpers of this module."""
     return SimpleNamespace(
-        render=render, noisy=noisy, pose_pair=pose_pair, pixel_rays=pixel_rays, sphere_chord=sphere_chord,
-        mu_al=MU_AL, mu_pom=MU_POM,
+        render=render,
+        noisy=noisy,
+        pose_pair=pose_pair,
+        pixel_rays=pixel_rays,
+        sphere_chord=sphere_chord,
+        mu_al=MU_AL,
+        mu_pom=MU_POM,
     )

@@ -27,8 +27,9 @@ def sample():
 @pytest.fixture(scope="module")
 def mono():
     """The fast scale, monochromatic (calibrate's shadow model is then exact) and image only."""
-    return load_config("fast", {"physics.polychromatic": False, "calibration.prior_deg": None,
-                                "calibration.prior_mm": None})
+    return load_config(
+        "fast", {"physics.polychromatic": False, "calibration.prior_deg": None, "calibration.prior_mm": None}
+    )
 
 
 @pytest.fixture(scope="module")
@@ -100,8 +101,7 @@ def test_model_at_the_pose_is_the_simulated_image(sample, pose):
     sim = simulate(sample, scanner.geometry(*pose, binning=1), cfg, None, device="cpu").projections[0]
     img = expected_image(sample, scanner, *pose, cfg, subpixels=SPHERE_SUBPIXELS)
     np.testing.assert_allclose(img, sim.to(torch.float64).numpy(), rtol=0, atol=1e-6)
-    moved = expected_image(sample, scanner, *pose, cfg, np.r_[0.0, 0.0, 0.0, 0.0, 0.3, 0.0],
-                           subpixels=SPHERE_SUBPIXELS)
+    moved = expected_image(sample, scanner, *pose, cfg, np.r_[0.0, 0.0, 0.0, 0.0, 0.3, 0.0], subpixels=SPHERE_SUBPIXELS)
     changed = np.abs(moved - img) > 1e-6
     assert 200 < changed.sum() < 5000  # only the spheres' shadows moved
 
@@ -118,6 +118,7 @@ def test_fisher_counts_photons(sample, pose):
     """Without electronic noise the Fisher information is proportional to the photons. With it,
     doubling the photons gains more than twice: the electronic noise's share of the variance
     shrinks (``4 (lambda + s^2) / (2 lambda + s^2)`` per pixel)."""
+
     def fisher(photons, electronic):
         cfg = load_config("fast", {"physics.photons_per_pixel": photons, "physics.electronic_noise": electronic})
         return pose_bound(sample, cfg.scanner.setup(), *pose, cfg).fisher

@@ -67,7 +67,9 @@ def test_polychromatic_shadow_is_the_difference_of_two_measurements():
     ref = resp(np.stack([pom - own, paths[1] + own]))[0] - resp(np.stack([pom, paths[1]]))[0]
     np.testing.assert_allclose(shadow, np.where(own > 0, ref, 0.0), atol=1e-12)
     h = 1e-5
-    fd = (exact_shadow(model, paths, own + h, extra=extra)[0] - exact_shadow(model, paths, own - h, extra=extra)[0]) / (2 * h)
+    fd = (exact_shadow(model, paths, own + h, extra=extra)[0] - exact_shadow(model, paths, own - h, extra=extra)[0]) / (
+        2 * h
+    )
     inside = own > 2 * h
     np.testing.assert_allclose(slope[inside], fd[inside], rtol=1e-6)
     # beam hardening: a millimetre of sphere darkens less behind more body and more sphere

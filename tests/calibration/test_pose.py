@@ -99,8 +99,19 @@ def test_missing_sphere_is_left_out(scanner, holder, cfg, oracle):
 
 def test_overlapping_spheres_raise(scanner, cfg, oracle):
     """Spheres that pairwise line up along the beam: every pair's shadows merge."""
-    centres = np.array([[-12, 20, -25], [12, 20.8, -24.6], [-12, -20, -22], [12, -19.2, -22.4],
-                        [-12, 0, -35], [12, 0.6, -35.5], [-10, 30, -15], [10, 30.5, -15.4]], dtype=float)
+    centres = np.array(
+        [
+            [-12, 20, -25],
+            [12, 20.8, -24.6],
+            [-12, -20, -22],
+            [12, -19.2, -22.4],
+            [-12, 0, -35],
+            [12, 0.6, -35.5],
+            [-10, 30, -15],
+            [10, 30.5, -15.4],
+        ],
+        dtype=float,
+    )
     holder = SimpleNamespace(sphere_centres_mm=centres, sphere_radius_mm=2.5)
     r = np.eye(3)  # beam along the sample's x: each pair overlaps
     img = oracle.render(scanner.geometry(r, np.zeros(3), binning=1), holder, body=False)
@@ -239,6 +250,12 @@ def test_slightly_overlapping_shadows_are_used_and_exact(scanner, holder, cfg, o
     else:
         pytest.fail("no view with one deeply overlapping pair")
     i, j = np.argwhere(depth > 2.5)[0]
-    res = calibrate(oracle.render(scanner.geometry(r, np.zeros(3), binning=1), holder), holder, scanner, r,
-                    np.zeros(3), cfg.calibration)
+    res = calibrate(
+        oracle.render(scanner.geometry(r, np.zeros(3), binning=1), holder),
+        holder,
+        scanner,
+        r,
+        np.zeros(3),
+        cfg.calibration,
+    )
     assert i not in res.spheres and j not in res.spheres

@@ -19,9 +19,14 @@ def test_calibrated_reconstruction_beats_commanded():
     commanded geometry. (With the default 0.1 deg and 0.2 mm the arm's error is a tenth of a
     2 mm voxel, too small for this grid to tell; see scripts/bench_calibration.py.)"""
     err_deg, err_mm = 0.5, 1.0
-    cfg = load_config("fast", {
-        "calibration.prior_deg": err_deg, "calibration.prior_mm": err_mm, "calibration.gate_mm": 4.0,
-    })
+    cfg = load_config(
+        "fast",
+        {
+            "calibration.prior_deg": err_deg,
+            "calibration.prior_mm": err_mm,
+            "calibration.gate_mm": 4.0,
+        },
+    )
     scanner = cfg.scanner.setup()
     sample = get_sample("paper-1")
     rng = np.random.default_rng(0)

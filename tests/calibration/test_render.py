@@ -37,7 +37,9 @@ def unit_rays(geom, rows, cols):
     """Source ``(3,)`` and unit rays ``(..., 3)`` through the detector points at pixel coordinates
     ``rows``, ``cols`` (arrays of one shape, pixel indices)."""
     n_r, n_c = geom.det_shape
-    point = geom.det[0] + (cols - (n_c - 1) / 2.0)[..., None] * geom.u[0] + (rows - (n_r - 1) / 2.0)[..., None] * geom.v[0]
+    point = (
+        geom.det[0] + (cols - (n_c - 1) / 2.0)[..., None] * geom.u[0] + (rows - (n_r - 1) / 2.0)[..., None] * geom.v[0]
+    )
     ray = point - geom.src[0]
     return geom.src[0], ray / np.linalg.norm(ray, axis=-1, keepdims=True)
 
@@ -140,7 +142,7 @@ def test_blurred_sphere_templates(scanner, holder):
     np.testing.assert_allclose(blurred, ref_blur, rtol=0, atol=TOL_MM)
 
 
-@pytest.mark.parametrize("pose, overlap", list(zip(POSES, (False, True, True))))
+@pytest.mark.parametrize("pose, overlap", list(zip(POSES, (False, True, True), strict=True)))
 def test_body_images_follow_the_rim_rule(scanner, holder, pose, overlap):
     """The body (its pixel means where its Laplacian flags a rim, else the central ray) and the
     other spheres (at the pixel centres, only those whose shadows reach a window) with their
@@ -150,7 +152,7 @@ def test_body_images_follow_the_rim_rule(scanner, holder, pose, overlap):
     centres = holder.sphere_centres_mm
     fast = render_body(geom, win, body, [0.0], 0, centres, centres, holder.sphere_radius_mm)[0]
     ref = reference_body(geom, holder, win, 1, others=True)
-    assert fast.shape == (2, 3) + win.mask.shape
+    assert fast.shape == (2, 3, *win.mask.shape)
     np.testing.assert_allclose(fast, with_derivatives(ref, 1), rtol=0, atol=TOL_MM)
     assert np.any(ref[0] > 0) and np.any(ref[1] > 0) == overlap  # the body; neighbours' shadows
     bare = render_body(geom, win, body, [0.0])[0]
@@ -162,8 +164,9 @@ def test_blurred_body_images(scanner, holder):
     blur, pad = 1.0, 4
     body = holder_body(holder)
     fast = render_body(geom, win, body, [blur], 0, None)[0]
-    ref = gaussian_filter(reference_body(geom, holder, win, pad, others=False), blur, mode="nearest", truncate=3.0,
-                          axes=(-2, -1))
+    ref = gaussian_filter(
+        reference_body(geom, holder, win, pad, others=False), blur, mode="nearest", truncate=3.0, axes=(-2, -1)
+    )
     np.testing.assert_allclose(fast, with_derivatives(ref, pad), rtol=0, atol=TOL_MM)
 
 
@@ -178,7 +181,9 @@ def test_shadow_extent_is_the_bounding_box_of_the_exact_shadow_ellipse(scanner, 
     centre, _, q = shadow_ellipses(geom, holder.sphere_centres_mm, holder.sphere_radius_mm)
     k = q[:, 2, 2] + np.einsum("ni,ni->n", q[:, :2, 2], centre)
     half = np.sqrt(np.diagonal(np.linalg.inv(-q[:, :2, :2] / k[:, None, None]), axis1=1, axis2=2))  # (N, 2)
-    r_lo, r_hi, c_lo, c_hi = (np.asarray(e) for e in _shadow_extent(geom, holder.sphere_centres_mm, holder.sphere_radius_mm))
+    r_lo, r_hi, c_lo, c_hi = (
+        np.asarray(e) for e in _shadow_extent(geom, holder.sphere_centres_mm, holder.sphere_radius_mm)
+    )
     np.testing.assert_allclose(r_lo, centre[:, 0] - half[:, 0], atol=1e-7)
     np.testing.assert_allclose(r_hi, centre[:, 0] + half[:, 0], atol=1e-7)
     np.testing.assert_allclose(c_lo, centre[:, 1] - half[:, 1], atol=1e-7)

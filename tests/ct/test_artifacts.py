@@ -30,8 +30,9 @@ def _scan_and_reconstruct(sample, cfg, rng):
         images.append(m.projections[0])
         geoms.append(scanner.geometry(rots[k], np.zeros(3)))
     vol_geom = cfg.recon.loop_geometry()
-    volume = reconstruct(torch.stack(images), vol_geom, ConeBeamGeometry.concatenate(geoms),
-                         iterations=30, tikhonov=cfg.recon.tikhonov)
+    volume = reconstruct(
+        torch.stack(images), vol_geom, ConeBeamGeometry.concatenate(geoms), iterations=30, tikhonov=cfg.recon.tikhonov
+    )
     return volume.numpy(), vol_geom
 
 

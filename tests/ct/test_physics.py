@@ -212,12 +212,13 @@ def test_cropped_slab_projection_equals_full_grid(monkeypatch):
     cfg = _cfg(noise=False)
     sample = get_sample("paper-1")
     grid = VolumeGeometry.cube(40, 100.0)
-    geom = ConeBeamGeometry.circular(n_views=3, sod_mm=300, sdd_mm=1200, det_shape=(40, 40), pixel_mm=6.75,
-                                     tilt_rad=0.4)
+    geom = ConeBeamGeometry.circular(
+        n_views=3, sod_mm=300, sdd_mm=1200, det_shape=(40, 40), pixel_mm=6.75, tilt_rad=0.4
+    )
     names, paths = ph.material_paths(sample, grid, geom, cfg.physics)
     fr = ph.material_fractions(sample, grid, cfg.physics)
     assert set(names) == set(fr) == {"pom", "aluminium", "pmma"}
-    for name, p in zip(names, paths):
+    for name, p in zip(names, paths, strict=True):
         torch.testing.assert_close(p, forward_project(fr[name], grid, geom), rtol=1e-4, atol=1e-4)
     # tiny slabs: the same paths
     ph._FRACTIONS.clear()
@@ -341,8 +342,12 @@ def test_calibration_spheres_are_exact_pixel_means(direction):
     # The same sample without the spheres: POM where they were.
     holder = sample.holder
     body = tuple(p for p in holder.parts if type(p.shape).__name__ != "Sphere")
-    plain = Sample("plain", sample.parts, absorber_materials=sample.absorber_materials,
-                   holder=dataclasses.replace(holder, parts=body))
+    plain = Sample(
+        "plain",
+        sample.parts,
+        absorber_materials=sample.absorber_materials,
+        holder=dataclasses.replace(holder, parts=body),
+    )
     assert (plain.labels_at(sample.sphere_centres_mm) == plain.label_of("pom")).all()
     scanner = cfg.scanner.setup()
     geom = scanner.geometry(rotation_from_direction(direction, 0.3), np.array([0.4, -0.3, 0.2]), binning=1)
@@ -375,7 +380,10 @@ def test_exact_holder_body_matches_fine_sub_rays():
     from ctgym.samples.chords import ray_chords
 
     paths = ph.analytic_paths(body, geom)["pom"][0]
-    chords = lambda s, r: sum(ray_chords(b[0], s, r) for b in body)
+
+    def chords(s, r):
+        return sum(ray_chords(b[0], s, r) for b in body)
+
     rule = _sub_ray_mean(chords, geom, 4)
     assert rule.max() > 20.0
     np.testing.assert_allclose(paths, rule, atol=1e-3)

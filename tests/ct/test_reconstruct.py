@@ -58,10 +58,11 @@ def _objective(op, x, b, lam, w=None):
 def test_cg_reconstructs_the_phantom_with_a_monotone_objective(problem):
     truth, b, op = problem
     seen = []
-    x = reconstruct(b, VOL, GEOM, iterations=30, tikhonov=0.0, projector=op,
-                    callback=lambda k, x, res: seen.append((k, res)))
+    x = reconstruct(
+        b, VOL, GEOM, iterations=30, tikhonov=0.0, projector=op, callback=lambda k, x, res: seen.append((k, res))
+    )
     assert _rel(x, truth) < 0.05
-    ks, res = zip(*seen)
+    ks, res = zip(*seen, strict=True)
     assert list(ks) == list(range(1, 31))
     assert np.all(np.diff(res) <= 1e-6 * res[0]), "CG must decrease the objective monotonically"
     assert res[-1] < 0.01 * res[0]
@@ -74,8 +75,9 @@ def test_cg_solves_the_tikhonov_normal_equations(problem):
     _, b, op = problem
     tik = 1e-2
     seen = []
-    x = cg(b, VOL, GEOM, iterations=40, tikhonov=tik, tol=0.0, projector=op,
-           callback=lambda k, x, res: seen.append(res))
+    x = cg(
+        b, VOL, GEOM, iterations=40, tikhonov=tik, tol=0.0, projector=op, callback=lambda k, x, res: seen.append(res)
+    )
     lam = tik * tikhonov_scale(op)
     normal = op.adjoint(b)
     grad = normal - op.adjoint(op.forward(x)) - lam * x

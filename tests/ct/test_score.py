@@ -23,9 +23,11 @@ def _ray_distances(geom) -> np.ndarray:
     rows, cols = geom.det_shape
     cc = np.arange(cols) - (cols - 1) / 2
     rr = np.arange(rows) - (rows - 1) / 2
-    pix = geom.det[:, None, None] + cc[None, None, :, None] * geom.u[:, None, None] + rr[None, :, None, None] * geom.v[
-        :, None, None
-    ]
+    pix = (
+        geom.det[:, None, None]
+        + cc[None, None, :, None] * geom.u[:, None, None]
+        + rr[None, :, None, None] * geom.v[:, None, None]
+    )
     d = pix - geom.src[:, None, None]
     return np.linalg.norm(np.cross(geom.src[:, None, None], d), axis=-1) / np.linalg.norm(d, axis=-1)
 

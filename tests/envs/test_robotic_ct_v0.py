@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import ctgym  # noqa: F401  (registers the ids)
+from ctgym.config import load_config
 from ctgym.envs import ENV_IDS
 from ctgym.envs.robotic_ct_v0 import RoboticCTEnv
 from ctgym.observation import PIXEL_KEYS
@@ -91,7 +92,7 @@ def test_same_seed_same_episode():
     a_obs, a_r = _rollout(7)
     b_obs, b_r = _rollout(7)
     assert a_r == b_r
-    for oa, ob in zip(a_obs, b_obs):
+    for oa, ob in zip(a_obs, b_obs, strict=True):
         for k in oa:
             np.testing.assert_array_equal(oa[k], ob[k])
 
@@ -118,6 +119,22 @@ def test_invalid_action_penalty_then_truncation():
         assert info["invalid_action"] and r == -0.5 and not term
         assert trunc == (k == 2)
     assert e.session.n_acquired == n_before
+
+
+def test_episode_truncated_at_the_configs_max_episode_steps():
+    # tiny.yaml's env.max_episode_steps is the truncation point (invalid steps count as steps)
+    limit = load_config("tiny").env.max_episode_steps
+    env = gym.make("ctgym/RoboticCT-v0", config="tiny", sample="paper-1", max_invalid_in_row=10 * limit)
+    env.reset(seed=0)
+    bad = int(np.flatnonzero(~env.unwrapped.action_masks())[0])
+    for k in range(1, limit + 1):
+        *_, term, trunc, _ = env.step(bad)
+        assert not term and trunc == (k == limit)
+    short = RoboticCTEnv(**TINY, overrides={"env.max_episode_steps": 2})
+    short.reset(seed=0)
+    valid = np.flatnonzero(short.action_masks())
+    assert not short.step(int(valid[0]))[3]
+    assert short.step(int(valid[1]))[3]
 
 
 def test_invalid_action_raise_names_the_pixel():
@@ -180,8 +197,9 @@ def test_render_adds_the_robot_view_where_opengl_works():
     import sys
 
     env = dict(os.environ, MUJOCO_GL="egl")  # MuJoCo picks its GL backend at import: a fresh process
-    out = subprocess.run([sys.executable, "-c", _ROBOT_FRAME], env=env, capture_output=True, text=True, timeout=600,
-                         check=False)
+    out = subprocess.run(
+        [sys.executable, "-c", _ROBOT_FRAME], env=env, capture_output=True, text=True, timeout=600, check=False
+    )
     assert out.returncode == 0, out.stderr[-2000:]
     last = out.stdout.split()
     if last[-1] == "no-gl":
@@ -201,9 +219,8 @@ def test_pickle_round_trip():
 
 
 def test_async_vector_env_with_masks():
+    from ctgym.agents.train import make_env_fn
     from gymnasium.vector import AsyncVectorEnv
-
-    from agents.train import make_env_fn
 
     # "spawn": a forked child of a process whose torch/OpenMP threads are running can deadlock.
     vec = AsyncVectorEnv([make_env_fn("tiny", "paper-1", seed=i) for i in range(2)], context="spawn")
@@ -217,7 +234,7 @@ def test_async_vector_env_with_masks():
 
 
 def test_subproc_vec_env_masks_per_env():
-    from agents.train import make_vec_env
+    from ctgym.agents.train import make_vec_env
 
     vec = make_vec_env(2, subprocess=True, config="tiny", sample="paper-1", seed=0)
     vec.reset()

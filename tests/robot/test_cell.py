@@ -90,8 +90,13 @@ def test_move_falls_back_to_another_roll_when_the_asked_one_is_blocked(cell):
     """A pose whose configuration collides is unreachable itself; the move picks another roll."""
     d = np.array([1.0, 0.0, 0.2])
     good = cell.solve(d, q_start=cell.home_q)
-    blocked = type(good)(good.direction, good.roll_rad, np.array([0.39, 1.74, 0.53, -1.81, -1.18, 2.37, 1.28]),
-                         good.rotation, good.translation_mm)
+    blocked = type(good)(
+        good.direction,
+        good.roll_rad,
+        np.array([0.39, 1.74, 0.53, -1.81, -1.18, 2.37, 1.28]),
+        good.rotation,
+        good.translation_mm,
+    )
     res = cell.move(cell.home_q, blocked, np.random.default_rng(0))
     assert res is not None and not res.failed
     assert res.solution.roll_rad != blocked.roll_rad

@@ -175,7 +175,11 @@ def _avoidance_cases(cell, nside: int = 4):
                     continue
                 cell.scene.kinematics(data, avoided)
                 chk = cell.check(avoided, r_lab)
-                if not cell.scene.in_collision(data) and chk.position_error_mm <= 0.1 and chk.orientation_error_deg <= 0.05:
+                if (
+                    not cell.scene.in_collision(data)
+                    and chk.position_error_mm <= 0.1
+                    and chk.orientation_error_deg <= 0.05
+                ):
                     yield -min(c[2] for c in contacts), pix, k, name
 
 

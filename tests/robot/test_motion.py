@@ -22,7 +22,9 @@ def _collision_points(scene, data) -> np.ndarray:
     """World points on every collision geom: hull vertices of meshes, 14 surface points of spheres/capsules."""
     m = scene.model
     pts = []
-    dirs = np.vstack([np.eye(3), -np.eye(3), np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T / 3**0.5])
+    dirs = np.vstack(
+        [np.eye(3), -np.eye(3), np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T / 3**0.5]
+    )
     for g in np.concatenate([scene.arm_geoms, scene.sample_geoms]):
         rot = data.geom_xmat[g].reshape(3, 3)
         if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH:
@@ -121,7 +123,7 @@ def test_duration_grows_with_joint_distance_and_respects_the_limits(cell):
 
 def test_stop_at_cuts_the_path_where_the_arm_is(cell):
     planner = cell.planner
-    path = np.stack([HOME_Q, HOME_Q + 0.3, HOME_Q + [0.3, 0.1, 0.3, 0.3, 0.3, 0.3, 0.5]])
+    path = np.stack([HOME_Q, HOME_Q + 0.3, HOME_Q + np.array([0.3, 0.1, 0.3, 0.3, 0.3, 0.3, 0.5])])
     total = planner.duration(path)
     np.testing.assert_array_equal(planner.stop_at(path, total + 1)[-1], path[-1])
     first = planner.duration(path[:2])

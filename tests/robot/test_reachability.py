@@ -82,7 +82,7 @@ def test_cache_key_changes_with_the_fixed_ik_seeds(cell, monkeypatch):
     key = cell.cache_key()
     seeds = dict(cell_module.SEED_CONFIGURATIONS)
     axis, q = seeds["above"]
-    seeds["above"] = (axis, (0.1,) + tuple(q[1:]))
+    seeds["above"] = (axis, (0.1, *q[1:]))
     monkeypatch.setattr(cell_module, "SEED_CONFIGURATIONS", seeds)
     assert cell.cache_key() != key
 

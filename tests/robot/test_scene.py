@@ -34,8 +34,15 @@ def test_sample_site_follows_the_team_frame_rules(cell, dh, fast_config):
 
 def test_joint_limits_are_frankas_published_ones(cell):
     published = np.array(
-        [[-2.8973, 2.8973], [-1.7628, 1.7628], [-2.8973, 2.8973], [-3.0718, -0.0698],
-         [-2.8973, 2.8973], [-0.0175, 3.7525], [-2.8973, 2.8973]]
+        [
+            [-2.8973, 2.8973],
+            [-1.7628, 1.7628],
+            [-2.8973, 2.8973],
+            [-3.0718, -0.0698],
+            [-2.8973, 2.8973],
+            [-0.0175, 3.7525],
+            [-2.8973, 2.8973],
+        ]
     )
     np.testing.assert_array_equal(cell.scene.model.jnt_range, published)
     assert cell.scene.model.nq == 7
@@ -48,8 +55,8 @@ def test_lab_frame_placement_puts_source_and_detector_on_the_beam(cell, fast_con
     det = p.lab_to_world([setup.sdd_mm - setup.sod_mm, 0, 0])
     iso = np.asarray(fast_config.robot.isocentre_m)
     # lab x (beam) -> world +y, lab y -> world -x, lab z -> world +z
-    np.testing.assert_allclose(spot, iso + [0, -setup.sod_mm / 1000, 0])
-    np.testing.assert_allclose(det, iso + [0, (setup.sdd_mm - setup.sod_mm) / 1000, 0])
+    np.testing.assert_allclose(spot, iso + np.array([0, -setup.sod_mm / 1000, 0]))
+    np.testing.assert_allclose(det, iso + np.array([0, (setup.sdd_mm - setup.sod_mm) / 1000, 0]))
     np.testing.assert_allclose(LAB_TO_WORLD @ [0, 1, 0], [-1, 0, 0])
     # The beam cone's vertices are the spot and the four sensitive corners.
     m = cell.scene.model
@@ -79,8 +86,12 @@ def test_home_is_free_of_contacts_and_beam(cell):
 
 @pytest.mark.parametrize(
     "name, part, other",
-    [("table", "link5_col", "table"), ("detector", "hand_col", "detector_housing"),
-     ("source", "link6_col", "source_housing"), ("self", "link2_col", "link5_col")],
+    [
+        ("table", "link5_col", "table"),
+        ("detector", "hand_col", "detector_housing"),
+        ("source", "link6_col", "source_housing"),
+        ("self", "link2_col", "link5_col"),
+    ],
 )
 def test_planted_collisions_are_caught(cell, planted, name, part, other):
     data = mujoco.MjData(cell.scene.model)

@@ -57,7 +57,7 @@ def test_ray_along_the_cylinder_axis():
     origin = np.array([-300.0, 0.0, 0.0])
     np.testing.assert_allclose(ray_chords(shape, origin, np.array([[1.0, 0.0, 0.0]])), [16.0])
     off = np.array([[1.0, 0.0, 0.0]])
-    np.testing.assert_allclose(ray_chords(shape, origin + [0, 20.0, 0], off), [0.0])
+    np.testing.assert_allclose(ray_chords(shape, origin + np.array([0, 20.0, 0]), off), [0.0])
 
 
 def test_holder_body_leaves_out_the_spheres():
@@ -107,9 +107,13 @@ def test_detector_chords_sum_shapes_in_any_layout():
     pr, pc = rng.uniform(-50, 50, 40), rng.uniform(-50, 50, 40)
     o = np.array([-0.25, 0.25])
     last = detector_chords(GRID_SHAPES, SRC, DET, U, V, pr + o[:, None, None], pc + o[None, :, None])  # (2, 2, P)
-    first = detector_chords(GRID_SHAPES, SRC, DET, U, V, pr[:, None, None] + o[:, None], pc[:, None, None] + o)  # (P, 2, 2)
+    first = detector_chords(
+        GRID_SHAPES, SRC, DET, U, V, pr[:, None, None] + o[:, None], pc[:, None, None] + o
+    )  # (P, 2, 2)
     np.testing.assert_allclose(last.transpose(2, 0, 1), first, rtol=0, atol=1e-9)
-    singles = sum(detector_chords([s], SRC, DET, U, V, pr + o[:, None, None], pc + o[None, :, None]) for s in GRID_SHAPES)
+    singles = sum(
+        detector_chords([s], SRC, DET, U, V, pr + o[:, None, None], pc + o[None, :, None]) for s in GRID_SHAPES
+    )
     np.testing.assert_allclose(last, singles, rtol=0, atol=1e-9)
     assert np.any(last > 0)
     np.testing.assert_array_equal(detector_chords([], SRC, DET, U, V, pr[:, None], pc[None, :]), np.zeros((40, 40)))
@@ -122,18 +126,25 @@ def test_detector_chords_along_and_across_an_axis():
     its end faces) cross its diameter inside the faces' slab and nothing outside it."""
     disc = Cylinder((0.0, 0.0, 0.0), 10.0, 16.0)
     u, v = np.array([1.6875, 0.0, 0.0]), np.array([0.0, 1.6875, 0.0])
-    along = detector_chords([disc], (0.0, 0.0, -300.0), (0.0, 0.0, 900.0), u, v, np.array([0.0, 0.0]), np.array([0.0, 23.5]))
+    along = detector_chords(
+        [disc], (0.0, 0.0, -300.0), (0.0, 0.0, 900.0), u, v, np.array([0.0, 0.0]), np.array([0.0, 23.5])
+    )
     np.testing.assert_allclose(along[0], 16.0, atol=1e-12)  # the axis itself
     e = np.array([[0.0, 0.0, 1200.0], [23.5 * 1.6875, 0.0, 1200.0]])
-    np.testing.assert_allclose(along, ray_chords(disc, np.array([0.0, 0.0, -300.0]), e / np.linalg.norm(e, axis=1, keepdims=True)),
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        along, ray_chords(disc, np.array([0.0, 0.0, -300.0]), e / np.linalg.norm(e, axis=1, keepdims=True)), atol=1e-9
+    )
     assert 0.0 < along[1] < 15.0  # in through an end face, out through the side wall
     u, v = np.array([0.0, 1.6875, 0.0]), np.array([0.0, 0.0, 1.6875])
     for z, expect in ((0.0, 20.0), (5.0, 20.0), (12.0, 0.0)):
         across = detector_chords([disc], (-300.0, 0.0, z), (900.0, 0.0, z), u, v, np.zeros(1), np.zeros(1))
         np.testing.assert_allclose(across, [expect], atol=1e-12)
-        np.testing.assert_allclose(across, ray_chords(disc, np.array([-300.0, 0.0, z]), np.array([[1.0, 0.0, 0.0]])), atol=1e-12)
+        np.testing.assert_allclose(
+            across, ray_chords(disc, np.array([-300.0, 0.0, z]), np.array([[1.0, 0.0, 0.0]])), atol=1e-12
+        )
     box = Box((0.0, 0.0, 0.0), (10.0, 12.0, 14.0))
-    face_on = detector_chords([box], (-300.0, 0.0, 0.0), (900.0, 0.0, 0.0), u, v, np.array([0.0, 3.0]), np.array([0.0, 0.0]))
+    face_on = detector_chords(
+        [box], (-300.0, 0.0, 0.0), (900.0, 0.0, 0.0), u, v, np.array([0.0, 3.0]), np.array([0.0, 0.0])
+    )
     np.testing.assert_allclose(face_on[0], 10.0, atol=1e-12)
     assert np.isfinite(face_on).all() and face_on[1] > 10.0  # an oblique ray through the same faces

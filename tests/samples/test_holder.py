@@ -72,7 +72,7 @@ def test_spheres_voxelise_as_holder_aluminium(name):
     lab = s.labels(vg)
     hm = s.holder_mask(vg)
     for c in s.sphere_centres_mm:
-        idx = tuple(np.argmin(np.abs(vg.axis_mm(a) - v)) for a, v in zip("zyx", c[::-1]))
+        idx = tuple(np.argmin(np.abs(vg.axis_mm(a) - v)) for a, v in zip("zyx", c[::-1], strict=True))
         assert s.materials[lab[idx]] == "aluminium" and hm[idx]
     # the whole holder is within the bounding radius, except the stem below the cube
     assert s.bounding_radius_mm <= MAX_RADIUS_MM

@@ -57,8 +57,13 @@ def test_npz_anisotropic_and_cropped(tmp_path):
     lab = np.zeros((8, 9, 10), dtype=np.int32)
     lab[2:5, 3:7, 1:9] = 1  # air padding around: cropped before placement
     path = tmp_path / "aniso.npz"
-    np.savez(path, labels=lab, voxel_size=np.array([2.0, 1.0, 0.5]), materials=np.array(["air", "pom"]),
-             absorber_materials=np.array([], dtype="<U1"))
+    np.savez(
+        path,
+        labels=lab,
+        voxel_size=np.array([2.0, 1.0, 0.5]),
+        materials=np.array(["air", "pom"]),
+        absorber_materials=np.array([], dtype="<U1"),
+    )
     s = load_sample(path)
     assert s.absorber_materials == ()
     grid = VolumeGeometry((200, 200, 200), 0.25)
@@ -111,20 +116,30 @@ def _bad(tmp_path, name, **arrays):
         ({"labels": np.ones((4, 4), np.uint8), "voxel_size": 1.0, "materials": np.array(MATS)}, "3-D"),
         ({"labels": np.ones((4, 4, 4), np.float32), "voxel_size": 1.0, "materials": np.array(MATS)}, "integers"),
         ({"labels": np.ones((4, 4, 4), np.uint8), "materials": np.array(MATS)}, "missing voxel_size"),
-        ({"labels": np.ones((4, 4, 4), np.uint8), "voxel_size": [1.0, 2.0], "materials": np.array(MATS)},
-         r"\(dz, dy, dx\)"),
+        (
+            {"labels": np.ones((4, 4, 4), np.uint8), "voxel_size": [1.0, 2.0], "materials": np.array(MATS)},
+            r"\(dz, dy, dx\)",
+        ),
         ({"labels": np.ones((4, 4, 4), np.uint8), "voxel_size": -1.0, "materials": np.array(MATS)}, "positive"),
-        ({"labels": np.ones((4, 4, 4), np.uint8), "voxel_size": 1.0, "materials": np.array(["air", "cheese"])},
-         "unknown material 'cheese'.*pmma"),
-        ({"labels": np.full((4, 4, 4), 5, np.uint8), "voxel_size": 1.0, "materials": np.array(MATS)},
-         "label 5 has no material.*0=air"),
-        ({"labels": np.ones((4, 4, 4), np.uint8), "voxel_size": 1.0, "materials": np.array(["pmma", "air"])},
-         r"materials\[0\] must be 'air'"),
+        (
+            {"labels": np.ones((4, 4, 4), np.uint8), "voxel_size": 1.0, "materials": np.array(["air", "cheese"])},
+            "unknown material 'cheese'.*pmma",
+        ),
+        (
+            {"labels": np.full((4, 4, 4), 5, np.uint8), "voxel_size": 1.0, "materials": np.array(MATS)},
+            "label 5 has no material.*0=air",
+        ),
+        (
+            {"labels": np.ones((4, 4, 4), np.uint8), "voxel_size": 1.0, "materials": np.array(["pmma", "air"])},
+            r"materials\[0\] must be 'air'",
+        ),
         ({"labels": np.zeros((4, 4, 4), np.uint8), "voxel_size": 1.0, "materials": np.array(MATS)}, "only air"),
         ({"voxel_size": 1.0, "materials": np.array(MATS)}, "missing array 'labels'"),
         ({"labels": np.ones((4, 4, 4), np.uint8), "voxel_size": 1.0}, "missing materials"),
-        ({"labels": np.ones((10, 10, 10), np.uint8), "voxel_size": 9.0, "materials": np.array(MATS)},
-         r"does not fit.*at most 50.0 mm.*never scaled"),
+        (
+            {"labels": np.ones((10, 10, 10), np.uint8), "voxel_size": 9.0, "materials": np.array(MATS)},
+            r"does not fit.*at most 50.0 mm.*never scaled",
+        ),
     ],
 )
 def test_malformed_volumes(tmp_path, arrays, match):
@@ -136,11 +151,11 @@ def test_malformed_volumes(tmp_path, arrays, match):
 def test_malformed_files(tmp_path):
     lab = _volume()
     tifffile.imwrite(tmp_path / "nojson.tif", lab)
-    with pytest.raises(SampleError, match="sidecar nojson.json with voxel_size"):
+    with pytest.raises(SampleError, match=r"sidecar nojson.json with voxel_size"):
         load_sample(tmp_path / "nojson.tif")
     np.save(tmp_path / "a.npy", lab)
     (tmp_path / "a.json").write_text(json.dumps({"voxel_size": 1, "materials": MATS, "colour": "red"}))
-    with pytest.raises(SampleError, match="unknown keys.*colour.*allowed"):
+    with pytest.raises(SampleError, match=r"unknown keys.*colour.*allowed"):
         load_sample(tmp_path / "a.npy")
     (tmp_path / "a.json").write_text("{not json")
     with pytest.raises(SampleError, match="not valid JSON"):
@@ -157,7 +172,7 @@ def test_malformed_files(tmp_path):
     with pytest.raises(SampleError, match="unknown material"):
         load_sample(tmp_path / "big.stl", material="cheese")
     (tmp_path / "x.obj").write_text("")
-    with pytest.raises(SampleError, match="unsupported file type '.obj'.*npz"):
+    with pytest.raises(SampleError, match=r"unsupported file type '.obj'.*npz"):
         load_sample(tmp_path / "x.obj")
     with pytest.raises(SampleError, match="no such file"):
         load_sample(tmp_path / "missing.npz")

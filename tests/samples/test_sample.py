@@ -89,11 +89,11 @@ def test_anisotropic_grid_voxel_centres():
 
 def test_validation_errors_name_the_problem():
     box = Part(Box((0.0, 0.0, 0.0), (10.0, 10.0, 10.0)), "pmma")
-    with pytest.raises(SampleError, match="unknown material 'unobtainium'.*pmma"):
+    with pytest.raises(SampleError, match=r"unknown material 'unobtainium'.*pmma"):
         Part(Box((0.0, 0.0, 0.0), (1.0, 1.0, 1.0)), "unobtainium")
     with pytest.raises(SampleError, match="absorber material 'steel' is not a material of its parts"):
         Sample("x", [box], absorber_materials=("steel",))
-    with pytest.raises(SampleError, match="does not fit.*50.0 mm"):
+    with pytest.raises(SampleError, match=r"does not fit.*50.0 mm"):
         Sample("x", [Part(Box((0.0, 0.0, 45.0), (10.0, 10.0, 10.0)), "pmma")])
     with pytest.raises(SampleError, match="role 'sample'"):
         Sample("x", [Part(box.shape, "pmma", "holder")])
@@ -105,7 +105,7 @@ def test_validation_errors_name_the_problem():
 
 def test_get_sample_names():
     assert {"paper-1", "paper-2"} <= set(list_samples())
-    with pytest.raises(SampleError, match="unknown sample 'paper-3'.*paper-1"):
+    with pytest.raises(SampleError, match=r"unknown sample 'paper-3'.*paper-1"):
         get_sample("paper-3")
     s = get_sample("paper-2")
     assert get_sample(s) is s
