@@ -30,14 +30,13 @@ bounded by processing rays in chunks of at most ``max_samples`` (slice, ray) poi
 
 from __future__ import annotations
 
-from collections import OrderedDict
 from dataclasses import dataclass
-from threading import Lock
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ctgym.cache import LRUCache
 from ctgym.errors import GeometryError
 from ctgym.geometry import ConeBeamGeometry, VolumeGeometry
 
@@ -85,53 +84,25 @@ _VIEW_CACHE_MAX_RAYS = 1 << 14
 _VIEW_CACHE_BYTES = {"cpu": 256 << 20, "cuda": 1 << 30}
 
 
-class _ViewPlanCache:
-    """A byte-bounded LRU of per-view ray tables, keyed by (grid, device, the view's exact geometry)."""
-
-    def __init__(self):
-        self.data: OrderedDict = OrderedDict()
-        self.nbytes: dict[str, int] = {"cpu": 0, "cuda": 0}
-        self.lock = Lock()
-
-    @staticmethod
-    def _kind(key) -> str:
-        return "cuda" if key[2].startswith("cuda") else "cpu"
-
-    def get(self, key):
-        with self.lock:
-            hit = self.data.get(key)
-            if hit is not None:
-                self.data.move_to_end(key)
-            return hit
-
-    def put(self, key, table) -> None:
-        size = 0 if table is None else sum(t.numel() * t.element_size() for t in table)
-        kind = self._kind(key)
-        with self.lock:
-            if key in self.data:
-                return
-            self.data[key] = table if table is not None else _EMPTY_VIEW
-            self.nbytes[kind] += size
-            for k in list(self.data):
-                if self.nbytes[kind] <= _VIEW_CACHE_BYTES[kind]:
-                    break
-                if self._kind(k) == kind:
-                    old = self.data.pop(k)
-                    self.nbytes[kind] -= 0 if old is _EMPTY_VIEW else sum(t.numel() * t.element_size() for t in old)
-
-    def clear(self) -> None:
-        with self.lock:
-            self.data.clear()
-            self.nbytes = {"cpu": 0, "cuda": 0}
+def _table_bytes(table: tuple) -> int:
+    """Bytes of a per-view ray table (the tensors it holds)."""
+    return sum(t.numel() * t.element_size() for t in table)
 
 
 _EMPTY_VIEW = ()  # a cached view none of whose rays meets the volume
-_VIEW_PLANS = _ViewPlanCache()
+_VIEW_PLANS = {kind: LRUCache(max_bytes=size, sizeof=_table_bytes) for kind, size in _VIEW_CACHE_BYTES.items()}
+"""Per-view plans by device kind, keyed by :func:`_view_key`."""
+
+
+def _plans(key: tuple) -> LRUCache:
+    """The plan cache of the device kind of ``key``."""
+    return _VIEW_PLANS["cuda" if key[2].startswith("cuda") else "cpu"]
 
 
 def clear_plan_cache() -> None:
     """Forget the cached per-view plans (they are only a speed-up; results never depend on them)."""
-    _VIEW_PLANS.clear()
+    for cache in _VIEW_PLANS.values():
+        cache.clear()
 
 
 def _view_key(vol_geom: VolumeGeometry, device: torch.device, geom: ConeBeamGeometry, i: int) -> tuple:
@@ -198,8 +169,8 @@ class Projector:
     Build it once and call :meth:`forward` / :meth:`adjoint` many times. The per-ray set-up
     (dominant axis, sampling line, the run of slices the ray meets inside the volume) is
     computed for blocks of whole views and kept when it fits ``_PLAN_CACHE_BYTES``;
-    ``cache_grids=True`` keeps the sampling grids as well (8 bytes per sample point; about
-    20 % faster on CPU when the memory is there).
+    ``cache_grids=True`` keeps the sampling grids as well (8 bytes per sample point; faster on
+    CPU when the memory is there).
 
     Rays are bucketed by the first and last slice they meet inside the volume, so that each
     ``grid_sample`` call only visits the slices its rays cross (about three quarters of all
@@ -386,13 +357,13 @@ class Projector:
         views = np.arange(v_lo, v_hi)
         if n_px <= _VIEW_CACHE_MAX_RAYS:
             keys = [_view_key(vg, dev, g, i) for i in views]
-            tables = [_VIEW_PLANS.get(k) for k in keys]
+            tables = [_plans(k).get(k) for k in keys]
             missing = [j for j, t in enumerate(tables) if t is None]
             if missing:
                 new = self._ray_table(views[missing])
                 for j, t in zip(missing, _split_views(new, len(missing), n_px), strict=True):
                     tables[j] = t
-                    _VIEW_PLANS.put(keys[j], t)
+                    _plans(keys[j]).put(keys[j], t)
             table = _join_views(tables, n_px)
         else:
             table = self._ray_table(views)

@@ -1,7 +1,8 @@
 """Samples: analytic primitives, the material table, the holder, the paper's samples.
 
 ``get_sample("paper-1")`` returns a frozen ``Sample``; ``Sample.labels(vol_geom)`` voxelises
-it at any grid. See ``sample.py`` for the type, ``holder.py`` for the holder and its
+it at any grid. See ``sample.py`` for the type, ``part.py`` for its parts, ``shapes.py`` for the
+primitives (with their exact chords), ``holder.py`` for the holder and its
 calibration spheres, ``paper.py`` for the paper's samples 1 and 2, ``procedural.py`` for
 random training samples, ``io.py`` for importing ``.npz``/``.npy``/``.tif``/``.stl`` files and
 ``materials.py`` for the material table.

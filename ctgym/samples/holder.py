@@ -11,12 +11,12 @@ mm, ``z`` up, origin at the isocentre):
   continued by an extension rod to ``grip_z_mm = -150``, where the gripper fingers hold it (the
   robot config's ``flange_to_sample_mm`` = 103.4 mm of hand + 150 mm). The extension is part of
   the robot's collision model but not of the X-ray model (a simplification: it lies 45 mm or
-  more below the field of view). It must be that long so the hand and fingers stay out of the X-ray cone
-  (half-width about 54 mm at the isocentre) for most viewing directions: with a 95 mm stem the
-  arm reached 63 % of the directions, with 150 mm 80 % (Nside 8), near the paper's 82 %. The stem
-  leaves the 100 mm reconstruction cube at ``z = -50``: the simulation renders its part below
-  the cube exactly (``ctgym.ct.physics``), so images show the whole POM rod as the calibration's
-  shadow model assumes; it is excluded from ``bounding_radius_mm``.
+  more below the field of view). It must be that long so the hand and fingers stay out of the
+  X-ray cone (half-width about 54 mm at the isocentre) for most viewing directions (the
+  reachable fraction against the stem's length: ``docs/robot.md``). The stem leaves the 100 mm
+  reconstruction cube at ``z = -50``: the simulation renders its part below the cube exactly
+  (``ctgym.ct.holder_paths``), so images show the whole POM rod as the calibration's shadow
+  model assumes; it is excluded from ``bounding_radius_mm``.
 * **Calibration spheres**: 8 aluminium balls of radius 2.5 mm embedded in the disc, on two
   rings at different heights and radii with irregular azimuths and every sphere at its own
   height, so that no four of them are coplanar and no two views look alike: on radius 26 mm
@@ -39,7 +39,7 @@ from functools import lru_cache
 import numpy as np
 
 from ctgym.errors import SampleError
-from ctgym.samples.sample import Part
+from ctgym.samples.part import Part
 from ctgym.samples.shapes import Cylinder, Sphere
 
 __all__ = ["GRIP_Z_MM", "HOLDER_TOP_Z_MM", "STEM_END_Z_MM", "Holder", "standard_holder"]

@@ -20,21 +20,17 @@ computed for grids whose masks are asked for (labels alone for the simulation gr
 from __future__ import annotations
 
 import hashlib
-from collections import Counter, OrderedDict
+from collections import Counter
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
-from threading import Lock
-from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
+from ctgym.cache import LRUCache
 from ctgym.errors import SampleError
 from ctgym.geometry import VolumeGeometry
+from ctgym.samples.holder import Holder, standard_holder
 from ctgym.samples.materials import get_material
-from ctgym.samples.shapes import Shape
-
-if TYPE_CHECKING:  # pragma: no cover
-    from ctgym.samples.holder import Holder
+from ctgym.samples.part import Part
 
 __all__ = ["MAX_RADIUS_MM", "ROLE_HOLDER", "ROLE_NONE", "ROLE_SAMPLE", "Part", "Sample"]
 
@@ -46,61 +42,6 @@ inside the scanner's field-of-view sphere of about 53 mm radius."""
 ROLE_NONE, ROLE_HOLDER, ROLE_SAMPLE = 0, 1, 2
 
 _SLAB_POINTS = 1 << 21  # voxel centres tested per slab of a part's bounding box
-
-
-@dataclass(frozen=True)
-class Part:
-    """One primitive of a sample.
-
-    Args:
-        shape: the solid (``Box``, ``Cylinder``, ``Sphere``, ``VoxelShape``, ``MeshShape``).
-        material: a name of the material table; ``"air"`` cuts a hole into earlier parts.
-        role: ``"sample"`` or ``"holder"``.
-        bounded: whether the part counts towards ``bounding_radius_mm``; ``False`` only for
-            the holder's stem, which runs out of the field of view towards the gripper.
-    """
-
-    shape: Shape
-    material: str
-    role: Literal["sample", "holder"] = "sample"
-    bounded: bool = True
-
-    def __post_init__(self):
-        if not isinstance(self.shape, Shape):
-            raise SampleError(
-                "a part's shape must be a Box, Cylinder, Sphere, VoxelShape or MeshShape, "
-                f"got {type(self.shape).__name__}"
-            )
-        get_material(self.material)
-        if self.role not in ("sample", "holder"):
-            raise SampleError(f"a part's role must be 'sample' or 'holder', got {self.role!r}")
-
-
-class LRUCache:
-    """A tiny thread-safe LRU of computed grids (also used by ``ctgym.ct.physics``)."""
-
-    def __init__(self, maxsize: int):
-        self.maxsize = maxsize
-        self._data: OrderedDict = OrderedDict()
-        self._lock = Lock()
-
-    def get(self, key):
-        with self._lock:
-            if key in self._data:
-                self._data.move_to_end(key)
-                return self._data[key]
-        return None
-
-    def put(self, key, value):
-        with self._lock:
-            self._data[key] = value
-            self._data.move_to_end(key)
-            while len(self._data) > self.maxsize:
-                self._data.popitem(last=False)
-
-    def clear(self):
-        with self._lock:
-            self._data.clear()
 
 
 _GRID_CACHE = LRUCache(maxsize=6)
@@ -141,8 +82,6 @@ class Sample:
         absorber_materials: Iterable[str] = (),
         holder: Holder | None = None,
     ):
-        from ctgym.samples.holder import standard_holder
-
         holder = standard_holder() if holder is None else holder
         parts = tuple(parts)
         if not parts:

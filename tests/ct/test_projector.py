@@ -288,9 +288,9 @@ def test_cached_view_plans_give_the_same_operator():
     fresh_f, fresh_b = Projector(vol_geom, geom).forward(x), Projector(vol_geom, geom).adjoint(y)
     projector.clear_plan_cache()
     Projector(vol_geom, geom[[0, 2, 5]])  # some views cached, the others planned with them
-    assert len(projector._VIEW_PLANS.data) == 3
+    assert sum(len(c) for c in projector._VIEW_PLANS.values()) == 3
     mixed = Projector(vol_geom, geom)
-    assert len(projector._VIEW_PLANS.data) == geom.n_views
+    assert sum(len(c) for c in projector._VIEW_PLANS.values()) == geom.n_views
     assert torch.equal(mixed.forward(x), fresh_f)
     assert torch.equal(mixed.adjoint(y), fresh_b)
     projector.clear_plan_cache()
