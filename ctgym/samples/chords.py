@@ -6,8 +6,8 @@ disc and stem whose faces and rim cross many shadows' windows). Both are rendere
 analytically -- exact, and far cheaper on a few windows than the voxelised projector:
 
 * :func:`ray_chords` -- chord length of rays through a ``Sphere``, ``Cylinder`` (any axis) or
-  ``Box`` (any rotation) of ``ctgym.samples.shapes``; other shapes (voxels, meshes) are not
-  supported and are left to the fit's polynomial background.
+  ``Box`` (any rotation) of ``ctgym.samples.shapes`` (each shape's own ``chords`` method); other
+  shapes (voxels, meshes) have none and are left to the fit's polynomial background.
 * :func:`detector_chords` -- the same for the rays from a source to a grid of detector points,
   summed over shapes, from a few separable dot products per ray (no ``(..., 3)`` rays are built):
   the calibration's windows.
@@ -18,31 +18,20 @@ from __future__ import annotations
 
 import numpy as np
 
+from ctgym.samples.shapes import Cylinder, Sphere
+
 __all__ = ["detector_chords", "holder_body", "ray_chords", "supports"]
 
 _INF = np.inf
 
 
 def supports(shape) -> bool:
-    """Whether :func:`ray_chords` can render ``shape``."""
-    name = type(shape).__name__
-    return name in ("Sphere", "Cylinder", "Box")
-
-
-def _slab(o_a: np.ndarray, e_a: np.ndarray, half: float) -> tuple[np.ndarray, np.ndarray]:
-    """Ray parameters ``(t_in, t_out)`` of ``|o_a + t e_a| <= half``."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t0 = (-half - o_a) / e_a
-        t1 = (half - o_a) / e_a
-    parallel = np.abs(e_a) < 1e-15
-    inside = np.abs(o_a) <= half
-    lo = np.where(parallel, np.where(inside, -_INF, _INF), np.minimum(t0, t1))
-    hi = np.where(parallel, np.where(inside, _INF, -_INF), np.maximum(t0, t1))
-    return lo, hi
+    """Whether ``shape`` has exact chords (:meth:`ctgym.samples.shapes.Shape.chords`)."""
+    return bool(getattr(shape, "has_exact_chords", False))
 
 
 def ray_chords(shape, origin, directions) -> np.ndarray:
-    """Chord lengths (mm) of rays ``origin + t d`` through ``shape``, for any ``t``.
+    """Chord lengths (mm) of rays ``origin + t d`` through ``shape``: ``shape.chords``.
 
     Args:
         shape: a ``Sphere``, ``Cylinder`` or ``Box`` (see :func:`supports`).
@@ -51,42 +40,13 @@ def ray_chords(shape, origin, directions) -> np.ndarray:
 
     Returns:
         ``(...)`` chord lengths, mm.
+
+    Raises:
+        TypeError: ``shape`` has no exact chords.
     """
-    o = np.asarray(origin, dtype=np.float64).reshape(3)
-    e = np.asarray(directions, dtype=np.float64)
-    name = type(shape).__name__
-    c = np.asarray(shape.centre_mm, dtype=np.float64)
-    w = o - c
-    if name == "Sphere":
-        t = e @ -w
-        d2 = w @ w - t * t
-        return 2.0 * np.sqrt(np.clip(shape.radius_mm**2 - d2, 0.0, None))
-    if name == "Cylinder":
-        a = np.asarray(shape.axis, dtype=np.float64)
-        e_a, w_a = e @ a, w @ a
-        e_p = e - e_a[..., None] * a  # (..., 3) components across the axis
-        w_p = w - w_a * a
-        qa = np.einsum("...k,...k->...", e_p, e_p)
-        qb = 2.0 * (e_p @ w_p)
-        qc = w_p @ w_p - shape.radius_mm**2
-        disc = qb * qb - 4.0 * qa * qc
-        ok = (qa > 1e-15) & (disc > 0)
-        sq = np.sqrt(np.where(ok, disc, 0.0))
-        qa_safe = np.where(ok, qa, 1.0)
-        lo = np.where(ok, (-qb - sq) / (2.0 * qa_safe), np.where((qa <= 1e-15) & (qc <= 0), -_INF, _INF))
-        hi = np.where(ok, (-qb + sq) / (2.0 * qa_safe), np.where((qa <= 1e-15) & (qc <= 0), _INF, -_INF))
-        s_lo, s_hi = _slab(np.full(e_a.shape, w_a), e_a, shape.length_mm / 2.0)
-        return np.clip(np.minimum(hi, s_hi) - np.maximum(lo, s_lo), 0.0, None)
-    if name == "Box":
-        r = np.eye(3) if shape.rotation is None else np.asarray(shape.rotation, dtype=np.float64)
-        e_l, w_l = e @ r, w @ r  # local coordinates (columns of r are the local axes)
-        lo = np.full(e.shape[:-1], -_INF)
-        hi = np.full(e.shape[:-1], _INF)
-        for i in range(3):
-            s_lo, s_hi = _slab(np.full(e_l.shape[:-1], w_l[i]), e_l[..., i], shape.size_mm[i] / 2.0)
-            lo, hi = np.maximum(lo, s_lo), np.minimum(hi, s_hi)
-        return np.clip(hi - lo, 0.0, None)
-    raise TypeError(f"ray_chords supports Sphere, Cylinder and Box shapes, got {name}")
+    if not supports(shape):
+        raise TypeError(f"ray_chords supports Sphere, Cylinder and Box shapes, got {type(shape).__name__}")
+    return shape.chords(origin, directions)
 
 
 def _vec(x) -> tuple[float, float, float]:
@@ -255,12 +215,11 @@ def detector_chords(shapes, source, detector, u, v, rows, cols) -> np.ndarray:
         if not supports(shape):
             raise TypeError(f"detector_chords supports Sphere, Cylinder and Box shapes, got {type(shape).__name__}")
         w = _sub(s, _vec(shape.centre_mm))  # centre to source
-        name = type(shape).__name__
-        if name == "Cylinder":
+        if isinstance(shape, Cylinder):
             axis = tuple(shape.axis)
             tubes.setdefault((axis, _across(w, axis)), []).append((shape, w))  # coaxial: one line of centres
         else:
-            (spheres if name == "Sphere" else boxes).append((shape, w))
+            (spheres if isinstance(shape, Sphere) else boxes).append((shape, w))
     with np.errstate(divide="ignore", invalid="ignore"):
         rays = _DetectorRays(
             d, _vec(u), _vec(v), np.asarray(rows, dtype=np.float64), np.asarray(cols, dtype=np.float64)
@@ -294,7 +253,7 @@ def holder_body(sample) -> tuple[tuple[str, tuple], ...]:
         shape = part.shape
         if not supports(shape) or part.material == "air":
             continue
-        is_sphere = type(shape).__name__ == "Sphere" and len(centres) > 0
+        is_sphere = isinstance(shape, Sphere) and len(centres) > 0
         if is_sphere and np.min(np.linalg.norm(centres - np.asarray(shape.centre_mm), axis=1)) < 1e-9:
             continue  # a calibration sphere: it is the template, not the background
         groups.setdefault(part.material, []).append(shape)

@@ -6,7 +6,10 @@ Every shape lives in the sample frame (mm, ``(x, y, z)``) and answers four quest
 * ``mask(xs, ys, zs)``: the same on the axis-aligned grid spanned by three coordinate
   vectors, as a ``bool (nz, ny, nx)`` array (a fast path for rasterising);
 * ``bounds()``: the axis-aligned bounding box ``(lo, hi)``, each ``(3,)`` ``(x, y, z)`` mm;
-* ``volume_mm3`` and ``max_radius_mm`` (distance of the farthest point from the origin).
+* ``volume_mm3`` and ``max_radius_mm`` (distance of the farthest point from the origin);
+* ``chords(origin, directions)``: the exact chord lengths of rays through the solid, for the
+  analytic ``Box``, ``Cylinder`` and ``Sphere`` (``has_exact_chords``); the array-backed shapes
+  have none.
 
 Shapes are frozen value types; ``key()`` is a string that identifies the shape exactly (the
 ``repr`` of the analytic shapes, a content digest for the array-backed ones) and is used for
@@ -17,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -83,8 +87,47 @@ def _grid(xs, ys, zs):
     return x, y, z
 
 
+_INF = np.inf
+
+
+def _rays(origin, directions, centre) -> tuple[np.ndarray, np.ndarray]:
+    """``(e (..., 3), w (3,))``: float64 unit rays and the ray origin minus ``centre``, mm."""
+    o = np.asarray(origin, dtype=np.float64).reshape(3)
+    return np.asarray(directions, dtype=np.float64), o - np.asarray(centre, dtype=np.float64)
+
+
+def _slab(o_a: np.ndarray, e_a: np.ndarray, half: float) -> tuple[np.ndarray, np.ndarray]:
+    """Ray parameters ``(t_in, t_out)`` of ``|o_a + t e_a| <= half``."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t0 = (-half - o_a) / e_a
+        t1 = (half - o_a) / e_a
+    parallel = np.abs(e_a) < 1e-15
+    inside = np.abs(o_a) <= half
+    lo = np.where(parallel, np.where(inside, -_INF, _INF), np.minimum(t0, t1))
+    hi = np.where(parallel, np.where(inside, _INF, -_INF), np.maximum(t0, t1))
+    return lo, hi
+
+
 class Shape:
     """The interface of a solid primitive (see the module docstring)."""
+
+    has_exact_chords: ClassVar[bool] = False
+    """Whether :meth:`chords` is defined for the shape."""
+
+    def chords(self, origin, directions) -> np.ndarray:
+        """Chord lengths (mm) of the rays ``origin + t d`` through the solid, for any ``t``.
+
+        Args:
+            origin: ``(3,)`` ray origin (the source), mm.
+            directions: ``(..., 3)`` unit ray directions.
+
+        Returns:
+            ``(...)`` chord lengths, mm.
+
+        Raises:
+            TypeError: the shape has no exact chords (``has_exact_chords`` is false).
+        """
+        raise TypeError(f"exact chords are defined for Sphere, Cylinder and Box shapes, got {type(self).__name__}")
 
     def contains(self, points: np.ndarray) -> np.ndarray:  # pragma: no cover - interface
         raise NotImplementedError
@@ -172,6 +215,20 @@ class Box(Shape):
     def max_radius_mm(self) -> float:
         return float(np.linalg.norm(self._corners(), axis=1).max())
 
+    has_exact_chords: ClassVar[bool] = True
+
+    def chords(self, origin, directions) -> np.ndarray:
+        """Chord lengths (mm) of rays through the box: the three slabs of its local axes."""
+        e, w = _rays(origin, directions, self.centre_mm)
+        r = np.eye(3) if self.rotation is None else np.asarray(self.rotation, dtype=np.float64)
+        e_l, w_l = e @ r, w @ r  # local coordinates (columns of r are the local axes)
+        lo = np.full(e.shape[:-1], -_INF)
+        hi = np.full(e.shape[:-1], _INF)
+        for i in range(3):
+            s_lo, s_hi = _slab(np.full(e_l.shape[:-1], w_l[i]), e_l[..., i], self.size_mm[i] / 2.0)
+            lo, hi = np.maximum(lo, s_lo), np.minimum(hi, s_hi)
+        return np.clip(hi - lo, 0.0, None)
+
     def translated(self, offset) -> Box:
         return Box(tuple(np.array(self.centre_mm) + np.array(_vec3(offset, "offset"))), self.size_mm, self.rotation)
 
@@ -241,6 +298,28 @@ class Cylinder(Shape):
             best = max(best, float(np.hypot(along, perp + self.radius_mm)))
         return best
 
+    has_exact_chords: ClassVar[bool] = True
+
+    def chords(self, origin, directions) -> np.ndarray:
+        """Chord lengths (mm) of rays through the cylinder: the tube across its axis, cut by the
+        slab of its length."""
+        e, w = _rays(origin, directions, self.centre_mm)
+        a = np.asarray(self.axis, dtype=np.float64)
+        e_a, w_a = e @ a, w @ a
+        e_p = e - e_a[..., None] * a  # (..., 3) components across the axis
+        w_p = w - w_a * a
+        qa = np.einsum("...k,...k->...", e_p, e_p)
+        qb = 2.0 * (e_p @ w_p)
+        qc = w_p @ w_p - self.radius_mm**2
+        disc = qb * qb - 4.0 * qa * qc
+        ok = (qa > 1e-15) & (disc > 0)
+        sq = np.sqrt(np.where(ok, disc, 0.0))
+        qa_safe = np.where(ok, qa, 1.0)
+        lo = np.where(ok, (-qb - sq) / (2.0 * qa_safe), np.where((qa <= 1e-15) & (qc <= 0), -_INF, _INF))
+        hi = np.where(ok, (-qb + sq) / (2.0 * qa_safe), np.where((qa <= 1e-15) & (qc <= 0), _INF, -_INF))
+        s_lo, s_hi = _slab(np.full(e_a.shape, w_a), e_a, self.length_mm / 2.0)
+        return np.clip(np.minimum(hi, s_hi) - np.maximum(lo, s_lo), 0.0, None)
+
     def translated(self, offset) -> Cylinder:
         c = tuple(np.array(self.centre_mm) + np.array(_vec3(offset, "offset")))
         return Cylinder(c, self.radius_mm, self.length_mm, self.axis)
@@ -277,6 +356,16 @@ class Sphere(Shape):
     @property
     def max_radius_mm(self) -> float:
         return float(np.linalg.norm(self.centre_mm) + self.radius_mm)
+
+    has_exact_chords: ClassVar[bool] = True
+
+    def chords(self, origin, directions) -> np.ndarray:
+        """Chord lengths (mm) of rays through the ball: ``2 sqrt(R^2 - d^2)``, ``d`` the ray's
+        distance from the centre."""
+        e, w = _rays(origin, directions, self.centre_mm)
+        t = e @ -w
+        d2 = w @ w - t * t
+        return 2.0 * np.sqrt(np.clip(self.radius_mm**2 - d2, 0.0, None))
 
     def translated(self, offset) -> Sphere:
         return Sphere(tuple(np.array(self.centre_mm) + np.array(_vec3(offset, "offset"))), self.radius_mm)

@@ -148,3 +148,19 @@ def test_detector_chords_along_and_across_an_axis():
     )
     np.testing.assert_allclose(face_on[0], 10.0, atol=1e-12)
     assert np.isfinite(face_on).all() and face_on[1] > 10.0  # an oblique ray through the same faces
+
+
+def test_only_analytic_shapes_have_exact_chords():
+    """Box, Cylinder and Sphere carry their chords; the array-backed shapes say they have none."""
+    from ctgym.samples import VoxelShape
+
+    vox = VoxelShape(np.ones((2, 2, 2), dtype=np.uint8), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0), 1)
+    assert not vox.has_exact_chords and not supports(vox)
+    with pytest.raises(TypeError, match="VoxelShape"):
+        vox.chords(np.zeros(3), np.array([[1.0, 0.0, 0.0]]))
+    with pytest.raises(TypeError, match="VoxelShape"):
+        ray_chords(vox, np.zeros(3), np.array([[1.0, 0.0, 0.0]]))
+    ball = Sphere((0.0, 0.0, 0.0), 2.0)
+    ray = np.array([[1.0, 0.0, 0.0]])
+    np.testing.assert_array_equal(ray_chords(ball, (-10.0, 0.0, 0.0), ray), ball.chords((-10.0, 0.0, 0.0), ray))
+    np.testing.assert_allclose(ball.chords((-10.0, 0.0, 0.0), ray), [4.0])
