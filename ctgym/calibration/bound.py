@@ -11,7 +11,7 @@ The beam runs along lab x (``ctgym.geometry.BEAM_AXIS``): ``d[0]`` is the transl
 beam, the one only the magnification reveals.
 
 **Expected image.** The image ``simulate`` makes, noise-free: the sample's voxelised paths and
-the holder's exactly rendered parts (``ctgym.ct.physics.analytic_holder`` / ``analytic_paths``)
+the holder's exactly rendered parts (``ctgym.ct.holder_paths.analytic_holder`` / ``analytic_paths``)
 at the given pose, through the spectrum and detector of ``measure_from_paths`` (polychromatic
 if the config says so). Only the moving parts are moved by ``theta``: with ``parts="spheres"``
 the calibration spheres (each with the host material it displaces), the rest -- holder body and
@@ -20,13 +20,11 @@ part (the body's disc and stem too). A pixel's path is its mean over ``subpixels
 sub-rays. ``simulate`` uses 4 x 4; the bound's default is finer (``BOUND_SUBPIXELS``), for it
 needs the derivative of the *pixel-area* integral: a point sub-ray's chord has an infinite slope
 where it grazes a sphere, so the derivative of a coarse sub-ray model is ruled by the few sub-rays
-that happen to sit near a rim (at the fast scale 4 x 4 sub-rays with steps of 0.01 px gave
-standard deviations up to 6 % low). The Jacobian is a central difference with steps that move
-the sphere centres' projections by at most ``STEP_PX`` raw pixels, on only the pixels the moving
-parts touch at some perturbed pose. Checked at the fast scale on two poses: halving the step
-from 0.1 px changes the standard deviations by under 1 %, 64 x 64 sub-rays instead of 16 x 16
-by under 0.5 %. ``measure_from_paths`` computes in float64 and rounds projections to float32
-(6e-8 at ``p ~ 1``), far below the step's change at a rim pixel (1e-3).
+that happen to sit near a rim. The Jacobian is a central difference with steps that move the
+sphere centres' projections by at most ``STEP_PX`` raw pixels, on only the pixels the moving
+parts touch at some perturbed pose (the step and sub-ray convergence checks are in
+``docs/calibration.md``). ``measure_from_paths`` computes in float64 and rounds projections to
+float32, far below the step's change at a rim pixel.
 
 **Noise.** ``measure_from_paths`` makes Poisson counts of mean ``lambda = n0 exp(-p)`` plus
 Gaussian electronic noise of std ``sigma_e`` photons and takes ``-log(counts / n0)``; the delta
@@ -35,9 +33,8 @@ the Fisher information ``F = J^T diag(1 / var) J`` (for Gaussian-approximated co
 the counts' own Fisher information ``sum (d lambda)^2 / (lambda + sigma_e^2)``). ``n0`` is
 what ``simulate`` gives a raw pixel: ``photons_per_pixel`` divided by the binning's area.
 The floor on counts (``COUNT_FLOOR``) is not modelled: the delta method needs counts well
-above a few photons, true behind the spheres (at the fast scale a raw pixel gets 1250, about 700
-behind a sphere's centre) but not where a sphere lies behind an absorber, where the bound claims
-too much.
+above a few photons, true behind the spheres but not where a sphere lies behind an absorber,
+where the bound claims too much.
 
 **What the bound assumes.** Everything but the moving parts' pose is known exactly (the sample,
 the holder body, the spectrum, the scanner); the estimator is unbiased; the model is linear
@@ -59,16 +56,7 @@ import torch
 from ctgym.calibration.camera import project_points
 from ctgym.calibration.fusion import rotation_exp
 from ctgym.config import Config, RobotConfig
-from ctgym.ct.physics import (
-    _add_paths,
-    _outside_grid_paths,
-    _photons_for,
-    analytic_holder,
-    analytic_paths,
-    material_paths,
-    measure_from_paths,
-    simulation_geometry,
-)
+from ctgym.ct.physics import analytic_holder, analytic_paths, measure_from_paths, pixel_photons, sample_paths
 from ctgym.errors import ConfigError, GeometryError
 from ctgym.geometry import BEAM_AXIS, ScannerSetup
 from ctgym.samples.sample import Sample
@@ -210,12 +198,8 @@ class _Model:
                 f"sample {sample.name!r} has no exactly rendered calibration sphere to bound the pose by"
             )
         still = tuple(p for p in exact if p not in self.moving)
-        # The background, composed as simulate composes it: voxelised paths, the stem below the
-        # grid, the exact parts that do not move.
-        grid = simulation_geometry(config)
-        names, fixed = material_paths(rest, grid, geom, config.physics, "cpu")
-        names, fixed = _add_paths(names, fixed, _outside_grid_paths(rest, grid, geom))
-        names, fixed = _add_paths(names, fixed, analytic_paths(still, geom))
+        # The background, as simulate composes it, with the exact parts that do not move.
+        names, fixed = sample_paths(rest, still, geom, config, "cpu")
         new = [
             m
             for m in dict.fromkeys(m for _, mat, host in self.moving for m in (mat, host))
@@ -225,7 +209,7 @@ class _Model:
         self.fixed = torch.cat(
             [fixed[:, 0].to(torch.float64), torch.zeros((len(new), *geom.det_shape), dtype=torch.float64)]
         )  # (M, rows, cols)
-        self.n0 = _photons_for(geom, config)
+        self.n0 = pixel_photons(geom, config)
 
     def geometry(self, theta: np.ndarray):
         r = rotation_exp(theta[:3]) @ self.rotation
@@ -307,7 +291,7 @@ def expected_image(
 
     The sample at the pose ``(rotation, translation_mm)``, its moving ``parts`` (see
     :func:`pose_bound`) at the pose perturbed by ``theta = (w rad, d mm)`` (lab frame; default
-    zero). With ``theta`` zero and ``subpixels = ctgym.ct.physics.SPHERE_SUBPIXELS`` it is
+    zero). With ``theta`` zero and ``subpixels = ctgym.ct.holder_paths.SPHERE_SUBPIXELS`` it is
     ``simulate``'s noise-free image (projections rounded to float32 by ``measure_from_paths``).
     """
     r, t = _checked(rotation, translation_mm, parts, subpixels)
@@ -343,7 +327,7 @@ def pose_bound(
         parts: ``"spheres"``: only the calibration spheres move with the pose, the holder body
             and the sample are a known background (what a sphere-based estimator can use);
             ``"holder"``: every exactly rendered holder part moves (the body's edges inform the
-            pose too; about 20 times slower, for the body's long rims).
+            pose too; much slower, for the body's long rims).
         subpixels: sub-rays per pixel side of the image model.
         step_px: central-difference step, the largest move of a sphere centre's projection, px.
 

@@ -8,6 +8,8 @@ import pytest
 import torch
 
 from ctgym.config import load_config
+from ctgym.ct import holder_paths
+from ctgym.ct import paths as ct_paths
 from ctgym.ct import physics as ph
 from ctgym.ct.projector import forward_project
 from ctgym.errors import GeometryError
@@ -180,7 +182,7 @@ def test_binning_equals_binned_line_integral():
     lut = torch.tensor([0.0] + [float(mu_per_mm(n, 45.0)) for n in rest.materials[1:]])
     mu_vol = lut[lab]  # (nz, ny, nx) attenuation of the slab
     line = forward_project(mu_vol, grid, geom_raw).double()  # (1, 256, 256)
-    extra = [ph._outside_grid_paths(rest, grid, geom_raw), ph.analytic_paths(exact, geom_raw)]
+    extra = [holder_paths.outside_grid_paths(rest, grid, geom_raw), ph.analytic_paths(exact, geom_raw)]
     for name, lengths in ((n, p) for e in extra for n, p in e.items()):
         line += float(mu_per_mm(name, 45.0)) * torch.as_tensor(lengths)
     b = scanner.binning
@@ -221,12 +223,12 @@ def test_cropped_slab_projection_equals_full_grid(monkeypatch):
     for name, p in zip(names, paths, strict=True):
         torch.testing.assert_close(p, forward_project(fr[name], grid, geom), rtol=1e-4, atol=1e-4)
     # tiny slabs: the same paths
-    ph._FRACTIONS.clear()
-    monkeypatch.setattr(ph, "_SLAB_VOXELS", 2000)
+    ct_paths._FRACTIONS.clear()
+    monkeypatch.setattr(ct_paths, "SLAB_VOXELS", 2000)
     names2, paths2 = ph.material_paths(sample, grid, geom, cfg.physics)
     assert names2 == names
     torch.testing.assert_close(paths2, paths, rtol=1e-4, atol=1e-4)
-    ph._FRACTIONS.clear()
+    ct_paths._FRACTIONS.clear()
 
 
 def test_fractions_keep_sub_voxel_plates():
