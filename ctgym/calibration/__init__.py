@@ -2,16 +2,17 @@
 
 ``calibrate(image, sample, scanner, rotation_cmd, translation_cmd_mm, cfg, physics) -> CalibratedPose``
 (:mod:`ctgym.calibration.pose`), built on the pinhole model of a cone-beam view
-(:mod:`ctgym.calibration.camera`), OpenCV sphere detection and model-based shadow fits
-(:mod:`ctgym.calibration.detect`), the shadows' exact beam hardening given the scanner's spectrum
+(:mod:`ctgym.calibration.camera`), OpenCV sphere detection (:mod:`ctgym.calibration.blobs`), exact templates
+(:mod:`ctgym.calibration.templates`) and model-based shadow fits
+(:mod:`ctgym.calibration.shadow_fit`), the shadows' exact beam hardening given the scanner's spectrum
 (:mod:`ctgym.calibration.hardening`), exact chords of the holder's primitives
 (:mod:`ctgym.samples.chords`) and the fusion with the commanded pose
 (:mod:`ctgym.calibration.fusion`). ``calibrated_or_commanded`` makes ``cfg.enabled`` explicit.
 """
 
+from ctgym.calibration.blobs import Blobs, detect_blobs, match_blobs
 from ctgym.calibration.bound import PoseBound, arm_prior, pose_bound
 from ctgym.calibration.camera import PinholeCamera, camera_for, project_points, shadow_ellipses
-from ctgym.calibration.detect import Blobs, detect_blobs, match_blobs
 from ctgym.calibration.pose import CalibratedPose, SphereHolder, calibrate, calibrated_or_commanded
 
 __all__ = [

@@ -6,7 +6,7 @@ centre and behind thick body. A model that gets this wrong to second order misre
 sizes, which a pose fit takes for magnification: about 0.05 mm along the beam on the ``fast``
 scale, noise-free. With the scanner's spectrum known (``PhysicsConfig``: tube voltage, filters),
 the detector's response ``p(L)`` to path lengths through the holder's materials is known
-(:class:`ctgym.ct.physics.LineResponse`), and the shadow of sphere ``i`` in its window is exactly
+(:class:`ctgym.ct.detector.LineResponse`), and the shadow of sphere ``i`` in its window is exactly
 
     ``G = p(body - T - O, O + T) - p(body - O, O)``
 
@@ -24,7 +24,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ctgym.config import PhysicsConfig
-from ctgym.ct.physics import LineResponse
+from ctgym.ct.detector import LineResponse
 
 __all__ = ["HolderResponse", "equivalent_path", "exact_shadow", "holder_response"]
 
@@ -77,8 +77,7 @@ def holder_response(body, sample, physics: PhysicsConfig) -> HolderResponse | No
 
 @lru_cache(maxsize=8)
 def _line_response(materials: tuple[str, ...], physics: PhysicsConfig) -> LineResponse:
-    # Single precision: a shadow is good to ~5e-7 (two values' difference), the pixels' noise is
-    # ~1e-2 at the fast scale and above 1e-3 at any scale simulated here.
+    # Single precision: a shadow is good to ~5e-7 (two values' difference), far below the pixels' noise.
     return LineResponse(materials, physics, single=True)
 
 

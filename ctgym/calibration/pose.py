@@ -13,7 +13,7 @@ the pose that the spheres' shadows say the sample really had:
 3. start from the commanded pose, pulled towards the blob centres (a Gaussian fusion, below);
    then ``refine_iterations`` times: fit each shadow in a window with the exact image of its
    sphere at the current pose, each pixel the mean over sub-rays across its area
-   (:func:`ctgym.calibration.detect.fit_shadows`: the cone-beam offset of a shadow's centre from
+   (:func:`ctgym.calibration.shadow_fit.fit_shadows`: the cone-beam offset of a shadow's centre from
    the projected sphere centre is in the template, not in the estimate; the holder's body, the
    neighbouring spheres, beam hardening -- exactly, through the detector's response to the
    holder's materials, when the scanner's spectrum is given (:mod:`ctgym.calibration.hardening`),
@@ -44,20 +44,13 @@ import cv2
 import numpy as np
 from threadpoolctl import ThreadpoolController
 
+from ctgym.calibration.blobs import detect_blobs, match_blobs
 from ctgym.calibration.camera import camera_for, shadow_ellipses
-from ctgym.calibration.detect import (
-    Windows,
-    detect_blobs,
-    extract,
-    fit_shadows,
-    make_windows,
-    match_blobs,
-    render_body,
-    render_spheres,
-    render_windows,
-)
 from ctgym.calibration.fusion import fuse, project
 from ctgym.calibration.hardening import equivalent_path, exact_shadow, holder_response
+from ctgym.calibration.shadow_fit import fit_shadows
+from ctgym.calibration.templates import render_body, render_spheres, render_windows
+from ctgym.calibration.windows import Windows, extract, make_windows
 from ctgym.config import CalibrationConfig, PhysicsConfig
 from ctgym.errors import CalibrationError, GeometryError
 from ctgym.geometry import ConeBeamGeometry, ScannerSetup, rotation_angle_deg

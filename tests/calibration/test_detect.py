@@ -5,7 +5,10 @@ import pytest
 from scipy.ndimage import gaussian_filter
 
 from ctgym.calibration import detect_blobs, match_blobs, project_points, shadow_ellipses
-from ctgym.calibration.detect import blob_response, extract, fit_shadows, make_windows, render_windows, window_noise
+from ctgym.calibration.blobs import blob_response
+from ctgym.calibration.shadow_fit import fit_shadows, window_noise
+from ctgym.calibration.templates import render_windows
+from ctgym.calibration.windows import extract, make_windows
 from ctgym.geometry import rotation_from_direction
 from ctgym.samples.chords import holder_body
 

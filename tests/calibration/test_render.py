@@ -9,15 +9,15 @@ import pytest
 from scipy.ndimage import gaussian_filter
 
 from ctgym.calibration import project_points, shadow_ellipses
-from ctgym.calibration.detect import (
+from ctgym.calibration.templates import (
     _BODY_SUBPIXELS,
     _RIM_TOL_MM,
     TEMPLATE_OFFSETS,
     TEMPLATE_SUBPIXELS,
-    make_windows,
     render_body,
     render_spheres,
 )
+from ctgym.calibration.windows import make_windows
 from ctgym.geometry import rotation_from_direction
 from ctgym.samples import Sphere
 from ctgym.samples.chords import holder_body, ray_chords
@@ -175,14 +175,14 @@ def test_shadow_extent_is_the_bounding_box_of_the_exact_shadow_ellipse(scanner, 
     """``_shadow_extent`` (scalar, for the renders' boxes) and ``shadow_ellipses`` (the conic) are
     two derivations of the same tangent cone: the extent is the ellipse's centre plus and minus the
     square roots of the diagonal of its inverse shape matrix."""
-    from ctgym.calibration.detect import _shadow_extent
+    from ctgym.calibration.templates import shadow_extent
 
     geom, _ = setup(scanner, holder, pose, moved_mm=(0.4, -0.3, 0.2))
     centre, _, q = shadow_ellipses(geom, holder.sphere_centres_mm, holder.sphere_radius_mm)
     k = q[:, 2, 2] + np.einsum("ni,ni->n", q[:, :2, 2], centre)
     half = np.sqrt(np.diagonal(np.linalg.inv(-q[:, :2, :2] / k[:, None, None]), axis1=1, axis2=2))  # (N, 2)
     r_lo, r_hi, c_lo, c_hi = (
-        np.asarray(e) for e in _shadow_extent(geom, holder.sphere_centres_mm, holder.sphere_radius_mm)
+        np.asarray(e) for e in shadow_extent(geom, holder.sphere_centres_mm, holder.sphere_radius_mm)
     )
     np.testing.assert_allclose(r_lo, centre[:, 0] - half[:, 0], atol=1e-7)
     np.testing.assert_allclose(r_hi, centre[:, 0] + half[:, 0], atol=1e-7)
