@@ -30,13 +30,15 @@ the pose that the spheres' shadows say the sample really had:
    ``max_correction_mm`` from the commanded one -- never return a wrong geometry silently.
 
 Pixel figures of the config and the result are raw (unbinned) detector pixels; the work is done
-where a shadow is about 20 pixels in radius at most (raw pixels of the fast scale, 7 px; the raw
-image binned 3 x 3 at the paper's scale, 67 / 3 px). The returned geometry has the scanner's binning.
+where a shadow is about ``_WORK_RADIUS_PX`` pixels in radius at most (the raw image, binned by
+an integer factor where its shadows are larger). The returned geometry has the scanner's binning.
+The design's figures: ``docs/calibration.md``.
 """
 
 from __future__ import annotations
 
 import statistics
+from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import NamedTuple, Protocol
 
@@ -85,18 +87,15 @@ _BLUR_CANDIDATES_PX = (0.0, 1.0, 2.0)
 _OVERLAP_DEPTH_PX = 2.0
 """How deep (pixels, along the line of centres) two predicted shadows may overlap and both still be
 used: the neighbour's exact shadow is in each window's model, so only the overlap's outer rim
-(about a third of a 6 px shadow's radius) is shared. Deeper overlaps, where the two shadows can no
-longer be told apart, make both spheres unusable. Side views line up the spheres of a ring; with
-1 px of clearance asked instead, 5 % of the fast benchmark's poses failed, with this 2 %."""
+is shared. Deeper overlaps, where the two shadows can no longer be told apart, make both spheres
+unusable (side views line up the spheres of a ring)."""
 
 _ALIGNED_PX = 0.5
 """Templates within this (median, pixels) of the shadows have their shape misfit judged."""
 
 _BODY_STALE_PX = 0.5
 """The body's image is re-rendered once the pose has moved the shadows this far (pixels) since it
-was: its free coefficients absorb a smaller misplacement to first order (a 0.4 px old body image
-leaves 0.003 deg in a noise-free image; on 40 noise-free views from the image alone, 0.011 mm
-along the beam with this against 0.009 mm with 0.05 px, for one 4 ms render fewer)."""
+was: its free coefficients absorb a smaller misplacement to first order."""
 
 _BLOB_SIGMA_PX = 1.0
 """Standard error assumed for a blob's centre (detection, before any sub-pixel fit), pixels."""
@@ -110,10 +109,9 @@ _CONVERGED_SIGMAS = 0.5
 of ``_CONVERGED_PX`` pixels and ``_CONVERGED_SIGMAS`` of the centres' standard error (what is
 left is noise). Each fit is linear in the shift about its template, so a step of ``s`` pixels
 leaves an error of second order at most, about ``s^2 / a`` for shadows of radius ``a`` pixels
-(less: a round template's even part does not bias the shift). On the ``fast`` benchmark the
-prior-pulled start needs one round in most views (the same pose errors as with two rounds
-forced, 19 ms instead of 29 per image); a start from the commanded pose alone (no prior), a pixel
-or two off, takes the second."""
+(less: a round template's even part does not bias the shift). A start pulled onto the blobs by
+the prior usually needs one round; one from the commanded pose alone (no prior), a pixel or two
+off, takes the second."""
 
 
 class SphereHolder(Protocol):
@@ -320,192 +318,324 @@ def calibrate(
         GeometryError: the image does not have the raw detector shape.
     """
     img = _as_image(image, scanner)
-    # Its matrices are small: BLAS threads only contend (on a shared machine a threaded gemm of
-    # 8 x 18 x 5000 took seconds instead of milliseconds). One thread for the whole calibration.
+    # Its matrices are small: BLAS threads only contend. One thread for the whole calibration.
     with _BLAS.limit(limits=1, user_api="blas"):
         return _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg, physics)
 
 
-def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg, physics=None) -> CalibratedPose:
+@dataclass
+class _View:
+    """One calibration's fixed inputs at the working resolution, and the reasons spheres were refused."""
+
+    img: np.ndarray  # (rows, cols) working-resolution -log image
+    scanner: ScannerSetup
+    cam: object  # the working-resolution PinholeCamera
+    b: int  # working binning of the raw image
+    centres: np.ndarray  # (N, 3) sphere centres, sample frame, mm
+    radius: float  # sphere radius, mm
+    body: tuple  # holder_body
+    hardening: object  # holder_response, or None
+    cfg: CalibrationConfig
+    r_cmd: np.ndarray  # (3, 3) commanded rotation
+    t_cmd: np.ndarray  # (3,) commanded translation, mm
+    a_typical: float  # median shadow radius, working px
+    fit_radius: np.ndarray  # (N,) fit window radius, working px
+    gate: float  # blob gating distance, working px
+    floor: float  # outlier floor, working px
+    prior: tuple  # (rotation std per axis rad, translation std mm), or (None, None)
+    reasons: dict = field(default_factory=dict)  # sphere index -> why it is not used
+
+    @property
+    def unit(self) -> str:
+        return "px" if self.b == 1 else f"px ({self.b}x{self.b}-binned)"
+
+    def fail(self, problem: str):
+        """Raise ``CalibrationError`` with ``problem`` and every refused sphere's reason."""
+        why = "; ".join(f"sphere {i}: {self.reasons[i]}" for i in sorted(self.reasons))
+        raise CalibrationError(f"{problem}" + (f" ({why})" if why else ""))
+
+    def require(self, used: np.ndarray) -> None:
+        """Refuse with fewer than ``min_spheres`` usable spheres."""
+        if len(used) < self.cfg.min_spheres:
+            self.fail(
+                f"only {len(used)} of {len(self.centres)} spheres usable, need min_spheres={self.cfg.min_spheres}"
+            )
+
+
+@dataclass
+class _Estimate:
+    """The refinement's state: the pose, the spheres in use, their measured centres and windows."""
+
+    rot: np.ndarray  # (3, 3)
+    trans: np.ndarray  # (3,) mm
+    rvec: np.ndarray  # OpenCV rotation vector of the image-only pose
+    tvec: np.ndarray  # OpenCV translation of the image-only pose
+    used: np.ndarray  # (K,) indices of the spheres in use
+    geom: ConeBeamGeometry  # the view at the current pose, working pixels
+    win: Windows  # the fit windows (made once, at the start pose)
+    win_ids: np.ndarray  # the spheres of the windows
+    body_img: np.ndarray  # (M, 3, K, S, S) the body's image over the windows
+    blur: float | None  # the system's blur, raw px (None: not estimated yet)
+    obs: np.ndarray | None = None  # (K, 2) measured shadow centres, working px
+    sigma: np.ndarray | None = None  # (K,) their standard errors, working px
+    extra: np.ndarray | None = None  # the sample's equivalent path in front of each window, mm
+    step: float = 1.0  # how far the templates may sit off the shadows, px
+    moved: float = 0.0  # how far the shadows moved since the body was rendered, px
+
+
+def _working_view(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg, physics) -> tuple[_View, np.ndarray]:
+    """The image at the working resolution and the calibration's fixed inputs, and the shadows'
+    major semi-axes ``(N,)`` in working pixels.
+
+    Work where a shadow is about ``_WORK_RADIUS_PX`` across: the raw pixels of a small detector,
+    the raw image binned ``b x b`` for a fine one. Pixel figures of the result are working pixels.
+    """
     centres = np.asarray(sample.sphere_centres_mm, dtype=np.float64).reshape(-1, 3)
     radius = float(sample.sphere_radius_mm)
     body, hardening = _holder_model_of(sample, physics)
     r_cmd = np.asarray(rotation_cmd, dtype=np.float64).reshape(3, 3)
     t_cmd = np.asarray(translation_cmd_mm, dtype=np.float64).reshape(3)
-    n = len(centres)
-    need = cfg.min_spheres
-
-    # Work where a shadow is about _WORK_RADIUS_PX across: the raw pixels of a small detector, the
-    # raw image binned b x b for a fine one (a 67 px shadow holds little more position than a
-    # 22 px one of 9 times the photons, and costs 9 times the pixels).
-    # Pixel figures below are working pixels; raw ones are scaled.
     # The shadows' sizes in the lab frame, where the view is fixed: the same conics, no new geometry.
     raw_axes = shadow_ellipses(_lab_geometry(scanner), centres @ r_cmd.T + t_cmd, radius)[1]
     b = _working_binning(scanner, statistics.median(raw_axes[:, 0].tolist()))
     if b > 1:
         img = img.reshape(img.shape[0] // b, b, img.shape[1] // b, b).mean(axis=(1, 3))
-    cam = camera_for(scanner, b)
-    rows, cols = img.shape
-    unit = "px" if b == 1 else f"px ({b}x{b}-binned)"
-
-    pred = project(cam, centres, r_cmd, t_cmd)  # (N, 2)
     a_major = raw_axes[:, 0] / b  # binning scales the shadows' pixel sizes exactly
     a_typical = statistics.median(a_major.tolist())  # the typical shadow radius, px
-    gate = cfg.gate_mm * scanner.magnification / (scanner.pixel_mm * b)
     disc = a_major + max(1.5, 0.1 * a_typical)  # each shadow with room for the pose error, px
-    fit_radius = disc + max(3.0, 0.5 * a_typical)  # and a ring of background around it
+    # The arm's rotation error is an angle of std prior_deg about a random axis (RobotConfig), so
+    # prior_deg / sqrt(3) per axis; its translation error is prior_mm per axis.
+    prior = (np.radians(cfg.prior_deg) / np.sqrt(3.0), cfg.prior_mm) if cfg.prior_deg and cfg.prior_mm else (None, None)
+    return _View(
+        img=img,
+        scanner=scanner,
+        cam=camera_for(scanner, b),
+        b=b,
+        centres=centres,
+        radius=radius,
+        body=body,
+        hardening=hardening,
+        cfg=cfg,
+        r_cmd=r_cmd,
+        t_cmd=t_cmd,
+        a_typical=a_typical,
+        fit_radius=disc + max(3.0, 0.5 * a_typical),  # and a ring of background around it
+        gate=cfg.gate_mm * scanner.magnification / (scanner.pixel_mm * b),
+        floor=_OUTLIER_FLOOR * cfg.max_reprojection_px / b,
+        prior=prior,
+    ), a_major
 
-    reasons: dict[int, str] = {}
-    reach = fit_radius + gate + 1.0
-    for i in range(n):
+
+def _usable_spheres(view: _View, pred: np.ndarray, a_major: np.ndarray) -> np.ndarray:
+    """The spheres whose predicted shadows ``pred`` ``(N, 2)`` stay on the detector and overlap
+    no other by more than ``_OVERLAP_DEPTH_PX`` (a neighbour's shadow reaching into a window is in
+    the fit's model); the others' reasons go into ``view.reasons``."""
+    rows, cols = view.img.shape
+    reach = view.fit_radius + view.gate + 1.0
+    for i in range(len(pred)):
         (r, c), h = pred[i], reach[i]
         if r - h < 0 or c - h < 0 or r + h > rows - 1 or c + h > cols - 1:
-            reasons[i] = f"its shadow (predicted at row {r:.1f}, col {c:.1f}) leaves the detector"
-    # The shadows may overlap by _OVERLAP_DEPTH_PX at most: a neighbour's shadow reaching into a
-    # window is in the fit's model (rendered at the current pose).
+            view.reasons[i] = f"its shadow (predicted at row {r:.1f}, col {c:.1f}) leaves the detector"
     dist = np.linalg.norm(pred[:, None] - pred[None], axis=2)  # (N, N)
     clear = a_major[:, None] + a_major[None, :] - _OVERLAP_DEPTH_PX
     for i, j in zip(*np.nonzero(np.triu(dist < clear, k=1)), strict=True):
         msg = "its shadow overlaps sphere {} ({:.1f} px apart, need {:.1f})"
-        reasons.setdefault(int(i), msg.format(j, dist[i, j], clear[i, j]))
-        reasons.setdefault(int(j), msg.format(i, dist[i, j], clear[i, j]))
+        view.reasons.setdefault(int(i), msg.format(j, dist[i, j], clear[i, j]))
+        view.reasons.setdefault(int(j), msg.format(i, dist[i, j], clear[i, j]))
+    cand = np.array([i for i in range(len(pred)) if i not in view.reasons], dtype=int)
+    view.require(cand)
+    return cand
 
-    def fail(problem: str):
-        why = "; ".join(f"sphere {i}: {reasons[i]}" for i in sorted(reasons))
-        raise CalibrationError(f"{problem}" + (f" ({why})" if why else ""))
 
+def _matched_blobs(view: _View, pred: np.ndarray, cand: np.ndarray):
+    """``(used, blob_rc (K, 2), blob_sigma (K,))``: the candidate spheres ``cand`` with a blob
+    within the gate of their prediction, and those blobs' centres and standard errors, px."""
     # Only the spheres still in the running set the threshold: overlapping pairs peak higher.
-    cand = np.array([i for i in range(n) if i not in reasons], dtype=int)
-    if len(cand) < need:
-        fail(f"only {len(cand)} of {n} spheres usable, need min_spheres={need}")
-    blobs = detect_blobs(img, a_typical, pred[cand], n_reference=need, search_px=gate)
+    blobs = detect_blobs(view.img, view.a_typical, pred[cand], n_reference=view.cfg.min_spheres, search_px=view.gate)
     # Every blob may be a sphere's: one merged with the body's rim or the sample is judged by the
-    # shadow fit, which knows the body (merges of two spheres were excluded above).
-    match = match_blobs(pred[cand], blobs.centre_rc, gate)
+    # shadow fit, which knows the body (merges of two spheres were excluded before).
+    match = match_blobs(pred[cand], blobs.centre_rc, view.gate)
     for i, m in zip(cand, match, strict=True):
         if m < 0:
-            reasons[i] = f"no sphere shadow within {gate:.1f} {unit} of its predicted centre (hidden or missing)"
-    used = np.array([i for i in cand if i not in reasons], dtype=int)
-    if len(used) < need:
-        fail(f"only {len(used)} of {n} spheres usable, need min_spheres={need}")
-
-    # The arm's rotation error is an angle of std prior_deg about a random axis (RobotConfig), so
-    # prior_deg / sqrt(3) per axis; its translation error is prior_mm per axis.
-    prior = (np.radians(cfg.prior_deg) / np.sqrt(3.0), cfg.prior_mm) if cfg.prior_deg and cfg.prior_mm else (None, None)
-    # Start from the commanded pose pulled towards the blobs (good to a pixel or so each): with a
-    # sound arm that changes little, with a poor one it brings the shadows into the fit's range.
-    # (Without a prior a few blobs on edges could drag the start away: then the commanded pose.)
+            view.reasons[i] = (
+                f"no sphere shadow within {view.gate:.1f} {view.unit} of its predicted centre (hidden or missing)"
+            )
+    used = np.array([i for i in cand if i not in view.reasons], dtype=int)
+    view.require(used)
     matched = match[np.isin(cand, used)]
-    blob_rc = blobs.centre_rc[matched]
     blob_sigma = np.where(blobs.single[matched], _BLOB_SIGMA_PX, 3.0 * _BLOB_SIGMA_PX)  # merged: less trusted
-    rot, trans = r_cmd, t_cmd
-    if prior[0] is not None:  # one Gauss-Newton step: a second moved the calibrated poses < 0.2 um
-        rot, trans, _ = fuse(cam, centres[used], blob_rc, blob_sigma, r_cmd, t_cmd, r_cmd, t_cmd, *prior, iterations=1)
-    rvec, tvec = cam.pose_to_opencv(rot, trans)
-    floor = _OUTLIER_FLOOR * cfg.max_reprojection_px / b
-    step = 1.0  # how far the templates may sit off the shadows
-    obs = sigma = None
+    return used, blobs.centre_rc[matched], blob_sigma
+
+
+def _start_pose(view: _View, used: np.ndarray, blob_rc: np.ndarray, blob_sigma: np.ndarray) -> _Estimate:
+    """The commanded pose pulled towards the blobs (one Gauss-Newton step of the fusion; the
+    commanded pose itself without a prior), with the fit windows and the body's image there."""
+    rot, trans = view.r_cmd, view.t_cmd
+    if view.prior[0] is not None:
+        rot, trans, _ = fuse(
+            view.cam,
+            view.centres[used],
+            blob_rc,
+            blob_sigma,
+            view.r_cmd,
+            view.t_cmd,
+            view.r_cmd,
+            view.t_cmd,
+            *view.prior,
+            iterations=1,
+        )
+    rvec, tvec = view.cam.pose_to_opencv(rot, trans)
     # The windows are made once, at the first pose, and so is the body's image (the holder body and
     # the other spheres, in every window's background) until the pose has moved by
     # _BODY_STALE_PX: smaller moves its free coefficients and derivative columns absorb. Each
     # window's own sphere, whose position is measured, is re-rendered at every pose.
-    geom = scanner.geometry(rot, trans, binning=b)
-    win = make_windows(project(cam, centres[used], rot, trans), fit_radius[used])
+    geom = view.scanner.geometry(rot, trans, binning=view.b)
+    win = make_windows(project(view.cam, view.centres[used], rot, trans), view.fit_radius[used])
     # The templates carry the system's blur, known (cfg.blur_px) or, if not, estimated in the
     # second round (the first is still up to a pixel off, and misalignment would pass for blur).
-    blur = cfg.blur_px
-    body_img = render_body(geom, win, body, [blur or 0.0], 0, centres, centres[used], radius)[0]
-    extra = None  # the sample's equivalent path in front of each window, mm
-    win_ids, moved = used, 0.0  # moved: how far the shadows moved since the body was rendered, px
-    for it in range(cfg.refine_iterations):
-        if it > 0:
-            geom = scanner.geometry(rot, trans, binning=b)
-        if len(win_ids) != len(used):  # spheres were refused: their windows go
-            sel = np.isin(win_ids, used)
-            win, win_ids, body_img = Windows(*(a[sel] for a in win)), win_ids[sel], body_img[:, :, sel]
-            extra = None if extra is None else extra[sel]
-        proj = project(cam, centres[used], rot, trans)
-        if it == 1 and blur is None:
-            blur = _estimate_blur(img, geom, centres[used], radius, win, body, centres)
-            moved = np.inf
-        if it > 0 and moved > _BODY_STALE_PX:  # re-rendered where the pose moved
-            body_img = render_body(geom, win, body, [blur], 0, centres, centres[used], radius)[0]
-            moved = 0.0
-        spheres = render_spheres(geom, centres[used], radius, win, [blur or 0.0])[0]
-        values = extract(img, win)
-        shadow = None
-        if hardening is not None:
-            if extra is None:
-                background = win.mask & (spheres[0] == 0) & (body_img[-1, 0] == 0)
-                extra = equivalent_path(hardening, body_img[:, 0], values, background)
-            shadow = exact_shadow(hardening, body_img[:, 0], spheres[0], extra, np.any(spheres != 0, axis=0))
-        fit = fit_shadows(values, spheres, win, body_img, slack_px=min(step, 1.0), shadow=shadow)
-        # While the templates still sit far off the shadows (no prior pulled the start onto the
-        # blobs) their misfit is misalignment; the last round always judges the shapes.
-        off = np.linalg.norm(fit.shift_rc, axis=1)
-        found = off[np.isfinite(off)].tolist()  # NaN: no shadow in the window
-        aligned = bool(found) and statistics.median(found) < _ALIGNED_PX
-        keep = ~_judge(fit, used, reasons, shape_test=aligned or it == cfg.refine_iterations - 1)
-        used, proj, obs, sigma = used[keep], proj[keep], proj[keep] + fit.shift_rc[keep], fit.sigma_px[keep]
-        if len(used) < need:
-            fail(f"only {len(used)} of {n} spheres usable, need min_spheres={need}")
-        # The image alone (OpenCV), for the consistency of the spheres among themselves.
-        rvec, tvec = _solve(cam, centres[used], obs, rvec, tvec)
-        while True:
-            res = _residuals(cam, centres[used], obs, rvec, tvec)
-            score = res / _outlier_limit(res, sigma, floor)
-            worst = int(np.argmax(score))
-            if score[worst] <= 1.0 or len(used) <= need:
-                break
-            reasons[int(used[worst])] = f"outlier: residual {res[worst]:.3f} px after the pose fit"
-            keep = np.arange(len(used)) != worst
-            used, proj, obs, sigma = used[keep], proj[keep], obs[keep], sigma[keep]
-            rvec, tvec = _solve(cam, centres[used], obs, rvec, tvec)
-        # Then with the arm's pose as a prior; the spheres' errors scaled up if their scatter says so.
-        r_img, t_img = cam.pose_from_opencv(rvec, tvec)
-        sig_eff = np.hypot(sigma * _birge(res, sigma, len(used)), cfg.model_error_px / b)
-        # One Gauss-Newton step from the image-only pose: over the prior's pull the problem is
-        # linear far below the noise (a second step changes the pose by about 1e-4 deg).
-        rot, trans, _ = fuse(cam, centres[used], obs, sig_eff, r_img, t_img, r_cmd, t_cmd, *prior, iterations=1)
-        # How far the new pose moves the shadows: the templates' misalignment in the next round.
-        step = float(np.abs(project(cam, centres[used], rot, trans) - proj).max())
-        moved += step
-        left = step**2 / a_typical  # the misalignment the step leaves, px
-        # (An unknown blur is estimated in the second round: it always comes.)
-        if left < max(_CONVERGED_PX, _CONVERGED_SIGMAS * statistics.median(sigma.tolist())) and (
-            blur is not None or it > 0
-        ):
-            break
-    if obs is None:  # no refinement asked for: the blob centres, as detected
-        obs, sigma = blob_rc, np.full(len(used), np.inf)
-        rvec, tvec = _solve(cam, centres[used], obs, rvec, tvec)
-        rot, trans = cam.pose_from_opencv(rvec, tvec)
+    blur = view.cfg.blur_px
+    body_img = render_body(geom, win, view.body, [blur or 0.0], 0, view.centres, view.centres[used], view.radius)[0]
+    return _Estimate(rot, trans, rvec, tvec, used, geom, win, used, body_img, blur)
 
-    res = _residuals(cam, centres[used], obs, rvec, tvec)
-    score = res / _outlier_limit(res, sigma, floor)
+
+def _fit_round(view: _View, est: _Estimate, it: int):
+    """Round ``it``'s shadow fit at the current pose: ``(fit, proj (K, 2))``, the windows of
+    refused spheres dropped, the blur estimated in round 1 if unknown, the body re-rendered once
+    the shadows have moved ``_BODY_STALE_PX``."""
+    c = view.centres
+    if it > 0:
+        est.geom = view.scanner.geometry(est.rot, est.trans, binning=view.b)
+    if len(est.win_ids) != len(est.used):  # spheres were refused: their windows go
+        sel = np.isin(est.win_ids, est.used)
+        est.win, est.win_ids, est.body_img = (
+            Windows(*(a[sel] for a in est.win)),
+            est.win_ids[sel],
+            est.body_img[:, :, sel],
+        )
+        est.extra = None if est.extra is None else est.extra[sel]
+    proj = project(view.cam, c[est.used], est.rot, est.trans)
+    if it == 1 and est.blur is None:
+        est.blur = _estimate_blur(view.img, est.geom, c[est.used], view.radius, est.win, view.body, c)
+        est.moved = np.inf
+    if it > 0 and est.moved > _BODY_STALE_PX:  # re-rendered where the pose moved
+        est.body_img = render_body(est.geom, est.win, view.body, [est.blur], 0, c, c[est.used], view.radius)[0]
+        est.moved = 0.0
+    spheres = render_spheres(est.geom, c[est.used], view.radius, est.win, [est.blur or 0.0])[0]
+    values = extract(view.img, est.win)
+    shadow = None
+    if view.hardening is not None:
+        if est.extra is None:
+            background = est.win.mask & (spheres[0] == 0) & (est.body_img[-1, 0] == 0)
+            est.extra = equivalent_path(view.hardening, est.body_img[:, 0], values, background)
+        shadow = exact_shadow(view.hardening, est.body_img[:, 0], spheres[0], est.extra, np.any(spheres != 0, axis=0))
+    fit = fit_shadows(values, spheres, est.win, est.body_img, slack_px=min(est.step, 1.0), shadow=shadow)
+    return fit, proj
+
+
+def _drop_outliers(view: _View, est: _Estimate, proj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Solve the image-only pose (OpenCV) and drop the worst sphere while one misses its
+    reprojection and one can be spared; returns ``(residuals (K,), proj (K, 2))``."""
+    c, cam = view.centres, view.cam
+    est.rvec, est.tvec = _solve(cam, c[est.used], est.obs, est.rvec, est.tvec)
+    while True:
+        res = _residuals(cam, c[est.used], est.obs, est.rvec, est.tvec)
+        score = res / _outlier_limit(res, est.sigma, view.floor)
+        worst = int(np.argmax(score))
+        if score[worst] <= 1.0 or len(est.used) <= view.cfg.min_spheres:
+            return res, proj
+        view.reasons[int(est.used[worst])] = f"outlier: residual {res[worst]:.3f} px after the pose fit"
+        keep = np.arange(len(est.used)) != worst
+        est.used, proj, est.obs, est.sigma = est.used[keep], proj[keep], est.obs[keep], est.sigma[keep]
+        est.rvec, est.tvec = _solve(cam, c[est.used], est.obs, est.rvec, est.tvec)
+
+
+def _refine_round(view: _View, est: _Estimate, it: int) -> bool:
+    """One round of re-centring: fit the shadows, refuse the untrustworthy, solve the image-only
+    pose, fuse it with the commanded one. Returns whether the pose has converged."""
+    fit, proj = _fit_round(view, est, it)
+    # While the templates still sit far off the shadows (no prior pulled the start onto the
+    # blobs) their misfit is misalignment; the last round always judges the shapes.
+    off = np.linalg.norm(fit.shift_rc, axis=1)
+    found = off[np.isfinite(off)].tolist()  # NaN: no shadow in the window
+    aligned = bool(found) and statistics.median(found) < _ALIGNED_PX
+    keep = ~_judge(fit, est.used, view.reasons, shape_test=aligned or it == view.cfg.refine_iterations - 1)
+    est.used, proj, est.obs, est.sigma = est.used[keep], proj[keep], proj[keep] + fit.shift_rc[keep], fit.sigma_px[keep]
+    view.require(est.used)
+    # The image alone (OpenCV), for the consistency of the spheres among themselves.
+    res, proj = _drop_outliers(view, est, proj)
+    # Then with the arm's pose as a prior; the spheres' errors scaled up if their scatter says so.
+    r_img, t_img = view.cam.pose_from_opencv(est.rvec, est.tvec)
+    sig_eff = np.hypot(est.sigma * _birge(res, est.sigma, len(est.used)), view.cfg.model_error_px / view.b)
+    # One Gauss-Newton step from the image-only pose: over the prior's pull the problem is linear
+    # far below the noise.
+    est.rot, est.trans, _ = fuse(
+        view.cam,
+        view.centres[est.used],
+        est.obs,
+        sig_eff,
+        r_img,
+        t_img,
+        view.r_cmd,
+        view.t_cmd,
+        *view.prior,
+        iterations=1,
+    )
+    # How far the new pose moves the shadows: the templates' misalignment in the next round.
+    est.step = float(np.abs(project(view.cam, view.centres[est.used], est.rot, est.trans) - proj).max())
+    est.moved += est.step
+    left = est.step**2 / view.a_typical  # the misalignment the step leaves, px
+    # (An unknown blur is estimated in the second round: it always comes.)
+    return left < max(_CONVERGED_PX, _CONVERGED_SIGMAS * statistics.median(est.sigma.tolist())) and (
+        est.blur is not None or it > 0
+    )
+
+
+def _accept(view: _View, est: _Estimate) -> CalibratedPose:
+    """The calibrated pose, or ``CalibrationError`` for a sphere that misses its reprojection, an
+    RMS reprojection error above ``max_reprojection_px`` or a correction beyond the limits."""
+    cfg, cam, b, used, c = view.cfg, view.cam, view.b, est.used, view.centres
+    res = _residuals(cam, c[used], est.obs, est.rvec, est.tvec)
+    score = res / _outlier_limit(res, est.sigma, view.floor)
     if np.any(score > 1.0):
         worst = int(np.argmax(score))
         limit = res[worst] / score[worst]
-        fail(
+        view.fail(
             f"sphere {used[worst]} misses its reprojection by {res[worst] * b:.3f} raw px (limit "
-            f"{limit * b:.3f}) and with {len(used)} spheres left, min_spheres={need}, none can be spared to find "
-            "the culprit"
+            f"{limit * b:.3f}) and with {len(used)} spheres left, min_spheres={cfg.min_spheres}, none can be spared "
+            "to find the culprit"
         )
     rms_img = float(np.sqrt(np.mean(res**2))) * b
     if rms_img > cfg.max_reprojection_px:
-        fail(
+        view.fail(
             f"RMS reprojection error {rms_img:.3f} raw px over {len(used)} spheres exceeds max_reprojection_px="
             f"{cfg.max_reprojection_px}"
         )
-    r_img, t_img = cam.pose_from_opencv(rvec, tvec)
-    d_deg, d_mm = rotation_angle_deg(r_cmd, r_img), float(np.linalg.norm(t_img - t_cmd))
+    r_img, t_img = cam.pose_from_opencv(est.rvec, est.tvec)
+    d_deg, d_mm = rotation_angle_deg(view.r_cmd, r_img), float(np.linalg.norm(t_img - view.t_cmd))
     if d_deg > cfg.max_correction_deg or d_mm > cfg.max_correction_mm:
-        fail(
+        view.fail(
             f"the spheres put the pose {d_deg:.3f} deg and {d_mm:.3f} mm from the commanded one, beyond "
             f"max_correction_deg={cfg.max_correction_deg} / max_correction_mm={cfg.max_correction_mm}"
         )
-    rms = float(np.sqrt(np.mean(np.sum((project(cam, centres[used], rot, trans) - obs) ** 2, axis=1)))) * b
-    return CalibratedPose(rot, trans, scanner.geometry(rot, trans), rms, len(used), tuple(int(i) for i in used))
+    rot, trans = est.rot, est.trans
+    rms = float(np.sqrt(np.mean(np.sum((project(cam, c[used], rot, trans) - est.obs) ** 2, axis=1)))) * b
+    return CalibratedPose(rot, trans, view.scanner.geometry(rot, trans), rms, len(used), tuple(int(i) for i in used))
+
+
+def _calibrate(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg, physics=None) -> CalibratedPose:
+    view, a_major = _working_view(img, sample, scanner, rotation_cmd, translation_cmd_mm, cfg, physics)
+    pred = project(view.cam, view.centres, view.r_cmd, view.t_cmd)  # (N, 2)
+    cand = _usable_spheres(view, pred, a_major)
+    used, blob_rc, blob_sigma = _matched_blobs(view, pred, cand)
+    est = _start_pose(view, used, blob_rc, blob_sigma)
+    for it in range(cfg.refine_iterations):
+        if _refine_round(view, est, it):
+            break
+    if est.obs is None:  # no refinement asked for: the blob centres, as detected
+        est.obs, est.sigma = blob_rc, np.full(len(est.used), np.inf)
+        est.rvec, est.tvec = _solve(view.cam, view.centres[est.used], est.obs, est.rvec, est.tvec)
+        est.rot, est.trans = view.cam.pose_from_opencv(est.rvec, est.tvec)
+    return _accept(view, est)
 
 
 def calibrated_or_commanded(

@@ -100,9 +100,9 @@ def fit_shadows(
     contrast drops behind more body). A first pass finds ``a, b, c``; the second fits the shift
     with the columns ``(a + b B + 2 c T) dT/dr`` and ``... dT/dc``, the derivative of that shadow,
     whose coefficients are the shift in pixels. Pixels are weighted as the ``-log`` of Poisson
-    counts (``exp(-value)``), and pixels
-    the model cannot explain (residual beyond ``_REJECT_SIGMAS`` noise sigmas or ``_REJECT_FLOOR``
-    of the shadow's peak: the edge of an unknown sample or absorber) are left out, three times.
+    counts (``exp(-value)``), and pixels the model cannot explain (residual beyond
+    ``_REJECT_SIGMAS`` noise sigmas or ``_REJECT_FLOOR`` of the shadow's peak: the edge of an
+    unknown sample or absorber) are left out, in up to ``passes`` weighted refits.
 
     Args:
         values: ``(N, S, S)`` measured ``-log`` values of the windows.
@@ -122,11 +122,42 @@ def fit_shadows(
             coefficients are ``a`` times the shift), instead of the second-order model above.
     """
     n = values.shape[0]
-    h = FD_STEP_PX
     t = templates[0]
     # Shifting the shadow by +d moves its image to coordinates -d: dT/d(shift) = -dT/d(coord).
-    t_r = -(templates[1] - templates[2]) / (2 * h)
-    t_c = -(templates[3] - templates[4]) / (2 * h)
+    t_r = -(templates[1] - templates[2]) / (2 * FD_STEP_PX)
+    t_c = -(templates[3] - templates[4]) / (2 * FD_STEP_PX)
+    background, sphere, total = _model_columns(t, win, body, shadow)
+    target = values.reshape(n, -1)
+    mask0 = win.mask.reshape(n, -1)
+    lin = _linear_fit(background, sphere, total, t, t_r, t_c, target, mask0, shadow)
+    # The noise from the first residual: the fit took out the shadow and the body, leaving noise
+    # and whatever it cannot explain, which the Laplacian's median ignores.
+    noise = window_noise(lin.res.reshape(values.shape), win.mask)  # (N,)
+    weight = _count_weights(target - lin.res, mask0)
+    peak = np.abs(lin.shadow).reshape(n, -1).max(axis=1)
+    grad = (np.abs(lin.slope) * np.hypot(t_r, t_c)).reshape(n, -1)
+    tol = np.maximum(_REJECT_SIGMAS * noise, _REJECT_FLOOR * peak)[:, None] + 2.0 * slack_px * grad
+    rss = (mask0 * lin.res**2).sum(axis=1)  # before anything is left out
+    keep, coef, res, gram = _refit_explained(lin, target, mask0, weight, tol, passes)
+    return _summary(lin, t, coef, res, gram, keep, weight, mask0, noise)._replace(rss=rss)
+
+
+class _LinearFit(NamedTuple):
+    """The first, unweighted fit of every window (see :func:`_linear_fit`)."""
+
+    design: np.ndarray  # (N, P, Q) the columns of the final model
+    coef: np.ndarray  # (N, Q)
+    res: np.ndarray  # (N, P) residual
+    gram: np.ndarray  # (N, Q, Q)
+    slope: np.ndarray  # (N, S, S) d(value)/d(chord) of the fitted shadow
+    shadow: np.ndarray  # (N, S, S) the fitted shadow
+    unit: np.ndarray  # (N,) the scale of the shift columns' coefficients
+
+
+def _model_columns(t, win: Windows, body, shadow):
+    """``(background, sphere, total)``: the background's columns (a quadratic in the pixel
+    offsets; per body material its image and derivatives, and the squared summed body), the
+    shadow's columns and the summed body image ``(N, S, S)`` (zeros without a body)."""
     scale = max(float(np.abs(win.dr).max()), 1.0)
     x, y = win.dr / scale, win.dc / scale
     background = [np.ones_like(x), x, y, x * x, x * y, y * y]
@@ -141,10 +172,14 @@ def fit_shadows(
         sphere = [t, t * t]
     if shadow is not None:
         sphere = [shadow[0]]  # the exact shadow a G
+    return background, sphere, total
+
+
+def _linear_fit(background, sphere, total, t, t_r, t_c, target, mask0, shadow) -> _LinearFit:
+    """The unweighted fit over each whole window, with shift columns whose coefficients are
+    ``unit`` times the shift in pixels."""
+    n = target.shape[0]
     n_bg, n_sp = len(background), len(sphere)
-    target = values.reshape(n, -1)
-    mask0 = win.mask.reshape(n, -1)
-    inside0 = (t.reshape(n, -1) > 0) & mask0
 
     def flat(cols):
         return np.stack(cols, axis=-1).reshape(n, target.shape[1], len(cols))
@@ -157,36 +192,38 @@ def fit_shadows(
         a = coef[:, n_bg : n_bg + n_sp]
         slope = a[:, 0, None, None] * shadow[1]
         fitted_shadow = a[:, 0, None, None] * shadow[0]
-        unit = a[:, 0]  # the shift columns' scale
-    else:
-        # Pass A: the shadow's profile coefficients, with plain template derivatives for the shift.
-        coef, _, _ = _weighted_lsq(flat(background + sphere + [t_r, t_c]), target, mask0)
-        a = coef[:, n_bg : n_bg + n_sp]
-        # d(value)/d(chord) of the shadow at each pixel: the slope its shift derivative carries.
-        slope = a[:, 0, None, None] + 2 * a[:, -1, None, None] * t
-        if n_sp == 3:
-            slope = slope + a[:, 1, None, None] * total
-        fitted_shadow = t * (slope - a[:, -1, None, None] * t)  # the fitted shadow, T (a + b B + c T)
-        # Pass B: shift columns slope * dT, whose coefficients are the shift itself, in pixels.
-        design = flat(background + sphere + [slope * t_r, slope * t_c])
-        coef, res, gram = _weighted_lsq(design, target, mask0)
-        unit = np.ones(n)
-    shadow = fitted_shadow
-    with np.errstate(divide="ignore", invalid="ignore"):
-        amp = (shadow * (t > 0)).sum(axis=(1, 2)) / t.sum(axis=(1, 2))  # mean contrast per mm of chord
-    rss = (mask0 * res**2).sum(axis=1)
-    # The noise from the first residual: the fit took out the shadow and the body, leaving noise
-    # and whatever it cannot explain, which the Laplacian's median ignores.
-    noise = window_noise(res.reshape(values.shape), win.mask)  # (N,)
-    fitted = target - res
+        return _LinearFit(design, coef, res, gram, slope, fitted_shadow, a[:, 0])
+    # Pass A: the shadow's profile coefficients, with plain template derivatives for the shift.
+    coef, _, _ = _weighted_lsq(flat(background + sphere + [t_r, t_c]), target, mask0)
+    a = coef[:, n_bg : n_bg + n_sp]
+    # d(value)/d(chord) of the shadow at each pixel: the slope its shift derivative carries.
+    slope = a[:, 0, None, None] + 2 * a[:, -1, None, None] * t
+    if n_sp == 3:
+        slope = slope + a[:, 1, None, None] * total
+    fitted_shadow = t * (slope - a[:, -1, None, None] * t)  # the fitted shadow, T (a + b B + c T)
+    # Pass B: shift columns slope * dT, whose coefficients are the shift itself, in pixels.
+    design = flat(background + sphere + [slope * t_r, slope * t_c])
+    coef, res, gram = _weighted_lsq(design, target, mask0)
+    return _LinearFit(design, coef, res, gram, slope, fitted_shadow, np.ones(n))
+
+
+def _count_weights(fitted: np.ndarray, mask0: np.ndarray) -> np.ndarray:
+    """``(N, P)`` pixel weights of ``-log`` Poisson counts, ``exp(-value)`` of the fitted values,
+    normalised to a mean of 1 over each window's pixels."""
     weight = np.exp(-np.clip(fitted - fitted.max(axis=1, keepdims=True), -30.0, 0.0))
     weight /= np.maximum(
         (weight * mask0).sum(axis=1, keepdims=True) / np.maximum(mask0.sum(axis=1, keepdims=True), 1), 1e-300
     )
-    peak = np.abs(shadow).reshape(n, -1).max(axis=1)
-    grad = (np.abs(slope) * np.hypot(t_r, t_c)).reshape(n, -1)
+    return weight
+
+
+def _refit_explained(lin: _LinearFit, target, mask0, weight, tol, passes: int):
+    """Weighted refits that leave out the pixels whose residual exceeds ``tol`` ``(N, P)``,
+    ``passes`` times at most; only windows whose kept pixels changed are refitted.
+    Returns ``(keep (N, P), coef, res, gram)``."""
+    design, coef, res, gram = lin.design, lin.coef, lin.res, lin.gram
+    n = target.shape[0]
     keep = mask0
-    tol = np.maximum(_REJECT_SIGMAS * noise, _REJECT_FLOOR * peak)[:, None] + 2.0 * slack_px * grad
     for k in range(passes):
         new_keep = mask0 & (np.sqrt(weight) * np.abs(res) <= tol)
         # Windows whose kept pixels did not change since the last weighted fit would fit the same.
@@ -198,7 +235,18 @@ def fit_shadows(
             coef, res, gram = _weighted_lsq(design, target, keep * weight)
         else:
             coef[redo], res[redo], gram[redo] = _weighted_lsq(design[redo], target[redo], keep[redo] * weight[redo])
-    n_par = design.shape[2]
+    return keep, coef, res, gram
+
+
+def _summary(lin: _LinearFit, t, coef, res, gram, keep, weight, mask0, noise) -> ShadowFit:
+    """The shifts, their standard errors and the fit's quality figures (:class:`ShadowFit`, its
+    ``rss`` left for the caller)."""
+    n = len(coef)
+    shadow, unit = lin.shadow, lin.unit
+    inside0 = (t.reshape(n, -1) > 0) & mask0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        amp = (shadow * (t > 0)).sum(axis=(1, 2)) / t.sum(axis=(1, 2))  # mean contrast per mm of chord
+    n_par = lin.design.shape[2]
     dof = np.maximum(keep.sum(axis=1) - n_par, 1.0)
     rms_w = np.sqrt((keep * weight * res**2).sum(axis=1) / dof)  # residual at unit weight
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -212,7 +260,7 @@ def fit_shadows(
         kept = inside.sum(axis=1) / inside0.sum(axis=1)
     bad = ~(amp > 0) | (keep.sum(axis=1) < 3 * n_par) | ~(inside0.sum(axis=1) > 0) | ~np.isfinite(sigma)
     shift[bad], sigma[bad], misfit[bad], kept[bad] = np.nan, np.inf, np.inf, 0.0
-    return ShadowFit(shift, amp, sigma, misfit, expected, kept, rss)
+    return ShadowFit(shift, amp, sigma, misfit, expected, kept, None)
 
 
 def _weighted_lsq(design: np.ndarray, target: np.ndarray, weight: np.ndarray):
