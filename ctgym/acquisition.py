@@ -1,4 +1,4 @@
-"""The acquisition loop of DESIGN.md, owned by one object.
+"""The acquisition loop (``docs/architecture.md``), owned by one object.
 
 An ``AcquisitionSession`` holds the sample, the robot cell, the image pool, the current coarse
 reconstruction and the score maps. ``scout()`` runs the scout scan over the coarse sphere and
@@ -26,7 +26,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from ctgym.calibration import calibrate
+from ctgym.calibration import calibrated_or_commanded
 from ctgym.config import Config
 from ctgym.ct.physics import Measurement, bin_measurement, ground_truth_volume, simulate
 from ctgym.ct.reconstruct import IncrementalCG, reconstruct
@@ -196,24 +196,20 @@ class AcquisitionSession:
         rot_real, t_real = self.robot.real_pose(solution, rng)
         raw_geom = self.scanner.geometry(rot_real, t_real, binning=1)
         measurement = simulate(self.sample, raw_geom, cfg, rng)
-        reprojection_px = None
-        if cfg.calibration.enabled:
-            try:
-                cal = calibrate(
-                    measurement.projections[0].cpu().numpy(),
-                    self.sample,
-                    self.scanner,
-                    solution.rotation,
-                    solution.translation_mm,
-                    cfg.calibration,
-                    physics=cfg.physics,
-                )
-            except CalibrationError:
-                return None, None
-            rot_used, t_used = cal.rotation, cal.translation_mm
-            reprojection_px = float(cal.reprojection_px)
-        else:
-            rot_used, t_used = solution.rotation, solution.translation_mm
+        try:
+            cal = calibrated_or_commanded(
+                measurement.projections[0].cpu().numpy(),
+                self.sample,
+                self.scanner,
+                solution.rotation,
+                solution.translation_mm,
+                cfg.calibration,
+                physics=cfg.physics,
+            )
+        except CalibrationError:
+            return None, None
+        rot_used, t_used = cal.rotation, cal.translation_mm
+        reprojection_px = float(cal.reprojection_px) if cal.calibrated else None
 
         b_final = self.scanner.binning
         b_loop = b_final * cfg.recon.loop_binning
