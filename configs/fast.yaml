@@ -14,9 +14,7 @@ recon:
   loop_shape: 32
   # The loop grid's voxels are 3.1 mm: its images are binned once more to 32 x 32 rays of 3.4 mm
   # at the isocentre (rays as far apart as voxels), and each new image gets one warm-started CG
-  # iteration on the whole pool. On paper-1 (seed 0) 64 x 64 rays and 4 iterations cost 3.5x the
-  # time for the same episode (final RMSE 0.0161 against 0.0161), and the loop quality after 30
-  # random steps was 0.503 with 1 iteration, 0.502 with 2 and 0.505 with 8.
+  # iteration on the whole pool (the trade-off measured: docs/configs.md).
   loop_binning: 2
   loop_iterations: 1
   final_shape: 48

@@ -27,8 +27,7 @@ sphere:
   s: 20.0
 calibration:
   # Half a pixel at the resolution the calibration works at, as on the fast scale: it bins these
-  # raw pixels 3 x 3 (shadows of 67 px radius). Half a raw pixel refused 8 of 40 views
-  # (scripts/bench_calibration.py --config paper, CPU, coarse sample grid), this 2.
+  # raw pixels 3 x 3 (shadows of 67 px radius); see docs/calibration.md.
   max_reprojection_px: 1.5
 acquisition:
   budget: 760

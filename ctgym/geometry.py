@@ -1,6 +1,6 @@
 """Volume and cone-beam projection geometry, the scanner set-up, and pose <-> geometry.
 
-Conventions (see DESIGN.md):
+Conventions (see ``docs/conventions.md``):
 
 * millimetres everywhere; 3-vectors are ``(x, y, z)``; volumes are indexed ``(z, y, x)``.
 * ``ConeBeamGeometry`` follows ASTRA's ``cone_vec``: per view the source ``src``, the detector

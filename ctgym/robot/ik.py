@@ -15,7 +15,7 @@ Speed (a solve is the unit the environment and the reachability map pay for):
 * Rigid pre-check, no IK: link 7, the hand, the fingers, the stem and the sample are rigid with
   the sample, so a (direction, roll) fixes where they are. Those geoms are placed at the target
   and tested against the beam and the scene first; a roll that fails is never solved. A direction
-  whose holder axis runs along the beam fails this for every roll and costs well under 1 ms.
+  whose holder axis runs along the beam fails this for every roll, cheaply.
 * Joint-7 alignment of every seed: turning joint 7 turns the sample about the holder axis, so
   the seed's joint 7 is first set (in closed form) to the angle that best matches the target's
   turn about that axis. Neighbouring directions on a HEALPix ring differ mostly by such a turn,
@@ -125,10 +125,9 @@ class PoseSolver:
     # has been refined well past them before the forward-kinematics check.
     _POS_TOL_M = 2e-5
     _ORI_TOL_RAD = np.deg2rad(0.01)
-    # A run is abandoned once, after 10 iterations, its error fell by less than 40 % over the last 5
-    # (converging runs are quadratic near the solution: without the cut, 90 % of them need <= 10
-    # iterations and 99 % <= 35; over the benchmark's 200 directions, warm and cold, the cut halves
-    # the CPU time and loses 1 of the 326 solves that succeed without it).
+    # A run is abandoned once, after STAG_START iterations, its error fell by less than
+    # 1 - STAG_RATIO over the last STAG_LAG (converging runs are quadratic near the solution;
+    # the cut's measured trade-off is in docs/robot.md).
     STAG_START, STAG_RATIO, STAG_LAG = 10, 0.6, 5
 
     def __init__(self, scene: Scene, n_rolls: int = 8, n_seeds: int = 3, max_iters: int = 40):
@@ -404,5 +403,5 @@ class PoseSolver:
 
 
 _VMAX = np.array([2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61])
-"""Panda joint velocity limits, rad/s (FACTS.md): the solution closest to ``q_start`` is the one
+"""Panda joint velocity limits, rad/s (``docs/robot.md``): the solution closest to ``q_start`` is the one
 with the shortest slowest-joint travel time."""

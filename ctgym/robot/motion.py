@@ -14,7 +14,7 @@ time budget), with OMPL's discrete motion checking set to the same Cartesian bou
 
 Timing. Each straight segment is time-parametrised by ruckig from rest to rest (the arm stops
 at every waypoint) with phase synchronisation, which keeps the motion on the straight segment
-that was checked. Limits per joint (FACTS.md): Franka's velocity limits; accelerations either
+that was checked. Limits per joint (``docs/robot.md``): Franka's velocity limits; accelerations either
 MoveIt's conservative Panda values (``limits: moveit``, the default) or libfranka's hardware
 limits (``limits: hardware``); jerk libfranka's in both cases (MoveIt's Panda config sets none).
 """
@@ -209,9 +209,8 @@ class MotionPlanner:
         solved = setup.solve(self.plan_time_s)
         if not solved or not setup.haveExactSolutionPath():
             return None
-        # Shorten with a fixed amount of work, not SimpleSetup.simplifySolution(time): that took
-        # 0.1-0.5 s of a 0.5 s budget per query (so the path depended on the machine's speed) and
-        # gave no shorter motions than dropping and collapsing vertices, which costs ~20 ms.
+        # Shorten with a fixed amount of work, not SimpleSetup.simplifySolution(time), whose
+        # result depends on the machine's speed (docs/robot.md).
         path = setup.getSolutionPath()
         simplifier = og.PathSimplifier(info)
         simplifier.reduceVertices(path)

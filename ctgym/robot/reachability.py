@@ -10,20 +10,13 @@ the first pixel of a ring starts cold, so the map does not depend on the number 
 Maps are cached as ``.npz`` under ``$CTGYM_CACHE/reachability`` (default
 ``~/.cache/ctgym``), keyed by the model XML, the solver settings, the fixed IK seeds and Nside.
 
-What limits reachability in the default cell (150 mm holder stem, 253.4 mm flange to sample:
-80.4 % of the directions at Nside 19, 3484 of 4332; 80.1 % at Nside 8; the paper's arm reached
-about 82 %) is not the arm's reach but the beam. The fingers and the hand are rigid with the
-sample, 141 to 279 mm from it along the holder axis (the sample's ``-z``; up to 104 mm off the
-axis), and the beam pyramid's square cross-section reaches ``sqrt(2)`` times its half-width along
-the diagonals. When the beam runs within about 16 deg of the sample's ``+z`` (holder toward the
-source) or 37 deg of its ``-z`` (holder toward the detector, where the pyramid is wide), every
-roll puts the fingers or the hand in the beam; out to about 32 and 53 deg only some rolls, at
-some azimuths, get them out (measured with 72 rolls, 36 azimuths, 1 deg steps). The arm reaches
-almost every direction this hand-in-beam test lets through for one of the 8 rolls: at Nside 8
-615 of 618, at Nside 19 all but 4 (17 deg off ``+z``). A longer holder stem lifts the limit:
-63.0 % of the directions at 198.4 mm flange to sample (the first holder's 95 mm stem), 79.2 % at
-250 mm, 80.1 % at the default 253.4 mm, 84.6 % at 300 mm (Nside 8, 8 rolls). Nside 19 figures:
-``scripts/bench_robot.py --json`` (``reachable_fraction``).
+What limits reachability in the default cell is not the arm's reach but the beam: the fingers
+and the hand are rigid with the sample, along the holder axis (the sample's ``-z``), and the
+beam pyramid's square cross-section reaches ``sqrt(2)`` times its half-width along the
+diagonals. When the beam runs near the sample's ``+z`` (holder toward the source) or ``-z``
+(holder toward the detector, where the pyramid is wide), every roll puts the fingers or the hand
+in the beam; a longer holder stem lifts the limit. The measured fractions and cones are in
+``docs/robot.md``; ``scripts/bench_robot.py --json`` (``reachable_fraction``) measures them.
 """
 
 from __future__ import annotations

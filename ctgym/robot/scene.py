@@ -17,7 +17,7 @@ Its collision meshes are franka_description's coarse convex collision STLs in th
 frames, which is what a collision checker wants; but the MJCF departs from Franka's published
 kinematics: the link 6 and link 7 body frames are turned about their joint axes by 1.57 and
 0.7854 rad (so its joint 6 / joint 7 zeros are not Franka's), its ranges of joints 4, 6 and 7
-are not Franka's (FACTS.md), and its fingers are 1.75x elongated capsule stand-ins. We load
+are not Franka's (``docs/robot.md``), and its fingers are 1.75x elongated capsule stand-ins. We load
 it and restore Franka's frames (link 6 and link 7 at ``Rx(pi/2)`` from their parents, as in
 Franka's DH table and franka_description), set the published joint limits, and replace the
 fingers by the real finger collision mesh, fixed and closed on the 10 mm stem. Joint values
@@ -76,7 +76,7 @@ JOINT_LIMITS = np.array(
         [-2.8973, 2.8973],
     ]
 )
-"""Franka's published joint position limits, rad, ``(7, 2)`` (FACTS.md)."""
+"""Franka's published joint position limits, rad, ``(7, 2)`` (``docs/robot.md``)."""
 
 HOME_Q = np.array([0.0, -np.pi / 4, 0.0, -3 * np.pi / 4, 0.0, np.pi / 2, np.pi / 4])
 """Franka's "ready" configuration (libfranka / MoveIt), rad."""

@@ -21,17 +21,13 @@ in every joint:
 
 The table depends on the cell geometry, ``flange_to_sample_mm`` above all. It was derived for
 the default cell (``configs/fast.yaml``: 253.4 mm flange to sample, a 150 mm holder stem) with
-seed 0 and 400 starts per family (about a minute of CPU)::
+seed 0 and 400 starts per family::
 
     python -c "from ctgym.config import load_config; from ctgym.robot import build_scene; \\
     from ctgym.robot.seeds import *; print(seed_table(derive_seed_configurations(build_scene(load_config('fast')))))"
 
 ``tests/robot/test_seeds.py`` re-derives it (slow). Regenerate it when the default geometry
-changes. Against the seeds derived for the old 198.4 mm geometry, in the 253.4 mm cell, cold IK
-(no start configuration, the 3 best-ranked fixed seeds) solves 52.5 % instead of 43.5 % of the
-(direction, roll) targets that pass the rigid pre-check (150 random directions); warm-started
-solves and the map, which mostly start from a neighbour's solution, are unchanged (Nside 8:
-615 against 616 of 768 pixels).
+changes (what re-deriving changed last time: ``docs/robot.md``).
 """
 
 from __future__ import annotations
