@@ -1,0 +1,8 @@
+# The lint CI runs (.ci/run): ruff's checks and formatter with the rules of pyproject.toml.
+# The rev matches the ruff the dev extra installs here (ruff --version).
+repos:
+  - repo: https://github.com/astral-sh/ruff-pre-commit
+    rev: v0.17.7
+    hooks:
+      - id: ruff-check
+      - id: ruff-format
