@@ -13,7 +13,7 @@ from ctgym.config import Config, load_config
 from ctgym.errors import CtGymError, RobotError
 from ctgym.observation import build_observation, observation_space
 from ctgym.robot import RobotCell
-from ctgym.samples import Sample, get_sample, random_sample
+from ctgym.samples import Sample, draw_sample, get_sample, is_sample_set
 from ctgym.sphere import Outcome
 
 __all__ = ["RoboticCTEnv"]
@@ -77,7 +77,7 @@ class RoboticCTEnv(gym.Env):
     | argument | default | meaning |
     | --- | --- | --- |
     | ``config`` | ``"fast"`` | built-in name, YAML path or ``Config`` |
-    | ``sample`` | ``"random"`` | ``"paper-1"``, ``"paper-2"``, ``"random"`` (new procedural sample each episode), a path, or a ``Sample``; ``reset(options={"sample": ...})`` overrides per episode |
+    | ``sample`` | ``"random"`` | ``"paper-1"``, ``"paper-2"``, a procedural sample or set (``"random:train"``, ``"random:val"``, ``"random:test"``: a member drawn each episode; ``"random"`` is ``"random:train"``; see ``ctgym.samples.catalog``), a path, or a ``Sample``; ``reset(options={"sample": ...})`` overrides per episode |
     | ``render_mode`` | ``None`` | ``"rgb_array"``: score map with acquired poses beside a slice of the reconstruction and, where MuJoCo has OpenGL (``MUJOCO_GL=egl`` or ``osmesa``), the robot at its current configuration |
     | ``overrides`` | ``None`` | dotted config overrides, e.g. ``{"physics.noise": False}`` |
     | ``budget``, ``reward``, ``motion_cost_per_s``, ``invalid_action``, ``invalid_penalty``, ``max_invalid_in_row``, ``coarse_recon_obs``, ``scout_nside``, ``loop_nside``, ``r_deg``, ``s``, ``device`` | config | shorthands for those config keys |
@@ -116,7 +116,7 @@ class RoboticCTEnv(gym.Env):
         self.config: Config = load_config(config, merged)
         self.render_mode = render_mode
         self._sample_spec = sample
-        self._fixed_sample = None if (isinstance(sample, str) and sample == "random") else _resolve_sample(sample)
+        self._fixed_sample = None if is_sample_set(sample) else _resolve_sample(sample)
         npix = 12 * self.config.sphere.loop_nside**2
         self.action_space = spaces.Discrete(npix)
         self.observation_space = observation_space(npix, self.config.env.coarse_recon_obs)
@@ -135,11 +135,12 @@ class RoboticCTEnv(gym.Env):
         if options:
             raise ValueError(f"unknown reset option(s) {sorted(options)}; allowed: sample")
         if spec is None:
+            spec = self._sample_spec
             sample = self._fixed_sample
         else:
-            sample = None if (isinstance(spec, str) and spec == "random") else _resolve_sample(spec)
+            sample = None if is_sample_set(spec) else _resolve_sample(spec)
         if sample is None:
-            sample = random_sample(self.np_random)
+            sample = draw_sample(spec, self.np_random)
         if self._robot is None:
             self._robot = RobotCell(self.config)
         cache = self._caches.setdefault(sample.key, {}) if sample is self._fixed_sample else None

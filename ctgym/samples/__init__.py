@@ -3,16 +3,17 @@
 ``get_sample("paper-1")`` returns a frozen ``Sample``; ``Sample.labels(vol_geom)`` voxelises
 it at any grid. See ``sample.py`` for the type, ``holder.py`` for the holder and its
 calibration spheres, ``paper.py`` for the paper's samples 1 and 2, ``procedural.py`` for
-random training samples, ``io.py`` for importing ``.npz``/``.npy``/``.tif``/``.stl`` files and
-``materials.py`` for the material table.
+random training samples and their train / val / test splits, ``catalog.py`` for sample
+names, ``io.py`` for importing ``.npz``/``.npy``/``.tif``/``.stl`` files and ``materials.py``
+for the material table.
 """
 
-from ctgym.samples.catalog import get_sample, list_samples
+from ctgym.samples.catalog import draw_sample, get_sample, is_sample_set, list_samples, sample_names
 from ctgym.samples.holder import GRIP_Z_MM, HOLDER_TOP_Z_MM, Holder, standard_holder
 from ctgym.samples.io import load_sample, sample_from_labels, sample_from_mesh
 from ctgym.samples.materials import MATERIALS, Material, get_material, list_materials, mu_per_mm
 from ctgym.samples.paper import paper_sample_1, paper_sample_2
-from ctgym.samples.procedural import random_sample
+from ctgym.samples.procedural import SPLITS, random_sample, split_seeds
 from ctgym.samples.sample import MAX_RADIUS_MM, Part, Sample
 from ctgym.samples.shapes import Box, Cylinder, MeshShape, Shape, Sphere, VoxelShape
 
@@ -21,6 +22,7 @@ __all__ = [
     "HOLDER_TOP_Z_MM",
     "MATERIALS",
     "MAX_RADIUS_MM",
+    "SPLITS",
     "Box",
     "Cylinder",
     "Holder",
@@ -31,8 +33,10 @@ __all__ = [
     "Shape",
     "Sphere",
     "VoxelShape",
+    "draw_sample",
     "get_material",
     "get_sample",
+    "is_sample_set",
     "list_materials",
     "list_samples",
     "load_sample",
@@ -42,5 +46,7 @@ __all__ = [
     "random_sample",
     "sample_from_labels",
     "sample_from_mesh",
+    "sample_names",
+    "split_seeds",
     "standard_holder",
 ]

@@ -15,6 +15,11 @@ Size ranges (mm): cuboid edges 6-30, cylinder radius 3-14 and length 6-35; plate
 0.5-4 and sides 5-30, rod radius 0.5-3 and length 5-30, block edges 2-10. Objects stand
 upright with a random turn about ``z`` (60 %) or take any orientation; absorbers take any
 orientation.
+
+Splits: ``"random:<seed>"`` is ``random_sample(numpy.random.default_rng(seed))``, and the seeds
+fall into three disjoint, fixed splits (``SPLITS``): train 0-99,999, validation
+1,000,000-1,000,063, test 2,000,000-2,000,099. Nothing is trained or tuned on validation or
+test; the benchmark's unseen samples come from test.
 """
 
 from __future__ import annotations
@@ -27,7 +32,35 @@ from ctgym.samples.materials import get_material
 from ctgym.samples.sample import MAX_RADIUS_MM, Part, Sample
 from ctgym.samples.shapes import Box, Cylinder, Shape, random_rotation
 
-__all__ = ["random_sample"]
+__all__ = ["SPLITS", "random_sample", "split_seeds"]
+
+SPLITS: dict[str, range] = {
+    "train": range(0, 100_000),
+    "val": range(1_000_000, 1_000_064),
+    "test": range(2_000_000, 2_000_100),
+}
+"""The seeds of each split of procedural samples (disjoint ranges)."""
+
+
+def split_seeds(split: str, members: range | slice | None = None) -> range:
+    """The seeds of ``split`` (``"train"``, ``"val"``, ``"test"``), or of its ``members`` (indices).
+
+    Raises:
+        SampleError: an unknown split, or members outside the split (naming its size).
+    """
+    if split not in SPLITS:
+        raise SampleError(f"unknown sample split {split!r}; allowed: {', '.join(SPLITS)}")
+    seeds = SPLITS[split]
+    if members is None:
+        return seeds
+    idx = range(len(seeds))[members] if isinstance(members, slice) else members
+    if len(idx) == 0 or idx.start < 0 or idx[-1] >= len(seeds):
+        raise SampleError(
+            f"members {idx.start}-{idx[-1] if len(idx) else idx.start} of split {split!r} are outside it: "
+            f"it has {len(seeds)} samples, indices 0-{len(seeds) - 1}"
+        )
+    return seeds[idx.start : idx.stop : idx.step]
+
 
 _MARGIN_MM = 1.0
 _TRIES = 40
