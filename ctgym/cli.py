@@ -70,6 +70,21 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_train(args: argparse.Namespace) -> int:
+    from ctgym.agents.train import train
+
+    out = Path(args.out)
+    model = train(args.config, out, resume=args.resume, force=args.force, progress=not args.quiet)
+    summary = json.loads((out / "summary.json").read_text())
+    best = summary["best_val_mean_reward"]
+    print(
+        f"trained {summary['algorithm']} to {model.num_timesteps} steps in {summary['wall_s'] / 60:.1f} min"
+        + (f"; best validation return {best:.4g}" if best is not None else "")
+        + f" -> {out / 'model.zip'}"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="ctgym",
@@ -97,6 +112,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--nside", type=int, default=19, help="HEALPix Nside (default: 19)")
     p.add_argument("--out", default="runs/reachability", help="output folder")
     p.set_defaults(func=_cmd_reachability)
+
+    p = sub.add_parser("train", help="train an SB3 agent (MaskablePPO, PPO or DQN) from a training YAML")
+    p.add_argument("--config", required=True, help="training YAML path or built-in name (configs/train/*.yaml)")
+    p.add_argument("--out", required=True, help="output folder, e.g. runs/train/NAME")
+    p.add_argument("--resume", default=None, help="checkpoint .zip to continue from (keeps the step count)")
+    p.add_argument("--force", action="store_true", help="replace an existing output folder")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_train)
     return parser
 
 

@@ -1,7 +1,9 @@
-"""Agents: the sphere feature extractor and a MaskablePPO smoke run that respects the masks."""
+"""Agents: the sphere feature extractor, masked choices of every algorithm, large action spaces."""
 
+import gymnasium as gym
 import healpy as hp
 import numpy as np
+import pytest
 import torch
 from ctgym.agents.features import SphereConvExtractor, neighbour_table
 
@@ -33,30 +35,91 @@ def test_extractor_is_rotation_aware_not_constant():
     assert not torch.allclose(fa, fb)
 
 
-def test_maskable_ppo_smoke_run_respects_masks(tmp_path):
-    from ctgym.agents.train import MaskedAgent, train
+class _Spaces(gym.Env):
+    """Only the env's spaces, to build models without simulating (never stepped)."""
 
-    from ctgym.envs.robotic_ct_v0 import RoboticCTEnv
+    def __init__(self, npix: int):
+        self.observation_space = observation_space(npix)
+        self.action_space = gym.spaces.Discrete(npix)
 
-    # invalid_action="raise": any masked action during learning fails the test.
-    model = train(
-        config="tiny",
-        sample="paper-1",
-        total_timesteps=256,
-        n_steps=64,
-        batch_size=32,
-        channels=8,
-        seed=0,
-        out=tmp_path / "agent.zip",
-        invalid_action="raise",
+
+def _model(algorithm: str, npix: int):
+    from ctgym.agents.config import load_train_config
+    from ctgym.agents.train import build_model
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    hyper = {"learning_starts": 0} if algorithm == "dqn" else {"n_steps": 8, "batch_size": 8}
+    cfg = load_train_config(
+        {"algorithm": algorithm, "policy": {"channels": 4, "layers": 1, "net_arch": [8]}, "hyperparameters": hyper}
     )
-    assert (tmp_path / "agent.zip").exists()
-    agent = MaskedAgent(model)
-    env = RoboticCTEnv(config="tiny", sample="paper-1", invalid_action="raise")
-    obs, _ = env.reset(seed=11)
-    for _ in range(5):
+    return build_model(cfg, DummyVecEnv([lambda: _Spaces(npix)]), None)
+
+
+def _obs(space, rng, mask):
+    obs = {k: rng.uniform(0, 1, s.shape).astype(np.float32) for k, s in space.spaces.items()}
+    obs["action_mask"] = mask.astype(np.float32)
+    return obs
+
+
+@pytest.mark.parametrize("algorithm", ["ppo", "dqn"])
+def test_ppo_and_dqn_choose_the_masked_argmax_and_load_back(algorithm, tmp_path):
+    from ctgym.agents import load
+
+    model = _model(algorithm, 48)
+    model.save(tmp_path / "agent.zip")
+    agent = load(tmp_path / "agent.zip")
+    assert agent.description["algorithm"] == {"ppo": "PPO", "dqn": "DQN"}[algorithm]
+    rng = np.random.default_rng(0)
+    space = observation_space(48)
+    for _ in range(20):
+        mask = rng.uniform(size=48) < 0.2
+        mask[rng.integers(48)] = True
+        obs = _obs(space, rng, mask)
+        obs_t, _ = model.policy.obs_to_tensor(obs)
+        with torch.no_grad():
+            scores = (
+                model.q_net(obs_t) if algorithm == "dqn" else model.policy.get_distribution(obs_t).distribution.logits
+            )
+        expected = int(np.flatnonzero(mask)[np.argmax(scores.numpy()[0][mask])])
         action, _ = agent.predict(obs, deterministic=True)
-        assert env.action_masks()[int(action)]
-        obs, _, term, trunc, _ = env.step(int(action))
-        if term or trunc:
-            break
+        assert action == expected and mask[action]
+        drawn, _ = agent.predict(obs, deterministic=False)
+        assert mask[drawn]
+    # a batch (as evaluation passes it) with explicit masks
+    masks = np.zeros((3, 48), bool)
+    masks[[0, 1, 2], [5, 17, 40]] = True
+    batch = {k: np.stack([_obs(space, rng, m)[k] for m in masks]) for k in space.spaces}
+    actions, _ = agent.predict(batch, deterministic=False, action_masks=masks)
+    assert list(actions) == [5, 17, 40]
+
+
+@pytest.mark.parametrize("nside", [8, 19])
+def test_masked_policy_rolls_a_long_episode_at_large_action_spaces(nside):
+    """768 (fast's loop sphere) and 4,332 (the paper's) actions: every choice valid, log-probs finite,
+    from all pixels valid down to one, as the mask shrinks over an episode."""
+    from ctgym.agents.masked import MaskedAgent
+
+    npix = 12 * nside**2
+    model = _model("maskable_ppo", npix)
+    agent = MaskedAgent(model)
+    ppo_agent = MaskedAgent(_model("ppo", npix))
+    space = observation_space(npix)
+    rng = np.random.default_rng(nside)
+    mask = np.ones(npix, bool)
+    steps = 0
+    while mask.sum() > 0:
+        obs = _obs(space, rng, mask)
+        for a in (agent, ppo_agent):
+            for deterministic in (False, True):
+                action, _ = a.predict(obs, deterministic=deterministic)
+                assert mask[action], (steps, action)
+        action, _ = agent.predict(obs, deterministic=False)
+        obs_t, _ = model.policy.obs_to_tensor(obs)
+        _, log_prob, entropy = model.policy.evaluate_actions(obs_t, torch.as_tensor([action]), action_masks=mask[None])
+        assert torch.isfinite(log_prob).all() and torch.isfinite(entropy).all() and log_prob.item() <= 0
+        # the episode attempts the chosen pixel and loses others to unreachability
+        mask[action] = False
+        valid = np.flatnonzero(mask)
+        mask[rng.choice(valid, size=min(len(valid), npix // 60), replace=False)] = False
+        steps += 1
+    assert steps >= 50

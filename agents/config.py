@@ -1,0 +1,238 @@
+"""The training configuration (``configs/train/*.yaml``), validated like the env's config.
+
+``load_train_config("maskable_ppo")`` reads the built-in ``configs/train/maskable_ppo.yaml``;
+any other string is a path. An unknown key, a wrong type or an out-of-range value raises
+``ConfigError`` naming the key, the value and what is allowed; so does an env config that
+does not load, a sample name that does not resolve, or validation samples that overlap the
+training samples.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from ctgym.config import Config, config_dir, load_config
+from ctgym.errors import ConfigError, CtGymError
+
+__all__ = [
+    "ALGORITHM_PARAMS",
+    "CheckpointSection",
+    "DQNParams",
+    "EnvSection",
+    "EvalSection",
+    "PPOParams",
+    "PolicySection",
+    "TrainConfig",
+    "builtin_train_config_names",
+    "load_train_config",
+]
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=False, validate_default=True)
+
+
+class EnvSection(_Section):
+    """The environment trained and validated on."""
+
+    config: str = Field("fast", description="env config: built-in name (tiny, fast, paper) or YAML path")
+    overrides: dict[str, Any] = Field(default_factory=dict, description="dotted env config overrides")
+    train_samples: str = Field("random:train", description="samples of training episodes (a split, a pool, a name)")
+    val_samples: str = Field("random:val", description="samples of the validation episodes")
+
+
+class PolicySection(_Section):
+    """The policy network: the sphere-convolution features extractor and the heads above it."""
+
+    channels: int = Field(32, ge=1, le=1024, description="hidden channels of the sphere convolutions")
+    layers: int = Field(2, ge=1, le=16, description="sphere convolutions")
+    net_arch: list[int] = Field(default_factory=lambda: [64, 64], description="hidden sizes of the heads")
+
+
+class EvalSection(_Section):
+    """Validation during training (masked, deterministic, on fixed validation samples)."""
+
+    freq: int = Field(2048, ge=0, description="env steps (all envs together) between evaluations; 0: none")
+    episodes: int = Field(4, ge=1, le=1000, description="validation episodes per evaluation")
+
+
+class CheckpointSection(_Section):
+    freq: int = Field(10_000, ge=0, description="env steps (all envs together) between checkpoints; 0: none")
+
+
+class PPOParams(_Section):
+    """``MaskablePPO`` / ``PPO`` hyperparameters (Stable-Baselines3's names and meanings)."""
+
+    learning_rate: float = Field(3e-4, ge=0)
+    n_steps: int = Field(128, ge=1, description="steps per env per rollout")
+    batch_size: int = Field(64, ge=1)
+    n_epochs: int = Field(10, ge=1)
+    gamma: float = Field(0.99, ge=0, le=1)
+    gae_lambda: float = Field(0.95, ge=0, le=1)
+    clip_range: float = Field(0.2, gt=0)
+    ent_coef: float = Field(0.0, ge=0)
+    vf_coef: float = Field(0.5, ge=0)
+    max_grad_norm: float = Field(0.5, gt=0)
+    normalize_advantage: bool = True
+
+
+class DQNParams(_Section):
+    """``DQN`` hyperparameters (Stable-Baselines3's names and meanings)."""
+
+    learning_rate: float = Field(1e-4, ge=0)
+    buffer_size: int = Field(50_000, ge=1)
+    learning_starts: int = Field(500, ge=0)
+    batch_size: int = Field(32, ge=1)
+    tau: float = Field(1.0, gt=0, le=1)
+    gamma: float = Field(0.99, ge=0, le=1)
+    train_freq: int = Field(4, ge=1)
+    gradient_steps: int = Field(1, ge=-1)
+    target_update_interval: int = Field(1000, ge=1)
+    exploration_fraction: float = Field(0.2, gt=0, le=1)
+    exploration_initial_eps: float = Field(1.0, ge=0, le=1)
+    exploration_final_eps: float = Field(0.05, ge=0, le=1)
+    max_grad_norm: float = Field(10.0, gt=0)
+
+
+ALGORITHM_PARAMS: dict[str, type[_Section]] = {"maskable_ppo": PPOParams, "ppo": PPOParams, "dqn": DQNParams}
+"""The hyperparameter model of each algorithm name."""
+
+
+class TrainConfig(_Section):
+    """One training run: env, algorithm, budget, seeds, network, validation and checkpoints.
+
+    ``maskable_ppo`` (sb3-contrib) never samples a masked pixel; ``ppo`` and ``dqn``
+    (Stable-Baselines3) learn from the env's invalid-action penalty, so the env must keep
+    ``env.invalid_action: penalty``. Every evaluation and ``ctgym.agents.load`` pass the mask.
+    """
+
+    name: str = "train"
+    env: EnvSection = EnvSection()
+    algorithm: Literal["maskable_ppo", "ppo", "dqn"] = "maskable_ppo"
+    total_timesteps: int = Field(100_000, ge=1, description="env steps of the whole run, resumed parts included")
+    n_envs: int = Field(2, ge=1, le=256, description="parallel training environments")
+    vec_env: Literal["dummy", "subprocess"] = Field("subprocess", description="in-process or one process per env")
+    seed: int = Field(0, ge=0, description="seed of the model and the envs (env i gets seed + i)")
+    device: str = Field("cpu", description="torch device of the networks")
+    policy: PolicySection = PolicySection()
+    hyperparameters: dict[str, Any] = Field(
+        default_factory=dict, description="the algorithm's, see PPOParams/DQNParams"
+    )
+    eval: EvalSection = EvalSection()
+    checkpoint: CheckpointSection = CheckpointSection()
+
+    @model_validator(mode="after")
+    def _check(self):
+        params_model = ALGORITHM_PARAMS[self.algorithm]
+        try:
+            params_model.model_validate(self.hyperparameters)
+        except ValidationError as exc:
+            raise ValueError(_format(exc, params_model, "hyperparameters")) from None
+        return self
+
+    def params(self) -> dict[str, Any]:
+        """The algorithm's hyperparameters, defaults filled in."""
+        return ALGORITHM_PARAMS[self.algorithm].model_validate(self.hyperparameters).model_dump()
+
+    def env_config(self) -> Config:
+        return load_config(self.env.config, self.env.overrides)
+
+
+def _format(exc: ValidationError, model: type[BaseModel], prefix: str = "") -> str:
+    lines = []
+    for err in exc.errors():
+        loc = [str(p) for p in err["loc"]]
+        key = ".".join([prefix, *loc] if prefix else loc) or "<root>"
+        if err["type"] == "extra_forbidden":
+            node = model
+            for part in loc[:-1]:
+                ann = node.model_fields[part].annotation if part in node.model_fields else None
+                node = ann if isinstance(ann, type) and issubclass(ann, BaseModel) else None
+                if node is None:
+                    break
+            allowed = ", ".join(node.model_fields) if node is not None else ""
+            lines.append(f"unknown key {key!r}; allowed: {allowed}")
+        elif err["type"] == "value_error":
+            lines.append(str(err["msg"]).removeprefix("Value error, "))
+        else:
+            lines.append(f"{key} = {err.get('input')!r}: {err['msg']}")
+    return "; ".join(lines)
+
+
+def _check_env(cfg: TrainConfig, source: str) -> None:
+    from ctgym.samples import get_sample
+    from ctgym.samples.catalog import is_sample_set, sample_seeds
+
+    try:
+        env_cfg = cfg.env_config()
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: env.config {cfg.env.config!r}: {exc}") from None
+    if cfg.algorithm != "maskable_ppo" and env_cfg.env.invalid_action != "penalty":
+        raise ConfigError(
+            f"{source}: algorithm {cfg.algorithm!r} learns from the invalid-action penalty; "
+            f"env.invalid_action must be 'penalty', got {env_cfg.env.invalid_action!r}"
+        )
+    seeds = {}
+    for key in ("train_samples", "val_samples"):
+        spec = getattr(cfg.env, key)
+        try:
+            if not is_sample_set(spec):
+                get_sample(spec)
+            seeds[key] = sample_seeds(spec)
+        except CtGymError as exc:
+            raise ConfigError(f"{source}: env.{key} = {spec!r}: {exc}") from None
+    train, val = seeds["train_samples"], seeds["val_samples"]
+    if (train is None and cfg.env.train_samples == cfg.env.val_samples) or (
+        train is not None and val is not None and set(train) & set(val)
+    ):
+        raise ConfigError(
+            f"{source}: env.val_samples {cfg.env.val_samples!r} overlaps env.train_samples "
+            f"{cfg.env.train_samples!r}; validate on samples never trained on (e.g. 'random:val')"
+        )
+
+
+def builtin_train_config_names() -> list[str]:
+    folder = config_dir() / "train"
+    return sorted(p.stem for p in folder.glob("*.yaml")) if folder.is_dir() else []
+
+
+def load_train_config(config: str | Path | TrainConfig | dict, overrides: dict[str, Any] | None = None) -> TrainConfig:
+    """A validated ``TrainConfig`` from a built-in name, a YAML path, a mapping or a ``TrainConfig``.
+
+    ``overrides``: top-level or nested keys replacing those of the file (e.g. ``{"seed": 3}``).
+
+    Raises:
+        ConfigError: naming the key, the value and what is allowed.
+    """
+    if isinstance(config, TrainConfig):
+        data, source = config.model_dump(), "train config"
+    elif isinstance(config, dict):
+        data, source = dict(config), "train config"
+    else:
+        text_path = str(config)
+        names = builtin_train_config_names()
+        path = config_dir() / "train" / f"{text_path}.yaml" if text_path in names else Path(text_path)
+        if not path.is_file():
+            raise ConfigError(f"train config {text_path!r} is neither a built-in ({', '.join(names)}) nor a file")
+        source = str(config)
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{source}: not valid YAML ({exc})") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"{source}: a train config is a mapping of keys, got {type(data).__name__}")
+    for key, value in (overrides or {}).items():
+        if isinstance(value, dict) and isinstance(data.get(key), dict):
+            data[key] = {**data[key], **value}
+        else:
+            data[key] = value
+    try:
+        cfg = TrainConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(f"{source}: {_format(exc, TrainConfig)}") from None
+    _check_env(cfg, source)
+    return cfg

@@ -1,0 +1,105 @@
+"""`ctgym train`: the training YAML's errors, the output folder, save / load / predict, resume."""
+
+import json
+
+import numpy as np
+import pytest
+from ctgym.agents import load, load_train_config, train
+
+from ctgym.cli import main
+from ctgym.envs.robotic_ct_v0 import RoboticCTEnv
+from ctgym.errors import ConfigError
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"algorithm": "a2c"}, "algorithm = 'a2c'"),
+        ({"total_timesteps": "many"}, "total_timesteps = 'many'"),
+        ({"n_envs": 0}, "n_envs = 0"),
+        ({"learning_rate": 1e-3}, "unknown key 'learning_rate'"),
+        (
+            {"hyperparameters": {"learning_rat": 1e-3}},
+            "unknown key 'hyperparameters.learning_rat'; allowed: learning_rate",
+        ),
+        ({"hyperparameters": {"n_steps": "x"}}, "hyperparameters.n_steps = 'x'"),
+        ({"algorithm": "dqn", "hyperparameters": {"n_epochs": 3}}, "unknown key 'hyperparameters.n_epochs'"),
+        ({"eval": {"frq": 1}}, "unknown key 'eval.frq'; allowed: freq, episodes"),
+        ({"env": {"config": "nope"}}, "env.config 'nope'"),
+        ({"env": {"overrides": {"sphere.s": "x"}}}, "sphere.s = 'x'"),
+        ({"env": {"train_samples": "random:bad"}}, "env.train_samples = 'random:bad'"),
+        ({"env": {"val_samples": "paper-1"}}, "overlaps env.train_samples"),
+        ({"env": {"train_samples": "random:val:0-3", "val_samples": "random:val"}}, "overlaps"),
+        ({"algorithm": "ppo", "env": {"overrides": {"env.invalid_action": "raise"}}}, "invalid-action penalty"),
+    ],
+)
+def test_training_yaml_errors_are_named(micro_train_config, change, message):
+    with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(".", r"\.")):
+        load_train_config(micro_train_config(**change))
+
+
+def test_builtin_training_yamls_load(tmp_path):
+    for name in ("maskable_ppo", "ppo", "dqn", "tiny_smoke"):
+        cfg = load_train_config(f"configs/train/{name}.yaml")
+        assert load_train_config(name) == cfg
+    assert load_train_config("ppo").algorithm == "ppo" and load_train_config("dqn").algorithm == "dqn"
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("algorithm: maskable_ppo\nn_env: 2\n")
+    with pytest.raises(ConfigError, match="unknown key 'n_env'"):
+        load_train_config(bad)
+    # the CLI: one line, exit 2, nothing written
+    assert main(["train", "--config", str(bad), "--out", str(tmp_path / "run")]) == 2
+    assert not (tmp_path / "run").exists()
+
+
+def test_train_save_load_predict_and_resume(micro_train_config, micro, tmp_path):
+    out = tmp_path / "run"
+    cfg = micro_train_config()
+    model = train(cfg, out, progress=False)
+    assert model.num_timesteps == 16
+    for rel in (
+        "train.yaml",
+        "model.zip",
+        "best/best_model.zip",
+        "checkpoints/model_8_steps.zip",
+        "eval/evaluations.npz",
+    ):
+        assert (out / rel).is_file(), rel
+    assert any((out / "tb").rglob("events.out.tfevents.*"))
+    summary = json.loads((out / "summary.json").read_text(), parse_constant=lambda c: pytest.fail(f"bare {c}"))
+    assert summary["num_timesteps"] == 16 and summary["algorithm"] == "maskable_ppo"
+    evals = np.load(out / "eval" / "evaluations.npz")
+    assert list(evals["timesteps"]) == [8, 16] and evals["results"].shape == (2, 1)
+    assert load_train_config(out / "train.yaml") == load_train_config(cfg)
+
+    # load gives the same deterministic choices as the trained model, always valid
+    agent = load(out)
+    assert agent.description == {"algorithm": "MaskablePPO", "path": str(out / "model.zip"), "num_timesteps": 16}
+    env = RoboticCTEnv(config="tiny", sample="paper-1", overrides=micro, invalid_action="raise")
+    obs, _ = env.reset(seed=3)
+    done = False
+    while not done:
+        action, _ = agent.predict(obs, deterministic=True)
+        mask = env.action_masks()
+        expected, _ = model.predict(obs, deterministic=True, action_masks=mask)
+        assert isinstance(action, int) and mask[action] and action == int(expected)
+        obs, _, term, trunc, _ = env.step(action)
+        done = term or trunc
+
+    # an existing folder is refused without --force; a wrong checkpoint is refused
+    with pytest.raises(ConfigError, match="exists; pass --force"):
+        train(cfg, out, progress=False)
+    with pytest.raises(ConfigError, match="is a maskable_ppo model; the config trains ppo"):
+        train({**cfg, "algorithm": "ppo"}, out, resume=out / "checkpoints" / "model_8_steps.zip", progress=False)
+
+    # resume continues the step count from the checkpoint up to total_timesteps
+    resumed = train(
+        {**cfg, "total_timesteps": 24, "eval": {"freq": 0, "episodes": 1}},
+        out,
+        resume=out / "checkpoints" / "model_8_steps.zip",
+        progress=False,
+    )
+    assert resumed.num_timesteps == 24
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["resumed_at_timesteps"] == 8 and summary["num_timesteps"] == 24
+    assert (out / "checkpoints" / "model_24_steps.zip").is_file()
