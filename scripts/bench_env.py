@@ -15,7 +15,12 @@ Figures (steps/s count env steps; the vectorised ones all envs' steps):
 * ``reset_s``, ``reset_s_vec``: one ``reset`` (the scout scan: about a hundred poses planned,
   a 30-iteration reconstruction), timed on its own;
 * ``episode_steps_per_s``, ``episode_steps_per_s_vec``: the rate over reset plus steps, what
-  training with episodes of ``--steps`` steps would see.
+  training with episodes of ``--steps`` steps would see;
+* ``train_steps_per_s``: ``--n-envs`` workers playing whole episodes (random valid actions,
+  auto-resets included) on samples drawn from the training pool ``--pool``, for
+  ``--pool-steps`` steps of all envs together, as training sees it;
+* ``fresh_steps_per_s``: the same on samples never seen before (``--fresh``, train-split
+  members outside the pool), so nothing is cached.
 
 Torch threads: the single env gets every core; each of ``--n-envs`` workers gets
 ``cores // n_envs`` (``agents.train.make_vec_env``), so the two figures use the same cores.
@@ -93,12 +98,33 @@ def _vectorised(config: str, sample: str, steps: int, n_envs: int) -> dict:
     return {"steps_per_s_vec": n / steps_s, "reset_s_vec": reset_s, "episode_steps_per_s_vec": n / (reset_s + steps_s)}
 
 
+def _pool_rate(config: str, samples: str, steps: int, n_envs: int, seed: int) -> float:
+    """Env steps per second of ``n_envs`` workers over whole episodes on ``samples``, resets included."""
+    from ctgym.agents.train import make_vec_env
+
+    vec = make_vec_env(n_envs, subprocess=True, config=config, sample=samples, seed=seed)
+    rng = np.random.default_rng(seed)
+    t0 = time.perf_counter()
+    vec.reset()
+    n = 0
+    while n < steps:
+        masks = np.stack(vec.env_method("action_masks"))
+        vec.step(np.array([rng.choice(np.flatnonzero(m)) for m in masks]))
+        n += n_envs
+    rate = n / (time.perf_counter() - t0)
+    vec.close()
+    return rate
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default="fast")
     parser.add_argument("--sample", default="paper-1")
     parser.add_argument("--steps", type=int, default=30, help="timed steps per env (below an episode's length)")
     parser.add_argument("--n-envs", type=int, default=2)
+    parser.add_argument("--pool", default="random:train:0-63", help="training pool of train_steps_per_s")
+    parser.add_argument("--fresh", default="random:train:50000-99999", help="never-seen samples of fresh_steps_per_s")
+    parser.add_argument("--pool-steps", type=int, default=120, help="steps (all envs) of the pool figures; 0: skip")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
@@ -106,6 +132,9 @@ def main() -> None:
     result = {"config": args.config, "cores": cores, "n_envs": args.n_envs}
     result.update(_single(args.config, args.sample, args.steps))
     result.update(_vectorised(args.config, args.sample, args.steps, args.n_envs))
+    if args.pool_steps > 0:
+        result["train_steps_per_s"] = _pool_rate(args.config, args.pool, args.pool_steps, args.n_envs, seed=0)
+        result["fresh_steps_per_s"] = _pool_rate(args.config, args.fresh, args.pool_steps, args.n_envs, seed=1)
     if args.json:
         print(json.dumps(result))
         return
