@@ -43,6 +43,9 @@ class EnvSection(_Section):
     overrides: dict[str, Any] = Field(default_factory=dict, description="dotted env config overrides")
     train_samples: str = Field("random:train", description="samples of training episodes (a split, a pool, a name)")
     val_samples: str = Field("random:val", description="samples of the validation episodes")
+    measurement_store: str | None = Field(
+        None, description="measurement data set folder (ctgym dataset build) the training envs read; None: simulate"
+    )
 
 
 class PolicySection(_Section):

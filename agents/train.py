@@ -267,6 +267,7 @@ def train(
             sample=cfg.env.train_samples,
             seed=cfg.seed,
             overrides=cfg.env.overrides or None,
+            measurement_store=cfg.env.measurement_store,
         )
     )
     tb = str(out / "tb")

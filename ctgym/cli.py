@@ -85,6 +85,19 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_dataset_build(args: argparse.Namespace) -> int:
+    from ctgym.dataset import build_dataset
+
+    summary = build_dataset(
+        args.config, args.samples, Path(args.out), episodes=args.episodes, seed=args.seed, progress=not args.quiet
+    )
+    print(
+        f"{summary['built']} samples built, {summary['skipped']} already built; "
+        f"{summary['entries']} measurements in {summary['folder']}"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="ctgym",
@@ -120,6 +133,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="replace an existing output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser("dataset", help="measurement data sets: images simulated once, served to training")
+    dsub = p.add_subparsers(dest="dataset_command", metavar="ACTION", required=True)
+    b = dsub.add_parser("build", help="simulate a set of samples' measurements into DIR (resumable)")
+    b.add_argument("--config", default="fast", help="env config name or YAML path (default: fast)")
+    b.add_argument("--samples", default="random:train:0-63", help="sample set or name (default: random:train:0-63)")
+    b.add_argument("--out", required=True, help="data set folder (shared by configs; built samples are skipped)")
+    b.add_argument("--episodes", type=int, default=1, help="random-pose episodes per sample (default: 1)")
+    b.add_argument("--seed", type=int, default=0, help="seed of the first episode (default: 0)")
+    b.add_argument("--quiet", action="store_true", help="no progress bar")
+    b.set_defaults(func=_cmd_dataset_build)
     return parser
 
 

@@ -18,7 +18,8 @@ Figures (steps/s count env steps; the vectorised ones all envs' steps):
   training with episodes of ``--steps`` steps would see;
 * ``train_steps_per_s``: ``--n-envs`` workers playing whole episodes (random valid actions,
   auto-resets included) on samples drawn from the training pool ``--pool``, for
-  ``--pool-steps`` steps of all envs together, as training sees it;
+  ``--pool-steps`` steps of all envs together, as training sees it (reading the measurement
+  data set ``--store`` when given, as training with ``env.measurement_store`` does);
 * ``fresh_steps_per_s``: the same on samples never seen before (``--fresh``, train-split
   members outside the pool), so nothing is cached.
 
@@ -98,11 +99,11 @@ def _vectorised(config: str, sample: str, steps: int, n_envs: int) -> dict:
     return {"steps_per_s_vec": n / steps_s, "reset_s_vec": reset_s, "episode_steps_per_s_vec": n / (reset_s + steps_s)}
 
 
-def _pool_rate(config: str, samples: str, steps: int, n_envs: int, seed: int) -> float:
+def _pool_rate(config: str, samples: str, steps: int, n_envs: int, seed: int, store: str | None = None) -> float:
     """Env steps per second of ``n_envs`` workers over whole episodes on ``samples``, resets included."""
     from ctgym.agents.train import make_vec_env
 
-    vec = make_vec_env(n_envs, subprocess=True, config=config, sample=samples, seed=seed)
+    vec = make_vec_env(n_envs, subprocess=True, config=config, sample=samples, seed=seed, measurement_store=store)
     rng = np.random.default_rng(seed)
     t0 = time.perf_counter()
     vec.reset()
@@ -124,6 +125,7 @@ def main() -> None:
     parser.add_argument("--n-envs", type=int, default=2)
     parser.add_argument("--pool", default="random:train:0-63", help="training pool of train_steps_per_s")
     parser.add_argument("--fresh", default="random:train:50000-99999", help="never-seen samples of fresh_steps_per_s")
+    parser.add_argument("--store", default=None, help="measurement data set the pool figure reads (ctgym dataset)")
     parser.add_argument("--pool-steps", type=int, default=120, help="steps (all envs) of the pool figures; 0: skip")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
@@ -133,7 +135,7 @@ def main() -> None:
     result.update(_single(args.config, args.sample, args.steps))
     result.update(_vectorised(args.config, args.sample, args.steps, args.n_envs))
     if args.pool_steps > 0:
-        result["train_steps_per_s"] = _pool_rate(args.config, args.pool, args.pool_steps, args.n_envs, seed=0)
+        result["train_steps_per_s"] = _pool_rate(args.config, args.pool, args.pool_steps, args.n_envs, 0, args.store)
         result["fresh_steps_per_s"] = _pool_rate(args.config, args.fresh, args.pool_steps, args.n_envs, seed=1)
     if args.json:
         print(json.dumps(result))

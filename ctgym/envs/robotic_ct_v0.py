@@ -80,6 +80,7 @@ class RoboticCTEnv(gym.Env):
     | ``sample`` | ``"random"`` | ``"paper-1"``, ``"paper-2"``, a procedural sample or set (``"random:train"``, ``"random:val"``, ``"random:test"``: a member drawn each episode; ``"random"`` is ``"random:train"``; see ``ctgym.samples.catalog``), a path, or a ``Sample``; ``reset(options={"sample": ...})`` overrides per episode |
     | ``render_mode`` | ``None`` | ``"rgb_array"``: score map with acquired poses beside a slice of the reconstruction and, where MuJoCo has OpenGL (``MUJOCO_GL=egl`` or ``osmesa``), the robot at its current configuration |
     | ``overrides`` | ``None`` | dotted config overrides, e.g. ``{"physics.noise": False}`` |
+    | ``measurement_store`` | ``None`` | a measurement data set folder (``ctgym dataset build``, ``ctgym.dataset``): stored images are served, others simulated and stored; episodes are unchanged |
     | ``budget``, ``reward``, ``motion_cost_per_s``, ``invalid_action``, ``invalid_penalty``, ``max_invalid_in_row``, ``coarse_recon_obs``, ``scout_nside``, ``loop_nside``, ``r_deg``, ``s``, ``device`` | config | shorthands for those config keys |
 
     ## Info
@@ -101,13 +102,14 @@ class RoboticCTEnv(gym.Env):
         sample: str | Sample = "random",
         render_mode: str | None = None,
         overrides: dict[str, Any] | None = None,
+        measurement_store: str | None = None,
         **keywords: Any,
     ):
         unknown = sorted(set(keywords) - set(_KEYWORD_OVERRIDES))
         if unknown:
             raise TypeError(
                 f"RoboticCTEnv got unknown keyword(s) {unknown}; allowed: config, sample, render_mode, overrides, "
-                + ", ".join(_KEYWORD_OVERRIDES)
+                "measurement_store, " + ", ".join(_KEYWORD_OVERRIDES)
             )
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
@@ -122,6 +124,11 @@ class RoboticCTEnv(gym.Env):
         self.observation_space = observation_space(npix, self.config.env.coarse_recon_obs)
         self._robot: RobotCell | None = None
         self._caches: dict[str, dict] = {}
+        self._store = None
+        if measurement_store is not None:
+            from ctgym.dataset import MeasurementStore
+
+            self._store = MeasurementStore(measurement_store, self.config)
         self.session: AcquisitionSession | None = None
         self._quality = 0.0
         self._invalid_in_row = 0
@@ -143,7 +150,10 @@ class RoboticCTEnv(gym.Env):
             sample = draw_sample(spec, self.np_random)
         if self._robot is None:
             self._robot = RobotCell(self.config)
-        cache = self._caches.setdefault(sample.key, {}) if sample is self._fixed_sample else None
+        if self._store is not None:
+            cache = self._store.for_sample(sample.key)
+        else:
+            cache = self._caches.setdefault(sample.key, {}) if sample is self._fixed_sample else None
         self.session = AcquisitionSession(
             self.config, sample, self.np_random, robot=self._robot, measurement_cache=cache
         )

@@ -1,0 +1,147 @@
+"""A measurement data set on disk: images simulated once, served to every episode and worker.
+
+An image is a fixed function of the sample and the pose: its noise and pose error are seeded by
+``(sample key, direction, roll)``, the key ``AcquisitionSession`` caches measurements under. A
+``MeasurementStore`` keeps those entries (the simulated, calibrated ``Acquired`` and its
+reprojection error) as files, one per key, under a folder per config (the hash of the sections
+an image depends on) and sample::
+
+    DIR/<config hash>/<sample key>/<key hash>.pt
+    DIR/<config hash>/<sample key>/built.json     the sample's build finished
+
+The env reads it with ``measurement_store=DIR``: a stored pose is served, any other is simulated
+and written through, so episodes are the same with or without the store. Files are written to a
+temporary name and renamed, so workers can share one store and an interrupted build leaves no
+half-written entry. ``build_dataset`` plays episodes on each sample of a set (the scout scan
+always, then random valid poses) and is resumable: a sample with ``built.json`` is skipped.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ctgym.config import Config, config_hash, load_config
+
+__all__ = ["MeasurementStore", "SampleMeasurements", "build_dataset"]
+
+
+def _image_hash(cfg: Config) -> str:
+    """The config sections an image depends on."""
+    return config_hash(cfg.scanner, cfg.physics, cfg.robot, cfg.calibration, cfg.recon.loop_binning, cfg.device)
+
+
+class SampleMeasurements:
+    """The store's entries of one sample, with the mapping methods ``AcquisitionSession`` uses."""
+
+    def __init__(self, folder: Path, device: str):
+        self.folder = folder
+        self.device = device
+        self.hits = 0
+        self.misses = 0
+
+    def _path(self, key) -> Path:
+        return self.folder / (hashlib.sha256(repr(key).encode()).hexdigest()[:32] + ".pt")
+
+    def get(self, key, default=None):
+        path = self._path(key)
+        if not path.is_file():
+            self.misses += 1
+            return default
+        entry = torch.load(path, map_location=self.device, weights_only=False)
+        if entry["key"] != repr(key):  # a hash collision: not this pose
+            self.misses += 1
+            return default
+        self.hits += 1
+        return entry["acquired"], entry["reprojection_px"]
+
+    def __contains__(self, key) -> bool:
+        return self._path(key).is_file()
+
+    def __setitem__(self, key, value) -> None:
+        acquired, reprojection_px = value
+        if acquired is not None:
+            tensors = {f: getattr(acquired, f).cpu() for f in acquired._fields if f.endswith(("_image", "_weight"))}
+            acquired = acquired._replace(**tensors)
+        path = self._path(key)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+        torch.save({"key": repr(key), "acquired": acquired, "reprojection_px": reprojection_px}, tmp)
+        os.replace(tmp, path)
+
+    def __len__(self) -> int:
+        return sum(1 for _ in self.folder.glob("*.pt")) if self.folder.is_dir() else 0
+
+
+class MeasurementStore:
+    """A measurement data set under ``root`` for one config (see the module docstring)."""
+
+    def __init__(self, root: str | Path, config: Config):
+        self.root = Path(root)
+        self.config = config
+        self.folder = self.root / _image_hash(config)
+
+    def for_sample(self, sample_key: str) -> SampleMeasurements:
+        return SampleMeasurements(self.folder / sample_key, self.config.device)
+
+    def is_built(self, sample_key: str) -> bool:
+        return (self.folder / sample_key / "built.json").is_file()
+
+    def mark_built(self, sample_key: str, info: dict[str, Any]) -> None:
+        folder = self.folder / sample_key
+        folder.mkdir(parents=True, exist_ok=True)
+        tmp = folder / "built.json.tmp"
+        tmp.write_text(json.dumps(info, indent=2, allow_nan=False))
+        os.replace(tmp, folder / "built.json")
+
+
+def build_dataset(
+    config: str | Path | Config,
+    samples: str,
+    out: str | Path,
+    *,
+    episodes: int = 1,
+    seed: int = 0,
+    progress: bool = True,
+    overrides: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Fill the store ``out`` for every sample of ``samples`` (a set or one name); resumable.
+
+    Each sample gets ``episodes`` episodes of random valid poses (episode ``e`` seeded
+    ``seed + e``), its scout scan included. Returns counts: samples built and skipped, entries.
+    """
+    from tqdm import tqdm
+
+    from ctgym.envs.robotic_ct_v0 import RoboticCTEnv
+    from ctgym.samples import get_sample, sample_names
+
+    cfg = load_config(config, overrides)
+    store = MeasurementStore(out, cfg)
+    names = sample_names(samples)
+    env = RoboticCTEnv(config=cfg, sample=names[0], measurement_store=out)
+    built = skipped = 0
+    for name in tqdm(names, desc="dataset", unit="sample", disable=not progress):
+        key = get_sample(name).key
+        if store.is_built(key):
+            skipped += 1
+            continue
+        steps = 0
+        for e in range(episodes):
+            env.reset(seed=seed + e, options={"sample": name})
+            rng = np.random.default_rng(seed + e)
+            done = False
+            while not done:
+                action = int(rng.choice(np.flatnonzero(env.action_masks())))
+                _, _, term, trunc, _ = env.step(action)
+                steps += 1
+                done = term or trunc
+        store.mark_built(key, {"sample": name, "episodes": episodes, "steps": steps})
+        built += 1
+    entries = sum(len(store.for_sample(get_sample(n).key)) for n in names)
+    return {"samples": len(names), "built": built, "skipped": skipped, "entries": entries, "folder": str(store.folder)}

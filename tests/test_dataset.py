@@ -1,0 +1,71 @@
+"""The measurement data set: an episode served from it equals one simulated live, figure for figure."""
+
+import json
+
+import numpy as np
+
+from ctgym.cli import main
+from ctgym.dataset import MeasurementStore, build_dataset
+from ctgym.envs.robotic_ct_v0 import RoboticCTEnv
+from ctgym.samples import get_sample
+
+# tiny made cheaper (8^3 loop grid, few IK tries, a 14-image budget): the identity holds at any scale
+MICRO = {
+    "recon.loop_shape": 8,
+    "recon.loop_iterations": 1,
+    "recon.final_shape": 8,
+    "recon.iterations": 2,
+    "robot.n_rolls": 2,
+    "robot.n_seeds": 1,
+    "acquisition.budget": 14,
+}
+
+
+def _episode(env, seed: int):
+    """Observations, rewards and infos of an episode of random valid poses (actions seeded like build_dataset's)."""
+    obs, info = env.reset(seed=seed, options={"sample": "random:train:5"})
+    rng = np.random.default_rng(seed)
+    trace = [(obs, 0.0, info)]
+    done = False
+    while not done:
+        obs, reward, term, trunc, info = env.step(int(rng.choice(np.flatnonzero(env.action_masks()))))
+        trace.append((obs, reward, info))
+        done = term or trunc
+    return trace
+
+
+def _assert_same(a, b):
+    assert len(a) == len(b)
+    for (obs_a, r_a, info_a), (obs_b, r_b, info_b) in zip(a, b, strict=True):
+        assert r_a == r_b
+        for k in obs_a:
+            np.testing.assert_array_equal(obs_a[k], obs_b[k], err_msg=k)
+        assert info_a.keys() == info_b.keys()
+        for k in info_a:
+            np.testing.assert_array_equal(np.asarray(info_a[k], dtype=object), np.asarray(info_b[k], dtype=object))
+
+
+def test_served_episode_equals_live_one_and_build_resumes(tmp_path):
+    live_env = RoboticCTEnv(config="tiny", sample="paper-1", overrides=MICRO)
+    live = _episode(live_env, seed=3)
+    summary = build_dataset("tiny", "random:train:5", tmp_path / "ds", seed=3, progress=False, overrides=MICRO)
+    assert summary["built"] == 1 and summary["entries"] > 0
+
+    served_env = RoboticCTEnv(config="tiny", sample="paper-1", overrides=MICRO, measurement_store=str(tmp_path / "ds"))
+    served = _episode(served_env, seed=3)
+    cache = served_env.session._cache
+    assert cache.hits == summary["entries"] and cache.misses == 0  # every image came from the data set
+    _assert_same(live, served)
+    assert served_env.final_quality() == live_env.final_quality()
+
+    # resumable: a built sample is skipped; the CLI says so and exits 0
+    again = build_dataset("tiny", "random:train:5", tmp_path / "ds", seed=3, progress=False, overrides=MICRO)
+    assert again["built"] == 0 and again["skipped"] == 1 and again["entries"] == summary["entries"]
+    store = MeasurementStore(tmp_path / "ds", served_env.config)
+    built = json.loads((store.folder / get_sample("random:train:5").key / "built.json").read_text())
+    assert built["sample"] == "random:5" and built["episodes"] == 1
+
+
+def test_dataset_cli_errors_exit_2(tmp_path):
+    assert main(["dataset", "build", "--config", "nope", "--samples", "random:val:0", "--out", str(tmp_path)]) == 2
+    assert main(["dataset", "build", "--config", "tiny", "--samples", "random:val:999", "--out", str(tmp_path)]) == 2
