@@ -18,7 +18,15 @@ import numpy as np
 
 from ctgym.sphere import nside_from_npix
 
-__all__ = ["Policy", "TourPolicy", "as_generator", "nearest_pixels", "pixel_directions", "split_observation"]
+__all__ = [
+    "Policy",
+    "TourPolicy",
+    "as_generator",
+    "evenly_spaced",
+    "nearest_pixels",
+    "pixel_directions",
+    "split_observation",
+]
 
 
 def as_generator(rng: np.random.Generator | int | None) -> np.random.Generator:
@@ -94,6 +102,13 @@ class Policy:
     keys: tuple[str, ...] = ()
     """Per-pixel observation keys the policy reads besides ``action_mask``."""
 
+    _row: int = 0
+    """Index of the environment of a batch that ``_act`` is answering."""
+
+    def params(self) -> dict:
+        """The parameters that decide the policy's choices (JSON-able), for reports."""
+        return {}
+
     def _act(self, obs: dict[str, np.ndarray], valid: np.ndarray, deterministic: bool) -> int:
         raise NotImplementedError
 
@@ -110,6 +125,7 @@ class Policy:
             valid = obs["action_mask"] > 0.5
             if not valid.any():
                 raise ValueError(f"environment {i}: every action is masked; nothing to choose")
+            self._row = i
             a = int(self._act(obs, valid, deterministic))
             assert valid[a], f"{type(self).__name__} chose masked pixel {a}"
             actions.append(a)
@@ -119,14 +135,33 @@ class Policy:
 class TourPolicy(Policy):
     """A fixed visiting order: the first valid pixel of :meth:`tour` is played.
 
-    Stateless: the observation's ``attempted``/``action_mask`` says how far the tour has got, so
-    a batch of environments, a retry after a failure or a reset needs no bookkeeping. Once every
-    tour pixel is attempted or masked the policy goes on with :meth:`fallback`, the remaining
-    pixels in a fixed order, so it never returns a masked action while a valid one exists.
+    Without a ``budget`` the policy is stateless: the observation's ``attempted``/``action_mask``
+    says how far the tour has got, so a batch of environments, a retry after a failure or a
+    reset needs no bookkeeping. Once every tour pixel is attempted or masked the policy goes on
+    with :meth:`fallback`, the remaining pixels in a fixed order, so it never returns a masked
+    action while a valid one exists.
+
+    With a ``budget`` (images in the pool at which the episode ends, scout included, as the
+    environment's) smaller than what the tour would acquire, the tour is thinned evenly instead
+    of cut short: the policy plans ``budget - acquired`` pixels spread evenly along the tour's
+    valid pixels (every ``k``-th at a real-valued stride, so each part of the sphere the tour
+    covers keeps its share) and plays them in tour order; when a plan runs out before the
+    budget (failed poses), the rest of the budget is planned the same way over the tour's
+    remaining valid pixels. Plans are kept per environment of a batch; an observation with
+    fewer attempted pixels than the last one starts a new plan (a new episode).
     """
 
-    def __init__(self):
+    keys = ("attempted", "acquired")
+
+    def __init__(self, budget: int | None = None):
+        if budget is not None and (isinstance(budget, bool) or int(budget) != budget or budget < 1):
+            raise ValueError(f"budget must be a positive integer or None, got {budget!r}")
+        self.budget = None if budget is None else int(budget)
         self._orders: dict[int, np.ndarray] = {}
+        self._plans: dict[int, tuple[int, list[int]]] = {}  # env index -> (attempted seen, plan)
+
+    def params(self) -> dict:
+        return {"budget": self.budget}
 
     def tour(self, nside: int) -> np.ndarray:
         """The policy's own pixels on the dense sphere of ``nside``, in visiting order, no repeats."""
@@ -148,6 +183,42 @@ class TourPolicy(Policy):
             self._orders[nside] = order
         return self._orders[nside]
 
+    def tour_left(self, observation: Mapping[str, Any]) -> int:
+        """How many of the tour's pixels are still valid in a single observation."""
+        valid = np.asarray(observation["action_mask"]) > 0.5
+        return int(valid[np.asarray(self.tour(nside_from_npix(valid.size)), dtype=np.int64)].sum())
+
     def _act(self, obs, valid, deterministic):
-        order = self.order(nside_from_npix(valid.size))
+        nside = nside_from_npix(valid.size)
+        if self.budget is not None:
+            pixel = self._planned(obs, valid, nside)
+            if pixel is not None:
+                return pixel
+        order = self.order(nside)
         return int(order[np.argmax(valid[order])])
+
+    def _planned(self, obs, valid, nside: int) -> int | None:
+        """The next pixel of the thinned plan of this environment, or ``None`` (plain order)."""
+        attempted = int(np.count_nonzero(obs["attempted"] > 0.5))
+        seen, plan = self._plans.get(self._row, (-1, []))
+        if attempted < seen:  # a new episode
+            plan = []
+        plan = [p for p in plan if valid[p]]
+        if not plan:
+            need = self.budget - int(np.count_nonzero(obs["acquired"] > 0.5))
+            tour = np.asarray(self.tour(nside), dtype=np.int64)
+            free = tour[valid[tour]]
+            if need < 1 or free.size == 0:
+                self._plans[self._row] = (attempted, [])
+                return None
+            plan = free[evenly_spaced(free.size, need)].tolist() if need < free.size else free.tolist()
+        self._plans[self._row] = (attempted, plan)
+        return int(plan[0])
+
+
+def evenly_spaced(total: int, count: int) -> np.ndarray:
+    """``count`` indices of ``range(total)`` at a real-valued stride ``total / count``, centred
+    in their strides (``floor((k + 1/2) total / count)``), increasing; all of them when ``count >= total``."""
+    if count >= total:
+        return np.arange(total, dtype=np.int64)
+    return np.floor((np.arange(count) + 0.5) * total / count).astype(np.int64)

@@ -26,13 +26,18 @@ class Circular(TourPolicy):
     it the remaining pixels follow by distance from the circle's plane (the band above it, then
     the band below, each in azimuth order), so the policy always has a valid action.
 
+    With a ``budget`` below what the circle acquires, its directions are thinned evenly along
+    the circle (see ``TourPolicy``), never cut after the first arc.
+
     Args:
         n_views: directions on the circle; ``None``: ``4 nside`` of the dense sphere.
         tilt_deg: tilt of the rotation axis, degrees.
+        budget: images in the pool at which the episode ends (scout included); ``None``: the
+            whole circle.
     """
 
-    def __init__(self, n_views: int | None = None, tilt_deg: float = 0.0):
-        super().__init__()
+    def __init__(self, n_views: int | None = None, tilt_deg: float = 0.0, budget: int | None = None):
+        super().__init__(budget)
         if n_views is not None and (isinstance(n_views, bool) or int(n_views) != n_views or n_views < 1):
             raise ValueError(f"n_views must be a positive integer or None, got {n_views!r}")
         if not np.isfinite(tilt_deg):
@@ -41,7 +46,10 @@ class Circular(TourPolicy):
         self.tilt_deg = float(tilt_deg)
 
     def __repr__(self) -> str:
-        return f"Circular(n_views={self.n_views!r}, tilt_deg={self.tilt_deg!r})"
+        return f"Circular(n_views={self.n_views!r}, tilt_deg={self.tilt_deg!r}, budget={self.budget!r})"
+
+    def params(self) -> dict:
+        return {"n_views": self.n_views, "tilt_deg": self.tilt_deg, "budget": self.budget}
 
     def _frame(self) -> np.ndarray:
         """``(3, 3)`` rotation taking the untilted circle to the tilted one."""

@@ -27,6 +27,9 @@ class GreedyMinScore(Policy):
     def __repr__(self) -> str:
         return "GreedyMinScore()"
 
+    def params(self) -> dict:
+        return {"random_ties": self.rng is not None}
+
     def reset(self, rng: np.random.Generator | int | None = None) -> None:
         """Set the tie-breaking generator (``None``: ties go to the lowest index)."""
         self.rng = None if rng is None else as_generator(rng)

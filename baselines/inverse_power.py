@@ -41,6 +41,9 @@ class InversePowerSampler(Policy):
     def __repr__(self) -> str:
         return f"InversePowerSampler(r_deg={self.r_deg!r}, s={self.s!r})"
 
+    def params(self) -> dict:
+        return {"r_deg": self.r_deg, "s": self.s}
+
     def reset(self, rng: np.random.Generator | int | None = None) -> None:
         """Restart the random stream (e.g. at an episode's reset with its seed)."""
         self.rng = as_generator(rng)

@@ -39,18 +39,26 @@ class WholeSphere(TourPolicy):
     the remaining dense pixels follow in the dense sphere's serpentine order, so the policy
     always has a valid action. Deterministic.
 
+    With a ``budget`` below what the tour acquires, the tour is thinned evenly over the sphere
+    (see ``TourPolicy``), never cut after its first rings (the north cap).
+
     Args:
         nside: Nside of the trajectory's sphere (paper: 9).
+        budget: images in the pool at which the episode ends (scout included); ``None``: the
+            whole tour.
     """
 
-    def __init__(self, nside: int = 9):
-        super().__init__()
+    def __init__(self, nside: int = 9, budget: int | None = None):
+        super().__init__(budget)
         if isinstance(nside, bool) or int(nside) != nside or nside < 1:
             raise ValueError(f"nside must be a positive integer, got {nside!r}")
         self.nside = int(nside)
 
     def __repr__(self) -> str:
-        return f"WholeSphere(nside={self.nside})"
+        return f"WholeSphere(nside={self.nside}, budget={self.budget!r})"
+
+    def params(self) -> dict:
+        return {"nside": self.nside, "budget": self.budget}
 
     def tour(self, nside: int) -> np.ndarray:
         src = serpentine_rings(self.nside)
