@@ -55,20 +55,19 @@ def run_episode(
 
     Returns the report written to ``report.json``.
     """
-    from ctgym.baselines import make_policy
     from ctgym.envs.robotic_ct_v0 import RoboticCTEnv
     from ctgym.plots import slices_figure, trajectory_figure
+    from ctgym.policies import build_policy, describe_policy, parse_policy
 
     out_dir = Path(out_dir)
     if out_dir.exists() and not force:
         raise ConfigError(f"output folder {str(out_dir)!r} exists; pass --force to replace it")
-    overrides = {"acquisition.budget": budget} if budget is not None else {}
-    try:
-        agent = make_policy(policy, rng=np.random.default_rng([seed, 1]))
-    except ValueError as exc:
-        raise ConfigError(str(exc)) from None
+    spec = parse_policy(policy)
+    overrides = {**spec.overrides(), **({"acquisition.budget": budget} if budget is not None else {})}
     t0 = time.perf_counter()
     env = RoboticCTEnv(config=config, sample=sample, overrides=overrides, reward="quality")
+    agent = build_policy(spec, config=env.config, seed=seed)
+    played = describe_policy(agent, spec)
     obs, _ = env.reset(seed=seed)
     session = env.session
     cfg = env.config
@@ -77,7 +76,7 @@ def run_episode(
         bar.update(session.n_acquired)
     terminated = truncated = False
     while not (terminated or truncated):
-        action, _ = agent.predict(obs, deterministic=False)
+        action, _ = agent.predict(obs, deterministic=spec.deterministic)
         before = session.n_acquired
         obs, _, terminated, truncated, _ = env.step(int(action))
         if bar is not None:
@@ -87,7 +86,7 @@ def run_episode(
     loop_s = time.perf_counter() - t0
 
     volume, quality = session.evaluate_final(with_ssim=True)
-    report = _report(session, cfg, policy, seed, quality, loop_s, time.perf_counter() - t0)
+    report = _report(session, cfg, played, seed, quality, loop_s, time.perf_counter() - t0)
 
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
@@ -105,7 +104,9 @@ def run_episode(
             dtype=np.float64,
         )
         trajectory_figure(session, tmp / "trajectory.png")
-        slices_figure(volume, tmp / "slices.png", title=f"{session.sample.name}, {policy}, {session.n_acquired} images")
+        slices_figure(
+            volume, tmp / "slices.png", title=f"{session.sample.name}, {played['name']}, {session.n_acquired} images"
+        )
         if out_dir.exists():
             old = out_dir.with_name(f".{out_dir.name}.old")
             shutil.rmtree(old, ignore_errors=True)
@@ -120,7 +121,7 @@ def run_episode(
     return report
 
 
-def _report(session, cfg, policy: str, seed: int, quality: dict, loop_s: float, total_s: float) -> dict:
+def _report(session, cfg, policy: dict, seed: int, quality: dict, loop_s: float, total_s: float) -> dict:
     poses = []
     for r in session.records:
         poses.append(

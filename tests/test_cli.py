@@ -83,3 +83,25 @@ def test_reachability_writes_fits_and_png(tmp_path, monkeypatch, capsys):
     reachable = hp.read_map(str(fits[0]), field=0)
     assert reachable.size == 12
     assert summary["reachable_fraction"] == pytest.approx(float(np.mean(reachable > 0.5)))
+
+
+_PLAYED = {
+    "inverse-power": ("InversePowerSampler", {"r_deg": 30.0, "s": 20.0}),  # tiny's sphere section
+    "whole-sphere": ("WholeSphere", {"nside": 1, "budget": 11}),  # tiny's tour, thinned to the budget
+    "random": ("RandomPoses", {}),
+    "circular": ("Circular", {"n_views": None, "tilt_deg": 0.0, "budget": 11}),
+    "greedy": ("GreedyMinScore", {"random_ties": True}),
+}
+
+
+def test_every_registered_policy_runs_and_is_recorded_as_played(tmp_path):
+    from ctgym.baselines import POLICIES
+
+    assert set(_PLAYED) == set(POLICIES)
+    for name, (cls, params) in _PLAYED.items():
+        out = tmp_path / name
+        args = ["run", "--config", "tiny", "--policy", name, "--budget", "11", "--out", str(out), "--quiet"]
+        assert main(args) == 0, name
+        report = json.loads((out / "report.json").read_text())
+        assert report["policy"] == {"name": name, "class": cls, "params": {**params, "deterministic": False}}
+        assert report["totals"]["acquired"] == 11

@@ -1,0 +1,179 @@
+"""Policy specs: the one place a policy named on the command line becomes the policy that plays.
+
+A spec is a registered baseline name, optionally with parameters after colons, or a trained
+agent:
+
+| spec | policy |
+| --- | --- |
+| ``inverse-power`` | the paper's sampler, disc radius ``r`` and exponent ``s`` from the config's ``sphere`` section |
+| ``inverse-power:r=5:s=20`` | the same with ``r`` (deg) and ``s`` given; ``r`` becomes the episode's ``sphere.r_deg`` |
+| ``whole-sphere`` (``:nside=N``) | the whole-sphere tour; Nside by default :func:`tour_nside` of the config |
+| ``random`` | uniform draws without replacement |
+| ``circular`` (``:n_views=N:tilt_deg=T``) | one great circle |
+| ``greedy`` | the lowest known score |
+| ``ppo:PATH`` | a trained agent saved by ``ctgym train`` (``ctgym.agents.load``) |
+
+``ctgym run``, ``ctgym benchmark`` and the tests build every policy through :func:`build_policy`
+and record :func:`describe_policy` of the object that actually plays.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ctgym.errors import ConfigError
+
+__all__ = [
+    "PARAMETERS",
+    "PolicySpec",
+    "build_policy",
+    "describe_policy",
+    "parse_policy",
+    "policy_names",
+    "tour_nside",
+]
+
+PARAMETERS: dict[str, dict[str, type]] = {
+    "inverse-power": {"r": float, "s": float},
+    "whole-sphere": {"nside": int},
+    "random": {},
+    "circular": {"n_views": int, "tilt_deg": float},
+    "greedy": {},
+}
+"""The parameters a spec may give each registered baseline, with their types."""
+
+AGENT_PREFIX = "ppo:"
+
+
+def policy_names() -> tuple[str, ...]:
+    """The registered baseline names, then ``ppo:PATH``, as error messages list them."""
+    from ctgym.baselines import POLICIES
+
+    return (*POLICIES, AGENT_PREFIX + "PATH")
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """A parsed policy spec: ``name`` (a baseline's or ``"ppo"``), its ``params``, the agent's ``path``."""
+
+    name: str
+    params: dict = field(default_factory=dict)
+    path: str | None = None
+
+    @property
+    def text(self) -> str:
+        """The canonical spec, as the CSV and the report name the policy."""
+        if self.name == "ppo":
+            return AGENT_PREFIX + str(self.path)
+        return ":".join([self.name, *(f"{k}={_fmt(v)}" for k, v in self.params.items())])
+
+    @property
+    def deterministic(self) -> bool:
+        """The ``deterministic`` flag ``predict`` is called with: trained agents play their mode;
+        the baselines draw (the sampler's mode would make it greedy)."""
+        return self.name == "ppo"
+
+    def overrides(self) -> dict:
+        """Config overrides the policy implies: the sampler's ``r`` is the session's disc radius."""
+        out = {}
+        if self.name == "inverse-power":
+            if "r" in self.params:
+                out["sphere.r_deg"] = self.params["r"]
+            if "s" in self.params:
+                out["sphere.s"] = self.params["s"]
+        return out
+
+
+def _fmt(v) -> str:
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def parse_policy(text: str) -> PolicySpec:
+    """Parse a spec (see the module doc).
+
+    Raises:
+        ConfigError: an unknown name or parameter, a bad value, a missing agent file; the
+            message lists what is allowed.
+    """
+    from ctgym.baselines import POLICIES
+
+    if not isinstance(text, str) or not text.strip():
+        raise ConfigError(f"policy spec must be a non-empty string, got {text!r}; allowed: {', '.join(policy_names())}")
+    text = text.strip()
+    if text.startswith(AGENT_PREFIX):
+        path = text[len(AGENT_PREFIX) :]
+        if not path or not Path(path).is_file():
+            raise ConfigError(
+                f"policy {text!r}: no trained agent file {path!r} (ppo:PATH names a file saved by ctgym train)"
+            )
+        return PolicySpec("ppo", {}, path)
+    name, *items = text.split(":")
+    if name not in POLICIES:
+        raise ConfigError(f"unknown policy {name!r}; allowed: {', '.join(policy_names())}")
+    allowed = PARAMETERS[name]
+    params = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key not in allowed:
+            choices = ", ".join(f"{k}=" for k in allowed) or "none"
+            raise ConfigError(f"policy {text!r}: bad parameter {item!r}; {name} takes {choices} (name:key=value:...)")
+        try:
+            params[key] = allowed[key](value)
+        except ValueError:
+            raise ConfigError(f"policy {text!r}: {key}={value!r} is not a {allowed[key].__name__}") from None
+    return PolicySpec(name, params)
+
+
+def tour_nside(config) -> int:
+    """Nside of the whole-sphere tour for a config: the paper's ratio of tour to loop sphere
+    (Nside 9 against 19, 972 of 4332 directions), ``max(1, round(loop_nside * 9 / 19))``."""
+    return max(1, round(config.sphere.loop_nside * 9 / 19))
+
+
+def build_policy(spec: PolicySpec | str, *, config, seed: int, budget: int | None = None):
+    """The policy a spec names, for an episode of ``config`` (with ``spec.overrides()`` applied).
+
+    Args:
+        spec: a ``PolicySpec`` or its text.
+        config: the episode's ``Config``; the sampler takes ``sphere.r_deg`` and ``sphere.s``
+            from it, the whole-sphere tour its Nside (:func:`tour_nside`).
+        seed: the episode seed; random baselines draw from ``default_rng([seed, 1])``.
+        budget: images at which the episode ends (scout included), for the tours' even
+            thinning; ``None``: the config's ``acquisition.budget``; ``0``: no thinning.
+
+    Returns:
+        An object answering ``predict`` (a ``ctgym.baselines.Policy`` or a trained agent).
+    """
+    from ctgym.baselines import make_policy
+
+    spec = parse_policy(spec) if isinstance(spec, str) else spec
+    if spec.name == "ppo":
+        from ctgym.agents import load
+
+        return load(spec.path)
+    budget = config.acquisition.budget if budget is None else (budget or None)
+    rng = np.random.default_rng([seed, 1])
+    p = spec.params
+    if spec.name == "inverse-power":
+        return make_policy(spec.name, r_deg=p.get("r", config.sphere.r_deg), s=p.get("s", config.sphere.s), rng=rng)
+    if spec.name == "whole-sphere":
+        return make_policy(spec.name, nside=p.get("nside", tour_nside(config)), budget=budget)
+    if spec.name == "circular":
+        return make_policy(spec.name, n_views=p.get("n_views"), tilt_deg=p.get("tilt_deg", 0.0), budget=budget)
+    if spec.name == "greedy":
+        return make_policy(spec.name, rng=rng)
+    return make_policy(spec.name, rng=rng)
+
+
+def describe_policy(policy, spec: PolicySpec | str) -> dict:
+    """``{"name", "class", "params"}`` of the object that plays: the spec's canonical text, the
+    class name and its :meth:`params` (JSON-able), as reports and CSV rows record it."""
+    spec = parse_policy(spec) if isinstance(spec, str) else spec
+    params = dict(policy.params()) if callable(getattr(policy, "params", None)) else {}
+    if spec.name == "ppo":
+        params = {"path": str(spec.path), **params}
+    params["deterministic"] = spec.deterministic
+    return {"name": spec.text, "class": type(policy).__name__, "params": params}
