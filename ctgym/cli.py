@@ -70,6 +70,50 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _names(text: str) -> list[str]:
+    return [t.strip() for t in text.split(",") if t.strip()]
+
+
+def _budget(text: str):
+    from ctgym.benchmark import WHOLE_SPHERE_BUDGET
+
+    if text == WHOLE_SPHERE_BUDGET:
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer or {WHOLE_SPHERE_BUDGET!r}, got {text!r}")
+    return value
+
+
+def _cmd_benchmark(args: argparse.Namespace) -> int:
+    from ctgym.benchmark import parse_sweep, run_benchmark
+
+    sweep = parse_sweep(args.sweep) if args.sweep else None
+    samples = _names(args.samples) if args.samples else (["paper-1"] if sweep else ["paper-1", "paper-2"])
+    summary = run_benchmark(
+        config=args.config,
+        policies=_names(args.policies),
+        samples=samples,
+        seeds=args.seeds,
+        out_dir=Path(args.out),
+        budget=args.budget,
+        sweep=sweep,
+        metrics=_names(args.metrics) if args.metrics else None,
+        workers=args.workers,
+        executor=args.executor,
+        ray_address=args.ray_address,
+        progress=not args.quiet,
+    )
+    print(
+        f"{summary['episodes']} episodes ({summary['ran']} run, {summary['skipped']} already finished) "
+        f"in {summary['wall_s']:.0f} s -> {Path(args.out) / 'results.csv'}, {Path(args.out) / 'report.md'}"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="ctgym",
@@ -83,7 +127,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help="run one acquisition episode and write its report")
     p.add_argument("--config", default="fast", help="built-in config name or YAML path (default: fast)")
-    p.add_argument("--policy", default="inverse-power", help="policy name (default: inverse-power)")
+    p.add_argument(
+        "--policy",
+        default="inverse-power",
+        help="policy: inverse-power[:r=DEG:s=S], whole-sphere[:nside=N], random, circular[:n_views=N:tilt_deg=T], "
+        "greedy, or ppo:PATH (a trained agent); default: inverse-power",
+    )
     p.add_argument("--sample", default="paper-1", help="built-in sample name or a sample file (default: paper-1)")
     p.add_argument("--out", default="runs/episode", help="output folder (default: runs/episode)")
     p.add_argument("--seed", type=int, default=0, help="episode seed (default: 0)")
@@ -91,6 +140,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="overwrite an existing output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser("benchmark", help="compare policies over samples and seeds on equal terms")
+    p.add_argument("--config", default="fast", help="built-in config name or YAML path (default: fast)")
+    p.add_argument(
+        "--policies",
+        default="inverse-power,whole-sphere,random",
+        help="comma-separated policy specs, as --policy of run (default: inverse-power,whole-sphere,random)",
+    )
+    p.add_argument("--samples", default=None, help="comma-separated sample names (default: paper-1,paper-2)")
+    p.add_argument("--seeds", type=int, default=1, help="episodes per policy and sample, seeds 0..N-1 (default: 1)")
+    p.add_argument("--out", default="runs/benchmark", help="output folder; rerun with the same arguments to resume")
+    p.add_argument(
+        "--budget",
+        type=_budget,
+        default=None,
+        help="images per episode (scout included): N, or whole-sphere (what the whole-sphere tour acquires "
+        "on each sample and seed); default: the config's acquisition budget",
+    )
+    p.add_argument(
+        "--sweep",
+        nargs="+",
+        metavar="KEY=LIST",
+        default=None,
+        help="inverse-power hyperparameter grid, e.g. r=5,10,15 s=5,10,20 (replaces --policies; sample paper-1)",
+    )
+    p.add_argument("--metrics", default=None, help="comma-separated metrics for the report's tables (default: all)")
+    p.add_argument("--workers", type=int, default=None, help="parallel episodes (default: the CPUs available)")
+    p.add_argument("--executor", choices=("local", "ray"), default="local", help="local processes or Ray tasks")
+    p.add_argument("--ray-address", default=None, help="address of a running Ray cluster (default: start one here)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_benchmark)
 
     p = sub.add_parser("reachability", help="compute the arm's reachability map on a HEALPix sphere")
     p.add_argument("--config", default="fast", help="built-in config name or YAML path (default: fast)")

@@ -1,4 +1,5 @@
-"""Figures: the Mollweide score map with the acquired poses, and orthogonal slices.
+"""Figures: the Mollweide score map with the acquired poses, orthogonal slices, and the
+benchmark's figures (trajectories side by side, slices with their line profiles, the sweep grid).
 
 Matplotlib runs on its Agg backend; nothing here opens a window.
 """
@@ -17,7 +18,15 @@ import torch
 
 from ctgym.sphere import Outcome
 
-__all__ = ["episode_frame", "mollweide_image", "slices_figure", "trajectory_figure"]
+__all__ = [
+    "episode_frame",
+    "mollweide_image",
+    "profiles_figure",
+    "slices_figure",
+    "sweep_figure",
+    "trajectories_figure",
+    "trajectory_figure",
+]
 
 
 def mollweide_image(values: np.ndarray, xsize: int = 400) -> np.ndarray:
@@ -106,3 +115,143 @@ def episode_frame(session, robot_view: np.ndarray | None = None) -> np.ndarray:
     frame = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
     plt.close(fig)
     return frame
+
+
+# ---------------------------------------------------------------------- benchmark figures
+_TRAJECTORY_COLOURS = ("0.75", "white", "tab:blue", "tab:red", "0.35")
+"""Pixel classes of a trajectory map: known unreachable, untouched, scout image, loop image, failed."""
+
+
+def _trajectory_map(trajectory: dict) -> np.ndarray:
+    """``(npix,)`` class per dense pixel (0 unreachable .. 4 failed) of a benchmark record's trajectory."""
+    values = np.ones(hp.nside2npix(int(trajectory["nside"])))
+    values[np.asarray(trajectory["unreachable"], dtype=np.int64)] = 0
+    values[np.asarray(trajectory["failed"], dtype=np.int64)] = 4
+    values[np.asarray(trajectory["scout"], dtype=np.int64)] = 2
+    values[np.asarray(trajectory["loop"], dtype=np.int64)] = 3
+    return values
+
+
+def _draw_trajectory(ax, trajectory: dict, title: str) -> None:
+    from matplotlib.colors import ListedColormap
+
+    cmap = ListedColormap(_TRAJECTORY_COLOURS)
+    cmap.set_bad("none")
+    img = mollweide_image(_trajectory_map(trajectory))
+    ax.imshow(img, origin="lower", cmap=cmap, vmin=-0.5, vmax=4.5, interpolation="nearest")
+    ax.set_title(f"{title}\n{len(trajectory['scout'])} scout + {len(trajectory['loop'])} loop images", fontsize=8)
+    ax.axis("off")
+
+
+def _legend(fig) -> None:
+    from matplotlib.patches import Patch
+
+    labels = ("unreachable", "not attempted", "scout image", "loop image", "failed")
+    handles = [
+        Patch(facecolor=c, edgecolor="0.5", label=lab) for c, lab in zip(_TRAJECTORY_COLOURS, labels, strict=True)
+    ]
+    fig.legend(handles=handles, loc="lower center", ncol=5, fontsize=8, frameon=False)
+
+
+def trajectories_figure(entries, path: Path, title: str = "") -> None:
+    """Mollweide maps of the dense sphere side by side, one per ``(name, trajectory)`` entry
+    (a benchmark record's ``trajectory``: ``nside`` and RING pixel lists ``scout``, ``loop``,
+    ``failed``, ``unreachable``)."""
+    n = len(entries)
+    cols = min(n, 3)
+    rows = -(-n // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 2.6 * rows + 0.6), squeeze=False)
+    for ax in axes.flat[n:]:
+        ax.axis("off")
+    for ax, (name, trajectory) in zip(axes.flat, entries, strict=False):
+        _draw_trajectory(ax, trajectory, name)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    _legend(fig)
+    _save(fig, path)
+
+
+def sweep_figure(grid: dict, rows, cols, path: Path, title: str = "") -> None:
+    """The paper's hyperparameter figure: trajectory maps on a ``len(rows) x len(cols)`` grid,
+    ``grid[(r, s)]`` a benchmark record's trajectory (missing cells left blank)."""
+    fig, axes = plt.subplots(len(rows), len(cols), figsize=(4.0 * len(cols), 2.5 * len(rows) + 0.6), squeeze=False)
+    for i, r in enumerate(rows):
+        for j, s in enumerate(cols):
+            ax = axes[i, j]
+            if (r, s) in grid:
+                _draw_trajectory(ax, grid[(r, s)], f"r = {r:g} deg, s = {s:g}")
+            else:
+                ax.axis("off")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    _legend(fig)
+    _save(fig, path)
+
+
+def _profile_ends(profile) -> tuple[np.ndarray, np.ndarray]:
+    """``(start, end)`` ``(x, y, z)`` mm of a line profile (an object with ``start_mm``/``end_mm``
+    or ``start``/``end``, or a pair of points)."""
+    for a, b in (("start_mm", "end_mm"), ("start", "end")):
+        if hasattr(profile, a) and hasattr(profile, b):
+            return np.asarray(getattr(profile, a), float), np.asarray(getattr(profile, b), float)
+    start, end = profile
+    return np.asarray(start, float), np.asarray(end, float)
+
+
+def _sample_line(vol: np.ndarray, vol_geom, start: np.ndarray, end: np.ndarray, n: int = 200):
+    """``(s mm, values)`` of ``vol`` sampled trilinearly along ``start -> end`` (``(x, y, z)`` mm)."""
+    from scipy import ndimage
+
+    t = np.linspace(0.0, 1.0, n)
+    pts = start[None] + t[:, None] * (end - start)[None]  # (n, 3) x, y, z
+    shape = np.asarray(vol_geom.shape, float)
+    dz, dy, dx = vol_geom.voxel_size
+    coords = np.stack([pts[:, 2] / dz, pts[:, 1] / dy, pts[:, 0] / dx]) + ((shape - 1) / 2)[:, None]
+    return t * np.linalg.norm(end - start), ndimage.map_coordinates(vol.astype(np.float64), coords, order=1)
+
+
+def profiles_figure(volumes, sample, vol_geom, path: Path) -> None:
+    """Per ``(name, volume)`` a row: the slice holding the sample's line profiles (the plane
+    their end points share: YZ, ZX or XY, through their mean), the profiles drawn on it, and
+    the profiles' values plotted beside. Without profiles the central YZ slice alone."""
+    profiles = [_profile_ends(p) for p in (getattr(sample, "profiles", None) or ())]
+    pts = np.array([p for pair in profiles for p in pair]).reshape(-1, 3)  # (2k, 3) x, y, z
+    axis = int(np.argmin(pts.std(0))) if len(pts) else 0  # the coordinate the profiles share
+    level = float(pts[:, axis].mean()) if len(pts) else 0.0
+    nz, ny, nx = vol_geom.shape
+    dz, dy, dx = vol_geom.voxel_size
+    # slice index along the array axis of `axis` (x -> 2, y -> 1, z -> 0), and the plot's (col, row) coordinates
+    arr_axis = 2 - axis
+    size = (dx, dy, dz)[axis]
+    index = int(np.clip(round(level / size + (vol_geom.shape[arr_axis] - 1) / 2), 0, vol_geom.shape[arr_axis] - 1))
+    plane = {0: ("y", "z", 1, 2), 1: ("x", "z", 0, 2), 2: ("x", "y", 0, 1)}[axis]
+    extent_mm = {"x": nx * dx / 2, "y": ny * dy / 2, "z": nz * dz / 2}
+    fig, axes = plt.subplots(len(volumes), 2, figsize=(8.5, 3.3 * len(volumes)), squeeze=False)
+    vmax = max(float(np.percentile(v, 99.9)) for _, v in volumes) or 1.0
+    colours = ("tab:red", "tab:green", "tab:orange", "tab:purple")
+    for (name, vol), (ax_img, ax_plot) in zip(volumes, axes, strict=True):
+        img = np.take(vol, index, axis=arr_axis)  # (rows, cols) with rows the slower plot axis
+        u, w = plane[0], plane[1]
+        ax_img.imshow(
+            img,
+            cmap="gray",
+            vmin=0,
+            vmax=vmax,
+            origin="lower",
+            extent=(-extent_mm[u], extent_mm[u], -extent_mm[w], extent_mm[w]),
+        )
+        ax_img.set_xlabel(f"{u} (mm)", fontsize=8)
+        ax_img.set_ylabel(f"{w} (mm)", fontsize=8)
+        ax_img.set_title(f"{name}: {u.upper()}{w.upper()} slice, {'xyz'[axis]} = {level:.1f} mm", fontsize=9)
+        for k, (start, end) in enumerate(profiles):
+            c = colours[k % len(colours)]
+            ax_img.plot([start[plane[2]], end[plane[2]]], [start[plane[3]], end[plane[3]]], color=c, lw=1.2)
+            s, values = _sample_line(vol, vol_geom, start, end)
+            ax_plot.plot(s, values, color=c, label=f"profile {k + 1}")
+        ax_plot.set_xlabel("distance along profile (mm)", fontsize=8)
+        ax_plot.set_ylabel("attenuation (1/mm)", fontsize=8)
+        if profiles:
+            ax_plot.legend(fontsize=7)
+        else:
+            ax_plot.set_title("the sample defines no line profiles", fontsize=8)
+    _save(fig, path)

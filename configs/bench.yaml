@@ -1,0 +1,44 @@
+# The benchmark's scale: the fast configuration with a loop sphere of Nside 9 (972 directions,
+# about 780 reachable). The whole-sphere tour of a config has Nside round(loop_nside * 9 / 19)
+# (the paper's 9 against 19), here 4: 192 directions, about 150 of them reached after the scout
+# scan, so every policy chooses its loop images among about 690 reachable unattempted pixels, the
+# paper's proportion (725 tour images among about 3400). At fast's Nside 8 the same tour would be
+# 29 % of them; a Nside-9 tour covers a Nside-8 sphere entirely, and every policy would acquire
+# the same poses. The disc radius of 10 deg covers about 8 pixels of 6.5 deg, as the paper's
+# r = 5 deg did on its Nside-19 sphere.
+name: bench
+device: cpu
+scanner:
+  sod_mm: 300.0
+  sdd_mm: 1200.0
+  det_rows: 256
+  det_cols: 256
+  pixel_mm: 1.6875
+  binning: 4          # 64 x 64 images of 6.75 mm pixels; field of view about 108 mm
+recon:
+  extent_mm: 100.0
+  loop_shape: 32
+  # The loop grid's voxels are 3.1 mm: its images are binned once more to 32 x 32 rays of 3.4 mm
+  # at the isocentre (rays as far apart as voxels), and each new image gets one warm-started CG
+  # iteration on the whole pool. On paper-1 (seed 0) 64 x 64 rays and 4 iterations cost 3.5x the
+  # time for the same episode (final RMSE 0.0161 against 0.0161), and the loop quality after 30
+  # random steps was 0.503 with 1 iteration, 0.502 with 2 and 0.505 with 8.
+  loop_binning: 2
+  loop_iterations: 1
+  final_shape: 48
+  iterations: 30
+physics:
+  photons_per_pixel: 20000.0
+  supersample: 2       # measurements simulated on 96^3
+sphere:
+  scout_nside: 3
+  loop_nside: 9
+  r_deg: 10.0
+  s: 20.0
+  # The paper stops segmenting at 0.0005 % of a 288^3 volume (about 119 voxels); on a coarse
+  # CPU grid that is below one voxel, so stop at 0.2 % (about 65 voxels of 32^3).
+  segment_min_fraction: 0.002
+acquisition:
+  budget: 120
+env:
+  max_episode_steps: 200

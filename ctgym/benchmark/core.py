@@ -1,0 +1,219 @@
+"""``run_benchmark``: every (policy, sample, seed) episode once, on equal terms, resumable."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from ctgym.benchmark.episode import TOUR, EpisodeTask
+from ctgym.benchmark.executors import execute
+from ctgym.benchmark.store import check_manifest, read_episode, write_csv, write_episode
+from ctgym.errors import ConfigError
+
+__all__ = ["WHOLE_SPHERE_BUDGET", "metric_names", "parse_sweep", "plan", "run_benchmark"]
+
+WHOLE_SPHERE_BUDGET = "whole-sphere"
+"""``budget`` value giving every policy the images the whole-sphere tour acquires (per sample and seed)."""
+
+SWEEP_KEYS = ("r", "s")
+
+
+def metric_names(records: Sequence[dict] = ()) -> tuple[str, ...]:
+    """The metric names, in ``ctgym.metrics.METRIC_NAMES`` order, then any other a record holds."""
+    from ctgym import metrics
+
+    names = list(getattr(metrics, "METRIC_NAMES", ()))
+    for record in records:
+        names += [k for k in record["metrics"] if k not in names]
+    return tuple(names)
+
+
+def parse_sweep(items: Sequence[str]) -> dict[str, list[float]]:
+    """``["r=5,10,15", "s=5,10,20"]`` -> ``{"r": [5, 10, 15], "s": [5, 10, 20]}`` (both keys required)."""
+    out: dict[str, list[float]] = {}
+    for item in items:
+        key, sep, values = item.partition("=")
+        if not sep or key not in SWEEP_KEYS or key in out:
+            raise ConfigError(f"--sweep takes r=LIST s=LIST (e.g. r=5,10,15 s=5,10,20), got {item!r}")
+        try:
+            out[key] = [float(v) for v in values.split(",") if v.strip()]
+        except ValueError:
+            raise ConfigError(f"--sweep {item!r}: values must be numbers separated by commas") from None
+        if not out[key]:
+            raise ConfigError(f"--sweep {item!r}: no values")
+    if set(out) != set(SWEEP_KEYS):
+        raise ConfigError(f"--sweep needs both r=LIST and s=LIST, got {' '.join(items)!r}")
+    return out
+
+
+def sweep_policies(sweep: dict[str, list[float]]) -> list[str]:
+    """The inverse-power specs of a sweep, ``r`` slowest."""
+    from ctgym.policies import parse_policy
+
+    return [parse_policy(f"inverse-power:r={r:g}:s={s:g}").text for r in sweep["r"] for s in sweep["s"]]
+
+
+def _validate(config, policies, samples, seeds, budget, metrics):
+    from ctgym.config import config_hash, load_config
+    from ctgym.policies import parse_policy, policy_names
+    from ctgym.samples import get_sample, list_samples
+
+    cfg = load_config(config)
+    specs = [parse_policy(p).text for p in policies]
+    if not specs:
+        raise ConfigError(f"no policies given; allowed: {', '.join(policy_names())}")
+    if len(set(specs)) != len(specs):
+        raise ConfigError(f"a policy is named twice in {', '.join(specs)}")
+    if not samples:
+        raise ConfigError(f"no samples given; built-in: {', '.join(list_samples())}")
+    if len(set(samples)) != len(samples):
+        raise ConfigError(f"a sample is named twice in {', '.join(samples)}")
+    for s in samples:
+        get_sample(s)  # SampleError lists the allowed names
+    if isinstance(seeds, bool) or int(seeds) != seeds or seeds < 1:
+        raise ConfigError(f"seeds must be a positive integer (episodes per policy and sample), got {seeds!r}")
+    if budget is not None and budget != WHOLE_SPHERE_BUDGET:
+        if isinstance(budget, bool) or not isinstance(budget, int) or budget < 1:
+            raise ConfigError(f"budget must be a positive integer or {WHOLE_SPHERE_BUDGET!r}, got {budget!r}")
+    if metrics:
+        known = metric_names()
+        bad = [m for m in metrics if known and m not in known]
+        if bad:
+            raise ConfigError(f"unknown metric(s) {', '.join(bad)}; allowed: {', '.join(known)}")
+    return cfg, specs, config_hash(cfg)
+
+
+def plan(config: str, specs: Sequence[str], samples: Sequence[str], seeds: int, budget, cfg) -> list[EpisodeTask]:
+    """The episodes of a benchmark; with the whole-sphere budget, the tours' (``TOUR``) come first."""
+    n = cfg.acquisition.budget if budget is None else budget
+    return [EpisodeTask(p, s, k, n, str(config)) for p in specs for s in samples for k in range(seeds)]
+
+
+def _tour_spec(specs: Sequence[str]) -> str:
+    from ctgym.policies import parse_policy
+
+    for p in specs:
+        if parse_policy(p).name == "whole-sphere":
+            return p
+    return "whole-sphere"
+
+
+def run_benchmark(
+    *,
+    config: str = "fast",
+    policies: Sequence[str] = ("inverse-power", "whole-sphere", "random"),
+    samples: Sequence[str] = ("paper-1",),
+    seeds: int = 1,
+    out_dir: Path = Path("runs/benchmark"),
+    budget: int | str | None = None,
+    sweep: dict[str, list[float]] | None = None,
+    metrics: Sequence[str] | None = None,
+    workers: int | None = None,
+    executor: str = "local",
+    ray_address: str | None = None,
+    progress: bool = True,
+) -> dict:
+    """Run (or resume) a benchmark into ``out_dir``; write ``results.csv``, ``report.md`` and figures.
+
+    Args:
+        config: config name or YAML path.
+        policies: policy specs (``ctgym.policies``); replaced by the sweep's when ``sweep`` is given.
+        samples: sample names.
+        seeds: episodes per (policy, sample), seeds ``0 .. seeds - 1``.
+        budget: images per episode, scout included: an int, ``"whole-sphere"`` (what the
+            whole-sphere tour acquires on that sample with that seed) or ``None`` (the config's).
+        sweep: ``{"r": [...], "s": [...]}``: the inverse-power hyperparameter grid.
+        metrics: the metrics the report's tables show (default: all).
+        workers, executor, ray_address: see ``ctgym.benchmark.executors.execute``.
+
+    Returns:
+        ``{"episodes": total, "ran": newly run, "skipped": already finished, "wall_s": seconds}``.
+    """
+    t0 = time.perf_counter()
+    out_dir = Path(out_dir)
+    if sweep is not None:
+        policies = sweep_policies(sweep)
+    cfg, specs, chash = _validate(config, list(policies), list(samples), seeds, budget, metrics)
+    manifest = {
+        "config": str(config),
+        "config_hash": chash,
+        "policies": specs,
+        "samples": list(samples),
+        "seeds": int(seeds),
+        "budget": budget,
+        "sweep": sweep,
+    }
+    check_manifest(out_dir, manifest)
+
+    bar = _bar(progress)
+    ran = skipped = 0
+
+    def run(tasks):
+        nonlocal ran, skipped
+        out = {}
+        todo = []
+        for task in tasks:
+            record = read_episode(out_dir, task)
+            if record is None:
+                todo.append(task)
+            else:
+                out[task] = record
+                skipped += 1
+        if bar is not None:
+            bar.total = (bar.total or 0) + len(tasks)
+            bar.update(len(tasks) - len(todo))
+        for task, record, volume in execute(todo, executor=executor, workers=workers, address=ray_address):
+            write_episode(out_dir, task, record, volume)
+            out[task] = record
+            ran += 1
+            if bar is not None:
+                bar.update(1)
+        return out
+
+    records: dict[EpisodeTask, dict] = {}
+    if budget == WHOLE_SPHERE_BUDGET:
+        tour = _tour_spec(specs)
+        tours = run([EpisodeTask(tour, s, k, TOUR, str(config)) for s in samples for k in range(seeds)])
+        records.update(tours)
+        budgets = {(t.sample, t.seed): r["n_acquired"] for t, r in tours.items()}
+        rest = [
+            EpisodeTask(p, s, k, budgets[(s, k)], str(config))
+            for p in specs
+            if p != tour
+            for s in samples
+            for k in range(seeds)
+        ]
+        records.update(run(rest))
+    else:
+        records.update(run(plan(config, specs, samples, seeds, budget, cfg)))
+    if bar is not None:
+        bar.close()
+
+    order = {p: i for i, p in enumerate(specs)}
+    sample_order = {s: i for i, s in enumerate(samples)}
+    rows = sorted(
+        (r for r in records.values() if r["policy"] in order),
+        key=lambda r: (order[r["policy"]], sample_order[r["sample"]], r["seed"]),
+    )
+    names = metric_names(rows)
+    write_csv(out_dir / "results.csv", rows, names)
+    from ctgym.benchmark.report import write_report
+
+    tasks_by_record = {id(r): t for t, r in records.items()}
+    write_report(
+        out_dir,
+        rows,
+        [tasks_by_record[id(r)] for r in rows],
+        manifest,
+        list(metrics) if metrics else list(names),
+    )
+    return {"episodes": len(rows), "ran": ran, "skipped": skipped, "wall_s": time.perf_counter() - t0}
+
+
+def _bar(enabled: bool):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=0, unit="episode", desc="benchmark")

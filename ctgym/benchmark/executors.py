@@ -1,0 +1,111 @@
+"""Where episodes run: this process, local worker processes, or Ray tasks.
+
+Every executor takes a list of ``EpisodeTask`` and yields ``(task, record, volume)`` as
+episodes finish, in any order; the driver writes the results, so a Ray worker on another
+machine needs no shared file system.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator, Sequence
+
+import numpy as np
+
+from ctgym.benchmark.episode import EpisodeTask, run_task
+from ctgym.errors import ConfigError
+
+__all__ = ["EXECUTORS", "execute", "ray_available"]
+
+EXECUTORS = ("local", "ray")
+
+RAY_INSTALL = 'pip install -e ".[ray]"  (or: pip install "ray>=2.9")'
+
+
+def _cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def ray_available() -> bool:
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _local(tasks: Sequence[EpisodeTask], workers: int) -> Iterator[tuple[EpisodeTask, dict, np.ndarray]]:
+    if workers == 1:
+        for task in tasks:
+            yield (task, *run_task(task))
+        return
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+    pending = {pool.submit(run_task, task): task for task in tasks}
+    try:
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for future in done:
+                task = pending.pop(future)
+                yield (task, *future.result())
+    finally:  # interrupted: queued episodes are dropped, running ones are not waited for
+        pool.shutdown(wait=not pending, cancel_futures=True)
+
+
+def _ray(
+    tasks: Sequence[EpisodeTask], workers: int, address: str | None
+) -> Iterator[tuple[EpisodeTask, dict, np.ndarray]]:
+    import ray
+
+    started = False
+    if not ray.is_initialized():
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+        started = True
+    try:
+        remote = ray.remote(num_cpus=1, max_retries=0)(run_task)
+        refs = {remote.remote(task.as_dict()): task for task in tasks}
+        while refs:
+            done, _ = ray.wait(list(refs), num_returns=1)
+            for ref in done:
+                task = refs.pop(ref)
+                record, volume = ray.get(ref)
+                yield task, record, volume
+    finally:
+        for ref in refs:
+            ray.cancel(ref, force=True)
+        if started:
+            ray.shutdown()
+
+
+def execute(
+    tasks: Sequence[EpisodeTask], *, executor: str = "local", workers: int | None = None, address: str | None = None
+) -> Iterator[tuple[EpisodeTask, dict, np.ndarray]]:
+    """Run ``tasks``; yield ``(task, record, volume)`` as each finishes.
+
+    Args:
+        executor: ``"local"`` (worker processes; one worker runs in this process) or ``"ray"``.
+        workers: parallel episodes (local processes, or the CPUs of a local Ray instance);
+            ``None``: the CPUs this process may use, at most one per task.
+        address: an existing Ray cluster's address (``ray.init(address=...)``); ``None``
+            starts a local instance with ``workers`` CPUs.
+    """
+    if executor not in EXECUTORS:
+        raise ConfigError(f"unknown executor {executor!r}; allowed: {', '.join(EXECUTORS)}")
+    if workers is not None and (isinstance(workers, bool) or int(workers) != workers or workers < 1):
+        raise ConfigError(f"workers must be a positive integer, got {workers!r}")
+    if executor == "ray" and not ray_available():
+        raise ConfigError(f"--executor ray needs Ray, which is not installed; install it with {RAY_INSTALL}")
+    if not tasks:
+        return iter(())
+    workers = int(workers) if workers is not None else max(1, min(len(tasks), _cpus()))
+    if executor == "ray":
+        return _ray(tasks, workers, address)
+    return _local(tasks, min(workers, len(tasks)))

@@ -1,0 +1,189 @@
+"""``report.md`` and the figures of a benchmark, from its episode records.
+
+Per policy and sample: the mean over seeds and its 95 % interval (Student's t over the seeds;
+none with one seed). Per sample, the paper's table: rows the figures (the line profiles' gradient
+magnitude first), columns the trajectories, every column but the whole sphere's with its
+percentage over the whole sphere.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from ctgym.benchmark.store import read_volume, write_atomic
+
+__all__ = ["interval", "write_report"]
+
+
+def interval(values: Sequence[float]) -> tuple[float, float | None]:
+    """``(mean, half width of the 95 % t-interval)``; the half width is ``None`` for one value."""
+    from scipy import stats
+
+    v = np.asarray(values, dtype=np.float64)
+    mean = float(v.mean())
+    if v.size < 2:
+        return mean, None
+    return mean, float(stats.t.ppf(0.975, v.size - 1) * v.std(ddof=1) / math.sqrt(v.size))
+
+
+def _num(x: float) -> str:
+    return f"{x:.4g}"
+
+
+def _cell(values: list[float], n: int) -> str:
+    if not values:
+        return "n/a"
+    mean, half = interval(values)
+    text = _num(mean) if half is None else f"{_num(mean)} [{_num(mean - half)}, {_num(mean + half)}]"
+    return text if len(values) == n else f"{text} ({len(values)} of {n})"
+
+
+def _values(records, metric) -> list[float]:
+    return [r["metrics"][metric] for r in records if r["metrics"].get(metric) is not None]
+
+
+def _whole_sphere(policies: Sequence[str]) -> str | None:
+    from ctgym.policies import parse_policy
+
+    return next((p for p in policies if parse_policy(p).name == "whole-sphere"), None)
+
+
+def _paper_table(policies, by, sample, metrics) -> list[str]:
+    reference = _whole_sphere(policies)
+    lines = ["| figure | " + " | ".join(f"`{p}`" for p in policies) + " |", "|---" * (len(policies) + 1) + "|"]
+    for m in metrics:
+        cells = []
+        ref = _values(by.get((reference, sample), []), m) if reference else []
+        for p in policies:
+            recs = by.get((p, sample), [])
+            cell = _cell(_values(recs, m), len(recs))
+            vals = _values(recs, m)
+            if p != reference and ref and vals and np.mean(ref) != 0:
+                cell += f" ({(np.mean(vals) / np.mean(ref) - 1) * 100:+.1f} %)"
+            cells.append(cell)
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _episodes_table(policies, samples, by) -> list[str]:
+    lines = [
+        "| policy | sample | episodes | budget | images acquired | failures (unreachable / hardware / calibration) "
+        "| measurement time, min | compute time, s |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for p in policies:
+        for s in samples:
+            recs = by.get((p, s), [])
+            if not recs:
+                continue
+            budgets = sorted({r["budget"] for r in recs})
+            budget = str(budgets[0]) if len(budgets) == 1 else f"{budgets[0]}-{budgets[-1]}"
+            fails = " / ".join(_num(np.mean([r[k] for r in recs])) for k in _FAILURES)
+            lines.append(
+                f"| `{p}` | {s} | {len(recs)} | {budget} | {_cell([r['n_acquired'] for r in recs], len(recs))} "
+                f"| {fails} | {_cell([r['measurement_time_s'] / 60 for r in recs], len(recs))} "
+                f"| {_num(np.mean([r['compute_time_s'] for r in recs]))} |"
+            )
+    return lines
+
+
+_FAILURES = ("failures_unreachable", "failures_hardware", "failures_calibration")
+
+
+def write_report(out_dir: Path, records: list[dict], tasks, manifest: dict, metrics: Sequence[str]) -> None:
+    """Write ``report.md`` and ``figures/`` for the records (in CSV order) of a benchmark."""
+    from ctgym import plots
+    from ctgym.config import load_config
+    from ctgym.samples import get_sample
+
+    out_dir = Path(out_dir)
+    figures = out_dir / "figures"
+    figures.mkdir(parents=True, exist_ok=True)
+    policies, samples = manifest["policies"], manifest["samples"]
+    by: dict[tuple[str, str], list[dict]] = {}
+    first: dict[tuple[str, str], tuple[dict, object]] = {}
+    for record, task in zip(records, tasks, strict=True):
+        by.setdefault((record["policy"], record["sample"]), []).append(record)
+        first.setdefault((record["policy"], record["sample"]), (record, task))
+    budget = manifest["budget"]
+    budget_text = {None: "the config's acquisition budget", "whole-sphere": "what the whole-sphere tour acquires"}.get(
+        budget, f"{budget} images"
+    )
+    lines = [
+        "# ctgym benchmark",
+        "",
+        f"Config `{manifest['config']}` (hash {manifest['config_hash']}), samples {', '.join(samples)}, "
+        f"{manifest['seeds']} seed(s) per policy and sample, budget: {budget_text} (scout scan included; "
+        "every row's budget is in the episodes table and `results.csv`).",
+        "",
+        "Figures are means over seeds with their 95 % interval `[low, high]` (Student's t; none with one seed).",
+        "",
+        "## Episodes",
+        "",
+        *_episodes_table(policies, samples, by),
+    ]
+    cfg = load_config(manifest["config"])
+    vol_geom = cfg.recon.final_geometry()
+    for s in samples:
+        lines += ["", f"## {s}", "", *_paper_table(policies, by, s, metrics), ""]
+        entries = [(p, first[(p, s)][0]["trajectory"]) for p in policies if (p, s) in first]
+        if entries:
+            name = f"trajectories_{_slug(s)}.png"
+            plots.trajectories_figure(entries, figures / name, title=f"{s}: acquired poses (seed {_seed(first, s)})")
+            lines.append(f"![trajectories on {s}](figures/{name})")
+        volumes = []
+        for p in policies:
+            if (p, s) in first:
+                vol = read_volume(out_dir, first[(p, s)][1])
+                if vol is not None:
+                    volumes.append((p, vol))
+        if volumes:
+            name = f"profiles_{_slug(s)}.png"
+            plots.profiles_figure(volumes, get_sample(s), vol_geom, figures / name)
+            lines += ["", f"![slices and line profiles on {s}](figures/{name})"]
+    if manifest.get("sweep"):
+        lines += ["", *_sweep_section(manifest["sweep"], policies, by, samples[0], metrics, figures, first)]
+    missing = [
+        f"- `{r['policy']}`, {r['sample']}, seed {r['seed']}: {m}: {why}"
+        for r in records
+        for m, why in sorted(r.get("metrics_missing", {}).items())
+    ]
+    if missing:
+        lines += ["", "## Figures that could not be computed", "", *missing]
+    write_atomic(out_dir / "report.md", "\n".join(lines) + "\n")
+
+
+def _seed(first, sample) -> int:
+    return min(r["seed"] for (p, s), (r, _) in first.items() if s == sample)
+
+
+def _slug(text: str) -> str:
+    import re
+
+    return re.sub(r"[^A-Za-z0-9=.-]+", "_", text)
+
+
+def _sweep_section(sweep, policies, by, sample, metrics, figures, first) -> list[str]:
+    from ctgym import plots
+
+    rs, ss = sweep["r"], sweep["s"]
+    grid = {}
+    for p, (r, s) in zip(policies, [(r, s) for r in rs for s in ss], strict=True):
+        if (p, sample) in first:
+            grid[(r, s)] = first[(p, sample)][0]["trajectory"]
+    name = "sweep.png"
+    plots.sweep_figure(grid, rs, ss, figures / name, title=f"{sample}: inverse-power sampler, rows r (deg), columns s")
+    lines = [
+        f"## Hyperparameter sweep on {sample}",
+        "",
+        "| r (deg) | s | " + " | ".join(metrics) + " |",
+        "|---|---" + "|---" * len(metrics) + "|",
+    ]
+    for p, (r, s) in zip(policies, [(r, s) for r in rs for s in ss], strict=True):
+        recs = by.get((p, sample), [])
+        lines.append(f"| {r:g} | {s:g} | " + " | ".join(_cell(_values(recs, m), len(recs)) for m in metrics) + " |")
+    return [*lines, "", f"![sweep](figures/{name})"]

@@ -1,0 +1,158 @@
+"""``ctgym benchmark`` end to end on ``tiny``: CSV and report parsed back, resume, equal budgets,
+bad names, and the Ray executor against the local one."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+
+import pytest
+
+import ctgym.benchmark.executors as executors
+from ctgym.benchmark import ray_available
+from ctgym.benchmark.store import TIMING_COLUMNS
+from ctgym.cli import main
+
+ARGS = ["--config", "tiny", "--policies", "inverse-power,random", "--samples", "paper-1", "--seeds", "1"]
+ARGS += ["--budget", "12", "--quiet"]
+
+
+def _strict(text: str):
+    def refuse(name):
+        raise ValueError(f"non-strict JSON constant {name}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def _rows(path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+@pytest.fixture
+def counted(monkeypatch):
+    """Count the episodes the local executor runs (in this process: ``--workers 1``)."""
+    calls = []
+    real = executors.run_task
+
+    def run_task(task):
+        calls.append(task)
+        return real(task)
+
+    monkeypatch.setattr(executors, "run_task", run_task)
+    return calls
+
+
+@pytest.fixture(scope="module")
+def local_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench") / "local"
+    assert main(["benchmark", *ARGS, "--workers", "1", "--out", str(out)]) == 0
+    return out
+
+
+def test_benchmark_writes_csv_report_and_figures(local_run):
+    rows = _rows(local_run / "results.csv")
+    assert [(r["policy"], r["sample"], r["seed"]) for r in rows] == [
+        ("inverse-power", "paper-1", "0"),
+        ("random", "paper-1", "0"),
+    ]
+    for r in rows:
+        assert r["budget"] == "12" and r["n_acquired"] == "12"
+        assert int(r["n_attempted"]) >= 12 and float(r["measurement_time_s"]) > 0 and float(r["compute_time_s"]) > 0
+        assert "nan" not in ",".join(r.values()).lower()
+    played = {r["policy"]: (r["policy_class"], json.loads(r["policy_params"])) for r in rows}
+    assert played["inverse-power"] == ("InversePowerSampler", {"r_deg": 30.0, "s": 20.0, "deterministic": False})
+    assert played["random"][0] == "RandomPoses"
+    for name in ("rmse", "psnr", "ssim", "streak", "gradient_profile_1", "gradient_profile_2", "gradient_profile_3"):
+        if name in rows[0]:  # the metrics of ctgym.metrics
+            assert all(r[name] == "" or float(r[name]) == float(r[name]) for r in rows)
+    report = (local_run / "report.md").read_text()
+    assert "## paper-1" in report and "`inverse-power`" in report and "`random`" in report
+    assert "nan" not in report.lower()
+    table = [line for line in report.splitlines() if line.startswith("| figure |")]
+    assert table == ["| figure | `inverse-power` | `random` |"]
+    for path in local_run.rglob("*.json"):
+        _strict(path.read_text())
+    assert {p.name for p in (local_run / "figures").iterdir()} == {"trajectories_paper-1.png", "profiles_paper-1.png"}
+    assert not [p for p in local_run.rglob(".*")]  # no temporary left
+
+
+def test_resume_skips_finished_episodes(local_run, counted, capsys):
+    episodes = sorted((local_run / "episodes").glob("*.json"))
+    assert len(episodes) == 2
+    mtimes = [os.stat(p).st_mtime_ns for p in episodes]
+    assert main(["benchmark", *ARGS, "--workers", "1", "--out", str(local_run)]) == 0
+    assert counted == [] and "0 run, 2 already finished" in capsys.readouterr().out
+    assert [os.stat(p).st_mtime_ns for p in episodes] == mtimes
+    # an episode that did not finish (no record) is the only one run again
+    random_episode = next(p for p in episodes if p.name.startswith("random"))
+    before = _rows(local_run / "results.csv")
+    random_episode.unlink()
+    assert main(["benchmark", *ARGS, "--workers", "1", "--out", str(local_run)]) == 0
+    assert [t.policy for t in counted] == ["random"]
+    after = _rows(local_run / "results.csv")
+    strip = [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in (*before, *after)]
+    assert strip[:2] == strip[2:]  # same seed, same episode
+
+
+def test_rerun_with_other_arguments_is_refused(local_run, counted, capsys):
+    args = [a if a != "12" else "13" for a in ARGS]
+    assert main(["benchmark", *args, "--out", str(local_run)]) == 2
+    err = capsys.readouterr().err
+    assert "budget" in err and "12" in err and "13" in err and counted == []
+
+
+def test_bad_names_fail_at_once_listing_valid_ones(tmp_path, counted, capsys):
+    out = tmp_path / "bad"
+    base = ["benchmark", "--config", "tiny", "--out", str(out), "--quiet"]
+    assert main([*base, "--policies", "inverse-power,clever", "--samples", "paper-1"]) == 2
+    err = capsys.readouterr().err
+    assert "clever" in err and "inverse-power, whole-sphere, random, circular, greedy, ppo:PATH" in err
+    assert main([*base, "--policies", "random", "--samples", "paper-1,paper-9"]) == 2
+    err = capsys.readouterr().err
+    assert "paper-9" in err and "paper-1" in err and "paper-2" in err
+    assert main([*base, "--policies", "random", "--samples", "paper-1", "--metrics", "sharpness"]) == 2
+    err = capsys.readouterr().err
+    assert "sharpness" in err and "allowed" in err
+    assert main([*base, "--policies", "inverse-power:q=3", "--samples", "paper-1"]) == 2
+    assert "r=, s=" in capsys.readouterr().err
+    assert main([*base, "--policies", "random", "--sweep", "r=5,10"]) == 2
+    assert "s=LIST" in capsys.readouterr().err
+    assert counted == [] and not out.exists()
+
+
+def test_whole_sphere_budget_gives_every_policy_the_tours_images(tmp_path):
+    out = tmp_path / "ws"
+    args = ["benchmark", "--config", "tiny", "--policies", "whole-sphere:nside=2,random", "--samples", "paper-2"]
+    assert (
+        main([*args, "--seeds", "1", "--budget", "whole-sphere", "--workers", "1", "--quiet", "--out", str(out)]) == 0
+    )
+    ws, rnd = _rows(out / "results.csv")
+    assert ws["policy"] == "whole-sphere:nside=2" and rnd["policy"] == "random"
+    # the tour acquired every reachable pixel it has; random gets exactly as many images
+    assert int(ws["n_acquired"]) > int(ws["n_scout"])
+    assert ws["budget"] == ws["n_acquired"] == rnd["budget"] == rnd["n_acquired"]
+    assert json.loads(ws["policy_params"])["budget"] is None  # the whole tour, not thinned
+    assert "budget: what the whole-sphere tour acquires" in (out / "report.md").read_text()
+
+
+def test_ray_executor_without_ray_says_how_to_install(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(executors, "ray_available", lambda: False)
+    assert main(["benchmark", *ARGS, "--executor", "ray", "--out", str(tmp_path / "r")]) == 2
+    assert 'pip install -e ".[ray]"' in capsys.readouterr().err
+
+
+@pytest.mark.ray
+@pytest.mark.skipif(not ray_available(), reason="Ray is not installed (pip install -e '.[ray]')")
+def test_ray_executor_matches_local(local_run, tmp_path):
+    out = tmp_path / "ray"
+    assert main(["benchmark", *ARGS, "--executor", "ray", "--workers", "2", "--out", str(out)]) == 0
+    local, remote = _rows(local_run / "results.csv"), _rows(out / "results.csv")
+    assert len(local) == len(remote) == 2
+    for a, b in zip(local, remote, strict=True):
+        assert {k: v for k, v in a.items() if k not in TIMING_COLUMNS} == {
+            k: v for k, v in b.items() if k not in TIMING_COLUMNS
+        }
+    # resumed the same way: a rerun on Ray runs nothing
+    assert main(["benchmark", *ARGS, "--executor", "ray", "--workers", "2", "--out", str(out)]) == 0
