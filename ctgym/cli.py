@@ -64,10 +64,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
     print(
         f"acquired {totals['acquired']} images ({totals['attempted']} poses attempted) in "
         f"{totals['measurement_time_s'] / 60:.1f} min of measurement time; "
-        f"RMSE sample {report['quality']['rmse_sample']:.4g} 1/mm, "
-        f"absorber shell {report['quality']['rmse_absorber_shell']:.4g} 1/mm -> {args.out}"
+        f"RMSE {_figure(report['quality']['rmse'])} 1/mm, "
+        f"streak {_figure(report['quality']['streak'])} 1/mm (absorbers excluded) -> {args.out}"
     )
     return 0
+
+
+def _figure(value) -> str:
+    """A quality figure for the console: 4 significant digits, or n/a where it is missing."""
+    return "n/a" if value is None else f"{value:.4g}"
 
 
 def build_parser() -> argparse.ArgumentParser:

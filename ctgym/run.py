@@ -92,7 +92,7 @@ def run_episode(
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
     try:
-        (tmp / "report.json").write_text(json.dumps(report, indent=2))
+        (tmp / "report.json").write_text(json.dumps(report, indent=2, allow_nan=False))
         np.save(tmp / "recon.npy", volume.detach().cpu().numpy().astype(np.float32))
         acquired = [a.final_geom for a in session.pool.items]
         np.save(tmp / "geometry.npy", np.concatenate([g.to_astra_vec() for g in acquired]))

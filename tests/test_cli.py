@@ -59,7 +59,7 @@ def test_run_writes_every_output_and_refuses_to_overwrite(tmp_path, capsys):
     assert n == np.load(out / "geometry.npy").shape[0] and np.load(out / "geometry.npy").shape[1] == 12
     assert len((out / "joints.csv").read_text().strip().splitlines()) == n + 1
     assert np.load(out / "recon.npy").shape == (16, 16, 16)
-    assert np.isfinite(report["quality"]["rmse_sample"])
+    assert np.isfinite(report["quality"]["rmse"])
     import healpy as hp
 
     assert hp.read_map(str(out / "scores.fits")).size == 48

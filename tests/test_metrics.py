@@ -1,59 +1,137 @@
 """Quality figures: exact values on constructed volumes, masks where they belong."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
+from scipy import ndimage
 
 from ctgym.config import load_config
 from ctgym.ct.physics import ground_truth_volume
+from ctgym.errors import GeometryError
 from ctgym.geometry import VolumeGeometry
-from ctgym.metrics import profile_sharpness, quality_masks, reconstruction_quality
+from ctgym.metrics import METRIC_NAMES, gradient_profile, quality_masks, reconstruction_quality
 from ctgym.samples import get_sample
 
-GRID = VolumeGeometry.cube(32, 100.0)
+FAST = load_config("fast")
+GRID = FAST.recon.final_geometry()  # 48^3 voxels of 2.08 mm
 
 
-@pytest.fixture(scope="module")
-def truth():
-    return ground_truth_volume(get_sample("paper-1"), GRID, load_config("fast").physics).cpu().numpy()
+@pytest.fixture(scope="module", params=["paper-1", "paper-2"])
+def case(request):
+    sample = get_sample(request.param)
+    return sample, ground_truth_volume(sample, GRID, FAST.physics).cpu().numpy().astype(np.float64)
 
 
-def test_perfect_and_empty_reconstructions(truth):
-    sample = get_sample("paper-1")
-    perfect = reconstruction_quality(torch.as_tensor(truth), truth, sample, GRID, with_ssim=True)
-    assert perfect["rmse_sample"] == 0 and perfect["quality"] == 1 and perfect["ssim"] == pytest.approx(1.0)
+def test_masks_are_nested_and_never_empty_on_the_fast_final_grid(case):
+    sample, _ = case
+    m = quality_masks(sample, GRID)
+    for name, mask in m._asdict().items():
+        assert mask.shape == GRID.shape and mask.any(), name
+    holder = sample.holder_mask(GRID)
+    assert not (m.region_all & holder).any()
+    assert not (m.region & m.absorber).any() and not (m.shell & m.absorber).any()
+    assert (m.region <= m.region_all).all() and (m.interior <= m.region).all() and (m.shell <= m.interior).all()
+    # Partial volume: every voxel whose centre is in an absorber is marked, and more besides.
+    centres = sample.absorber_mask(GRID)
+    assert (centres <= m.absorber).all() and m.absorber.sum() > centres.sum()
+
+
+def test_a_thin_plate_between_voxel_centres_still_has_its_shell():
+    # paper-2's 1 mm plate on 6.25 mm voxels: hardly a voxel centre is inside it.
+    grid = VolumeGeometry.cube(16, 100.0)
+    sample = get_sample("paper-2")
+    m = quality_masks(sample, grid)
+    assert m.absorber.any() and m.region.any()
+    assert m.absorber.sum() >= sample.absorber_mask(grid).sum()
+
+
+def test_perfect_reconstruction(case):
+    sample, truth = case
+    q = reconstruction_quality(torch.as_tensor(truth), truth, sample, GRID, with_ssim=True)
+    assert q["rmse"] == 0 and q["rmse_all"] == 0 and q["quality"] == 1 and q["streak"] == 0
+    assert q["ssim"] == pytest.approx(1.0) and q["ssim_all"] == pytest.approx(1.0)
+    assert q["psnr"] is None and "unbounded" in q["missing"]["psnr"]
+    assert set(METRIC_NAMES) <= set(q)
+
+
+def test_empty_reconstruction_and_exact_figures(case):
+    sample, truth = case
+    m = quality_masks(sample, GRID)
     empty = reconstruction_quality(np.zeros_like(truth), truth, sample, GRID)
     assert empty["quality"] == pytest.approx(0.0, abs=1e-12)
-    region, _ = quality_masks(sample, GRID)
-    assert empty["rmse_sample"] == pytest.approx(float(np.sqrt(np.mean(truth[region].astype(float) ** 2))))
+    assert empty["rmse"] == pytest.approx(math.sqrt(np.mean(truth[m.region] ** 2)))
+    assert empty["rmse_all"] == pytest.approx(math.sqrt(np.mean(truth[m.region_all] ** 2)))
+    off = truth + 0.01  # a constant offset of 0.01 1/mm everywhere
+    q = reconstruction_quality(off, truth, sample, GRID)
+    peak = truth[m.region].max() - truth[m.region].min()
+    assert q["rmse"] == pytest.approx(0.01) and q["streak"] == pytest.approx(0.02)
+    assert q["psnr"] == pytest.approx(10 * math.log10(peak**2 / 1e-4))
 
 
-def test_shell_surrounds_the_absorber_and_excludes_it():
-    sample = get_sample("paper-1")
-    region, shell = quality_masks(sample, GRID)
-    absorber = sample.absorber_mask(GRID)
-    assert shell.any() and not (shell & absorber).any() and not (shell & sample.holder_mask(GRID)).any()
-    assert not (region & sample.holder_mask(GRID)).any()
+def test_error_in_the_absorber_leaves_the_headline_figures_alone(case):
+    sample, truth = case
+    m = quality_masks(sample, GRID)
+    wrong = truth.copy()
+    wrong[m.absorber] *= 0.5  # the absorber's own value error: hardening, partial volume
+    q = reconstruction_quality(wrong, truth, sample, GRID, with_ssim=True)
+    assert q["rmse"] == 0 and q["streak"] == 0 and q["ssim"] == pytest.approx(1.0)
+    assert q["rmse_all"] > 0 and q["ssim_all"] < 0.999
 
 
-def test_error_only_in_the_shell_shows_in_the_shell_figure(truth):
-    sample = get_sample("paper-1")
-    _, shell = quality_masks(sample, GRID)
-    streaky = truth.copy()
-    streaky[shell] += 0.05
-    q = reconstruction_quality(streaky, truth, sample, GRID)
-    assert q["rmse_absorber_shell"] == pytest.approx(0.05, rel=1e-6)
-    assert 0 < q["rmse_sample"] < 0.05
+def test_streak_figure_rises_with_streaks_and_not_with_edge_blur(case):
+    sample, truth = case
+    _, y, x = np.meshgrid(*(GRID.axis_mm(a) for a in "zyx"), indexing="ij")
+    plate = next(p for p in sample.parts if p.material in sample.absorber_materials).shape
+    angle = np.arctan2(y - plate.centre_mm[1], x - plate.centre_mm[0])
+    streaks = reconstruction_quality(truth + 0.003 * np.cos(12 * angle), truth, sample, GRID)
+    blurred = reconstruction_quality(ndimage.gaussian_filter(truth, 0.5), truth, sample, GRID)
+    # Both errors are alike in RMSE; only the streaks show in the streak figure.
+    assert blurred["rmse"] > 0.5 * streaks["rmse"]
+    assert blurred["streak"] < 0.1 * streaks["streak"]
+    stronger = reconstruction_quality(truth + 0.006 * np.cos(12 * angle), truth, sample, GRID)
+    assert stronger["streak"] == pytest.approx(2 * streaks["streak"], rel=1e-6)
 
 
-def test_profile_sharpness_of_a_linear_ramp_is_its_slope():
-    grid = VolumeGeometry.cube(40, 40.0)
+def test_step_edge_gradient_is_its_height_over_the_profile_length():
+    grid = VolumeGeometry.cube(40, 40.0)  # 1 mm voxels, centres at +-0.5, +-1.5, ...
     x = grid.axis_mm("x")
-    vol = np.broadcast_to(0.01 * x, grid.shape).copy()  # d/dx = 0.01 per mm
-    assert profile_sharpness(vol, (-10, 0, 0), (10, 0, 0), grid) == pytest.approx(0.01, rel=1e-6)
-    assert profile_sharpness(vol, (0, -10, 0), (0, 10, 0), grid) == pytest.approx(0.0, abs=1e-12)
+    step = np.broadcast_to(np.where(x > 0, 0.02, 0.0), grid.shape).copy()  # a 0.02 1/mm step at x = 0
+    # Sampled trilinearly the step is a monotone ramp over one voxel: total variation 0.02.
+    assert gradient_profile(step, (-10, 0, 0), (10, 0, 0), grid) == pytest.approx(0.02 / 20, rel=1e-9)
+    assert gradient_profile(step, (-10, 3, 2), (10, 3, 2), grid) == pytest.approx(0.02 / 20, rel=1e-9)
+    # Blur keeps it monotone: the same figure over a profile that spans the blur.
+    blurred = ndimage.gaussian_filter1d(step, 2.0, axis=2)
+    assert gradient_profile(blurred, (-15, 0, 0), (15, 0, 0), grid) == pytest.approx(
+        (blurred[20, 20, 34:36].mean() - blurred[20, 20, 4:6].mean()) / 30, rel=1e-9
+    )
+    assert gradient_profile(step, (0.5, -10, 0), (0.5, 10, 0), grid) == 0.0  # along the edge
+    ramp = np.broadcast_to(0.01 * x, grid.shape).copy()
+    assert gradient_profile(ramp, (-10, 0, 0), (10, 0, 0), grid) == pytest.approx(0.01, rel=1e-9)
 
 
-def test_shape_mismatch_is_rejected(truth):
-    with pytest.raises(ValueError, match="must have one shape"):
-        reconstruction_quality(np.zeros((8, 8, 8)), truth, get_sample("paper-1"), GRID)
+def test_gradient_profile_rejects_bad_lines():
+    grid = VolumeGeometry.cube(16, 40.0)
+    vol = np.zeros(grid.shape)
+    with pytest.raises(GeometryError, match="two distinct points"):
+        gradient_profile(vol, (1, 2, 3), (1, 2, 3), grid)
+    with pytest.raises(GeometryError, match="leaves the grid"):
+        gradient_profile(vol, (0, 0, 0), (30, 0, 0), grid)
+
+
+def test_no_figure_is_nan(case):
+    sample, truth = case
+    bad = truth.copy()
+    bad[quality_masks(sample, GRID).interior.nonzero()[0][0]] = np.nan
+    q = reconstruction_quality(bad, truth, sample, GRID, with_ssim=True)
+    for name in METRIC_NAMES:
+        assert q[name] is None or math.isfinite(q[name]), name
+        assert (q[name] is None) == (name in q["missing"]), name
+    assert q["rmse"] is None and "NaN" in q["missing"]["rmse"]
+
+
+def test_shape_mismatch_is_rejected(case):
+    sample, truth = case
+    with pytest.raises(GeometryError, match="must have one shape"):
+        reconstruction_quality(np.zeros((8, 8, 8)), truth, sample, GRID)

@@ -48,7 +48,7 @@ def test_whole_sphere_scan_shows_streaks_around_the_absorber_only_with_it():
     for sample in (with_plate, without):
         volume, vol_geom = _scan_and_reconstruct(sample, cfg, np.random.default_rng(0))
         truth = ground_truth_volume(sample, vol_geom, cfg.physics).cpu().numpy()
-        _, shell = quality_masks(with_plate, vol_geom)  # the same voxels for both
+        shell = quality_masks(with_plate, vol_geom).shell  # the same voxels for both
         figures[sample.name] = float(np.sqrt(np.mean((volume - truth)[shell] ** 2)))
     ratio = figures["paper-1"] / figures["paper-1-without-plate"]
     assert ratio > 2.0, figures
