@@ -135,3 +135,66 @@ def test_shape_mismatch_is_rejected(case):
     sample, truth = case
     with pytest.raises(GeometryError, match="must have one shape"):
         reconstruction_quality(np.zeros((8, 8, 8)), truth, sample, GRID)
+
+
+def _label_changes(sample, start, end, n=2001) -> int:
+    labels = sample.labels_at(np.linspace(start, end, n))
+    return int(np.count_nonzero(np.diff(labels.astype(int))))
+
+
+@pytest.mark.parametrize(("name", "axis"), [("paper-1", 0), ("paper-2", 1)])
+def test_paper_profiles_lie_in_the_papers_slices_across_holes_and_walls(name, axis):
+    sample = get_sample(name)
+    assert len(sample.profiles) == 3
+    plane = {p[0][axis] for p in sample.profiles} | {p[1][axis] for p in sample.profiles}
+    if name == "paper-1":  # one YZ slice, the stack axis's
+        assert plane == {-3.5}
+    for start, end in sample.profiles:
+        assert start[axis] == end[axis]  # in a YZ (x fixed) or ZX (y fixed) slice
+        assert _label_changes(sample, start, end) >= 3  # across a hole and a wall at least
+        labels = sample.labels_at(np.linspace(start, end, 2001))
+        assert not np.isin(labels, [sample.label_of(m) for m in sample.absorber_materials]).any()
+
+
+def test_procedural_profiles_cross_the_objects():
+    from ctgym.samples import random_sample
+
+    for seed in range(6):
+        sample = random_sample(np.random.default_rng(seed))
+        assert len(sample.profiles) == 3
+        for start, end in sample.profiles:
+            assert max(map(abs, start + end)) <= 50.0
+            assert _label_changes(sample, start, end) >= 2, (seed, start, end)
+        again = random_sample(np.random.default_rng(seed))
+        assert again.profiles == sample.profiles
+
+
+def test_gradient_figures_of_the_paper_samples_are_finite(case):
+    sample, truth = case
+    q = reconstruction_quality(truth, truth, sample, GRID)
+    for k in (1, 2, 3):
+        expected = gradient_profile(truth, *sample.profiles[k - 1], GRID)
+        assert q[f"gradient_profile_{k}"] == expected and expected > 0
+
+
+@pytest.mark.parametrize(
+    "profiles",
+    [[(0, 0, 0)], [((0, 0, 0), (1, 1))], [((0, 0, 0), (0, 0, 0))], [((0, 0, 0), (60, 0, 0))], "abc"],
+)
+def test_malformed_profiles_are_rejected(profiles):
+    from ctgym.errors import SampleError
+    from ctgym.samples import Sample
+
+    base = get_sample("paper-2")
+    with pytest.raises(SampleError, match="profile"):
+        Sample("p", base.parts, absorber_materials=base.absorber_materials, profiles=profiles)
+
+
+def test_a_sample_without_profiles_reports_why():
+    from ctgym.samples import Sample
+
+    base = get_sample("paper-2")
+    bare = Sample("bare", base.parts, absorber_materials=base.absorber_materials)
+    truth = ground_truth_volume(bare, GRID, FAST.physics).numpy()
+    q = reconstruction_quality(truth, truth, bare, GRID)
+    assert q["gradient_profile_1"] is None and "0 line profile" in q["missing"]["gradient_profile_1"]

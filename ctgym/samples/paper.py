@@ -32,6 +32,16 @@ centres stack-plus-plate on ``x = 0``. Farthest point: the top rim, 46.3 mm from
   ``(7, 0)`` with a 0.8 mm axial through-hole.
 
 All objects stand on the box floor. ``absorber_volume_mm3()`` gives 6000 and 144 exactly.
+
+**Line profiles** (``Sample.profiles``, the paper's sharpness figure), across holes and walls
+and clear of the absorber plates. Sample 1, in the YZ slice of the stack axis (``x = -3.5``):
+(1) along ``y`` at ``z = 27``, mid-height of the cylinder, through its two holes; (2) along
+``y`` at ``z = -3``, through the cube's walls and its hole; (3) along ``z`` at ``y = 0``, up
+the stack through the cube's hole to the cylinder's top face. Sample 2, in ZX slices (along
+``x``): (1) at ``y = -6.5, z = -10`` through both box walls and the 6 mm cylinder's hole left
+of the plate; (2) at ``y = 0, z = -14`` through the 3 mm cylinder and its 0.8 mm hole right of
+the plate and the box wall; (3) at ``y = 6, z = -12`` through the box wall and the cuboid's
+rectangular hole.
 """
 
 from __future__ import annotations
@@ -62,7 +72,12 @@ def paper_sample_1() -> Sample:
         Part(Cylinder((ax, -8.0, cyl_z), 3.0, 30.0), "air"),
         Part(Box((17.5, 0.0, z0 + 25.0), (4.0, 30.0, 50.0)), "aluminium"),
     )
-    return Sample("paper-1", parts, absorber_materials=("aluminium",))
+    profiles = (
+        ((ax, -20.0, cyl_z), (ax, 20.0, cyl_z)),
+        ((ax, -14.0, cube_z), (ax, 14.0, cube_z)),
+        ((ax, 0.0, z0 + 2.0), (ax, 0.0, z0 + 64.0)),
+    )
+    return Sample("paper-1", parts, absorber_materials=("aluminium",), profiles=profiles)
 
 
 @lru_cache(maxsize=1)
@@ -83,7 +98,12 @@ def paper_sample_2() -> Sample:
         Part(Cylinder((7.0, 0.0, floor + 2.5), 0.4, 5.0), "air"),
         Part(Box((0.0, 0.0, floor + 6.0), (1.0, 12.0, 12.0)), "aluminium"),
     )
-    return Sample("paper-2", parts, absorber_materials=("aluminium",))
+    profiles = (
+        ((-17.0, -6.5, -10.0), (17.0, -6.5, -10.0)),
+        ((2.0, 0.0, -14.0), (17.0, 0.0, -14.0)),
+        ((-17.0, 6.0, -12.0), (-1.0, 6.0, -12.0)),
+    )
+    return Sample("paper-2", parts, absorber_materials=("aluminium",), profiles=profiles)
 
 
 PAPER_SAMPLES = {"paper-1": paper_sample_1, "paper-2": paper_sample_2}

@@ -15,6 +15,12 @@ Size ranges (mm): cuboid edges 6-30, cylinder radius 3-14 and length 6-35; plate
 0.5-4 and sides 5-30, rod radius 0.5-3 and length 5-30, block edges 2-10. Objects stand
 upright with a random turn about ``z`` (60 %) or take any orientation; absorbers take any
 orientation.
+
+Line profiles (``Sample.profiles``): three, each through the centre of an object's bounding
+box and across all of it (its half diagonal plus 2 mm each side). Profile ``k`` crosses object
+``k mod n``; its direction is, in turn for the ``k // n``-th visit of that object, the
+direction from the first absorber's centre to the object's centre, then perpendicular to
+that and to ``z``, then perpendicular to both.
 """
 
 from __future__ import annotations
@@ -177,4 +183,33 @@ def random_sample(
             absorbers += 1
     if absorbers == 0 or not any(p.material == object_material for p in parts):
         raise SampleError("random_sample could not place its parts (this should not happen with the standard holder)")
-    return Sample(name, parts, absorber_materials=(absorber_material,), holder=holder)
+    objects = [p.shape for p in parts if p.material == object_material]
+    absorber = next(p.shape for p in parts if p.material == absorber_material)
+    return Sample(
+        name,
+        parts,
+        absorber_materials=(absorber_material,),
+        holder=holder,
+        profiles=_profiles(objects, absorber),
+    )
+
+
+def _unit(v: np.ndarray, fallback) -> np.ndarray:
+    n = float(np.linalg.norm(v))
+    return v / n if n > 1e-9 else np.asarray(fallback, dtype=np.float64)
+
+
+def _profiles(objects: list[Shape], absorber: Shape) -> tuple:
+    """Three line profiles across the objects (see the module docstring)."""
+    a = np.mean(absorber.bounds(), axis=0)
+    out = []
+    for k in range(3):
+        lo, hi = (np.asarray(b, dtype=np.float64) for b in objects[k % len(objects)].bounds())
+        c = (lo + hi) / 2
+        d0 = _unit(c - a, (1.0, 0.0, 0.0))
+        d1 = _unit(np.cross((0.0, 0.0, 1.0), d0), (0.0, 1.0, 0.0))
+        d = (d0, d1, np.cross(d0, d1))[k // len(objects)]
+        half = float(np.linalg.norm(hi - lo)) / 2 + 2.0
+        ends = np.clip([c - half * d, c + half * d], -MAX_RADIUS_MM, MAX_RADIUS_MM)
+        out.append((tuple(ends[0]), tuple(ends[1])))
+    return tuple(out)

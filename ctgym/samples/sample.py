@@ -116,6 +116,26 @@ def _index_range(axis: np.ndarray, lo: float, hi: float) -> tuple[int, int]:
     return int(np.searchsorted(axis, lo, side="left")), int(np.searchsorted(axis, hi, side="right"))
 
 
+def _profiles(name: str, profiles) -> tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...]:
+    """``profiles`` checked and as tuples of floats (see ``Sample``)."""
+    try:
+        items = list(profiles)
+        arr = np.asarray(items if items else np.zeros((0, 2, 3)), dtype=np.float64)
+    except (TypeError, ValueError):
+        arr = None
+    if arr is None or arr.ndim != 3 or arr.shape[1:] != (2, 3):
+        raise SampleError(f"sample {name!r}: profiles must be pairs of (x, y, z) points in mm, got {profiles!r}")
+    for k, (a, b) in enumerate(arr):
+        if not np.isfinite(arr[k]).all() or np.abs(arr[k]).max() > MAX_RADIUS_MM:
+            raise SampleError(
+                f"sample {name!r}: profile {k + 1} {arr[k].tolist()} must have finite coordinates within "
+                f"+-{MAX_RADIUS_MM} mm"
+            )
+        if np.array_equal(a, b):
+            raise SampleError(f"sample {name!r}: profile {k + 1} starts and ends at {a.tolist()} mm")
+    return tuple((tuple(map(float, a)), tuple(map(float, b))) for a, b in arr)
+
+
 class Sample:
     """An analytic sample mounted on a holder (frozen).
 
@@ -125,13 +145,17 @@ class Sample:
         absorber_materials: materials treated as absorbers (must be materials of the sample's
             parts); the holder's spheres are never absorbers, whatever their material.
         holder: the holder the sample is mounted on; default the standard holder.
+        profiles: line profiles for the sharpness figure (``ctgym.metrics``), each a pair of
+            distinct points ``((x, y, z), (x, y, z))`` mm in the sample frame, every coordinate
+            within ``MAX_RADIUS_MM``; default none.
 
     Raises:
         SampleError: unknown material, a part with the holder role, an absorber material the
-            sample does not contain, or anything outside ``MAX_RADIUS_MM`` of the origin.
+            sample does not contain, anything outside ``MAX_RADIUS_MM`` of the origin, or a
+            malformed profile.
     """
 
-    __slots__ = ("_key", "_label_of", "absorber_materials", "holder", "materials", "name", "parts")
+    __slots__ = ("_key", "_label_of", "absorber_materials", "holder", "materials", "name", "parts", "profiles")
 
     def __init__(
         self,
@@ -140,6 +164,7 @@ class Sample:
         *,
         absorber_materials: Iterable[str] = (),
         holder: Holder | None = None,
+        profiles: Iterable = (),
     ):
         from ctgym.samples.holder import standard_holder
 
@@ -172,6 +197,7 @@ class Sample:
         sset(self, "parts", parts)
         sset(self, "holder", holder)
         sset(self, "absorber_materials", absorbers)
+        sset(self, "profiles", _profiles(name, profiles))
         sset(self, "materials", tuple(materials))
         sset(self, "_label_of", {m: i for i, m in enumerate(materials)})
         h = hashlib.sha256()
