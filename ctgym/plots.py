@@ -188,16 +188,6 @@ def sweep_figure(grid: dict, rows, cols, path: Path, title: str = "") -> None:
     _save(fig, path)
 
 
-def _profile_ends(profile) -> tuple[np.ndarray, np.ndarray]:
-    """``(start, end)`` ``(x, y, z)`` mm of a line profile (an object with ``start_mm``/``end_mm``
-    or ``start``/``end``, or a pair of points)."""
-    for a, b in (("start_mm", "end_mm"), ("start", "end")):
-        if hasattr(profile, a) and hasattr(profile, b):
-            return np.asarray(getattr(profile, a), float), np.asarray(getattr(profile, b), float)
-    start, end = profile
-    return np.asarray(start, float), np.asarray(end, float)
-
-
 def _sample_line(vol: np.ndarray, vol_geom, start: np.ndarray, end: np.ndarray, n: int = 200):
     """``(s mm, values)`` of ``vol`` sampled trilinearly along ``start -> end`` (``(x, y, z)`` mm)."""
     from scipy import ndimage
@@ -211,10 +201,10 @@ def _sample_line(vol: np.ndarray, vol_geom, start: np.ndarray, end: np.ndarray, 
 
 
 def profiles_figure(volumes, sample, vol_geom, path: Path) -> None:
-    """Per ``(name, volume)`` a row: the slice holding the sample's line profiles (the plane
+    """Per ``(name, volume)`` a row: the slice holding ``sample.profiles`` (the plane
     their end points share: YZ, ZX or XY, through their mean), the profiles drawn on it, and
     the profiles' values plotted beside. Without profiles the central YZ slice alone."""
-    profiles = [_profile_ends(p) for p in (getattr(sample, "profiles", None) or ())]
+    profiles = [(np.asarray(a, float), np.asarray(b, float)) for a, b in sample.profiles]  # (x, y, z) mm
     pts = np.array([p for pair in profiles for p in pair]).reshape(-1, 3)  # (2k, 3) x, y, z
     axis = int(np.argmin(pts.std(0))) if len(pts) else 0  # the coordinate the profiles share
     level = float(pts[:, axis].mean()) if len(pts) else 0.0
