@@ -135,8 +135,7 @@ def _trajectory_map(trajectory: dict) -> np.ndarray:
 def _draw_trajectory(ax, trajectory: dict, title: str) -> None:
     from matplotlib.colors import ListedColormap
 
-    cmap = ListedColormap(_TRAJECTORY_COLOURS)
-    cmap.set_bad("none")
+    cmap = ListedColormap(_TRAJECTORY_COLOURS).with_extremes(bad="none")
     img = mollweide_image(_trajectory_map(trajectory))
     ax.imshow(img, origin="lower", cmap=cmap, vmin=-0.5, vmax=4.5, interpolation="nearest")
     ax.set_title(f"{title}\n{len(trajectory['scout'])} scout + {len(trajectory['loop'])} loop images", fontsize=8)

@@ -101,6 +101,7 @@ def write_report(out_dir: Path, records: list[dict], tasks, manifest: dict, metr
     from ctgym.samples import get_sample
 
     out_dir = Path(out_dir)
+    metrics = sorted(metrics, key=lambda m: not m.startswith("gradient_profile"))  # the paper's rows first
     figures = out_dir / "figures"
     figures.mkdir(parents=True, exist_ok=True)
     policies, samples = manifest["policies"], manifest["samples"]

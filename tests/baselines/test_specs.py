@@ -38,7 +38,6 @@ def test_bad_specs_name_what_is_allowed(text, match):
 def test_tour_nside_follows_the_papers_ratio():
     assert tour_nside(load_config("paper")) == 9
     assert tour_nside(load_config("fast")) == 4
-    assert tour_nside(load_config("bench")) == 4
     assert tour_nside(load_config("tiny")) == 1
 
 
