@@ -118,7 +118,7 @@ def episode_frame(session, robot_view: np.ndarray | None = None) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------- benchmark figures
-_TRAJECTORY_COLOURS = ("0.75", "white", "tab:blue", "tab:red", "0.35")
+_TRAJECTORY_COLOURS = ("0.7", "0.93", "tab:blue", "tab:red", "0.3")
 """Pixel classes of a trajectory map: known unreachable, untouched, scout image, loop image, failed."""
 
 
@@ -243,4 +243,5 @@ def profiles_figure(volumes, sample, vol_geom, path: Path) -> None:
             ax_plot.legend(fontsize=7)
         else:
             ax_plot.set_title("the sample defines no line profiles", fontsize=8)
+    fig.tight_layout()
     _save(fig, path)

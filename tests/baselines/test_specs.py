@@ -69,3 +69,16 @@ def test_same_seed_same_draws():
     cfg = load_config("tiny")
     a, b = (build_policy("random", config=cfg, seed=3).rng.random(4) for _ in range(2))
     assert (a == b).all()
+
+
+def test_agent_spec_plays_its_mode_and_records_its_file(tmp_path):
+    agent = tmp_path / "agent.zip"
+    agent.write_bytes(b"")
+    spec = parse_policy(f"ppo:{agent}")
+    assert spec.name == "ppo" and spec.deterministic and spec.text == f"ppo:{agent}"
+    described = describe_policy(object(), spec)
+    assert described == {
+        "name": f"ppo:{agent}",
+        "class": "object",
+        "params": {"path": str(agent), "deterministic": True},
+    }

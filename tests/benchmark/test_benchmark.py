@@ -156,3 +156,22 @@ def test_ray_executor_matches_local(local_run, tmp_path):
         }
     # resumed the same way: a rerun on Ray runs nothing
     assert main(["benchmark", *ARGS, "--executor", "ray", "--workers", "2", "--out", str(out)]) == 0
+
+
+def test_sweep_runs_the_grid_on_sample_1(tmp_path):
+    out = tmp_path / "sweep"
+    args = ["benchmark", "--config", "tiny", "--sweep", "r=20,40", "s=5,20", "--budget", "11", "--workers", "1"]
+    assert main([*args, "--quiet", "--out", str(out)]) == 0
+    rows = _rows(out / "results.csv")
+    assert [r["policy"] for r in rows] == [f"inverse-power:r={r}:s={s}" for r in (20, 40) for s in (5, 20)]
+    assert {r["sample"] for r in rows} == {"paper-1"}
+    assert [(json.loads(r["policy_params"])["r_deg"], json.loads(r["policy_params"])["s"]) for r in rows] == [
+        (20.0, 5.0),
+        (20.0, 20.0),
+        (40.0, 5.0),
+        (40.0, 20.0),
+    ]
+    report = (out / "report.md").read_text()
+    assert "## Hyperparameter sweep on paper-1" in report and "![sweep](figures/sweep.png)" in report
+    assert len([line for line in report.splitlines() if line.startswith(("| 20 |", "| 40 |"))]) == 4
+    assert (out / "figures" / "sweep.png").stat().st_size > 0
