@@ -59,7 +59,7 @@ def test_run_writes_every_output_and_refuses_to_overwrite(tmp_path, capsys):
     assert n == np.load(out / "geometry.npy").shape[0] and np.load(out / "geometry.npy").shape[1] == 12
     assert len((out / "joints.csv").read_text().strip().splitlines()) == n + 1
     assert np.load(out / "recon.npy").shape == (16, 16, 16)
-    assert np.isfinite(report["quality"]["rmse_sample"])
+    assert np.isfinite(report["quality"]["rmse"])
     import healpy as hp
 
     assert hp.read_map(str(out / "scores.fits")).size == 48
@@ -83,3 +83,25 @@ def test_reachability_writes_fits_and_png(tmp_path, monkeypatch, capsys):
     reachable = hp.read_map(str(fits[0]), field=0)
     assert reachable.size == 12
     assert summary["reachable_fraction"] == pytest.approx(float(np.mean(reachable > 0.5)))
+
+
+_PLAYED = {
+    "inverse-power": ("InversePowerSampler", {"r_deg": 30.0, "s": 20.0}),  # tiny's sphere section
+    "whole-sphere": ("WholeSphere", {"nside": 1, "budget": 11}),  # tiny's tour, thinned to the budget
+    "random": ("RandomPoses", {}),
+    "circular": ("Circular", {"n_views": None, "tilt_deg": 0.0, "budget": 11}),
+    "greedy": ("GreedyMinScore", {"random_ties": True}),
+}
+
+
+def test_every_registered_policy_runs_and_is_recorded_as_played(tmp_path):
+    from ctgym.baselines import POLICIES
+
+    assert set(_PLAYED) == set(POLICIES)
+    for name, (cls, params) in _PLAYED.items():
+        out = tmp_path / name
+        args = ["run", "--config", "tiny", "--policy", name, "--budget", "11", "--out", str(out), "--quiet"]
+        assert main(args) == 0, name
+        report = json.loads((out / "report.json").read_text())
+        assert report["policy"] == {"name": name, "class": cls, "params": {**params, "deterministic": False}}
+        assert report["totals"]["acquired"] == 11
