@@ -32,7 +32,7 @@ from ctgym.ct.physics import Measurement, bin_measurement, ground_truth_volume, 
 from ctgym.ct.reconstruct import IncrementalCG, reconstruct
 from ctgym.ct.score import l0_scores
 from ctgym.ct.segment import segment, segmentation_regions
-from ctgym.errors import CalibrationError
+from ctgym.errors import CalibrationError, CtGymError
 from ctgym.geometry import ConeBeamGeometry, VolumeGeometry
 from ctgym.metrics import reconstruction_quality
 from ctgym.robot import RobotCell
@@ -76,7 +76,7 @@ class FinalEvaluation(NamedTuple):
     """The final reconstruction of an episode and its figures against the ground truth."""
 
     volume: torch.Tensor  # (nz, ny, nx) 1/mm, on the final grid
-    metrics: dict  # name -> float, see ctgym.metrics
+    metrics: dict  # name -> float | None, and "missing": {name: reason}; see ctgym.metrics
 
 
 class StepResult(NamedTuple):
@@ -336,10 +336,16 @@ class AcquisitionSession:
         return self._truth_loop
 
     def loop_quality(self) -> float:
-        """1 - RMSE / RMS(truth) of the loop reconstruction over the sample region (1 = perfect)."""
+        """The headline ``quality`` of ``ctgym.metrics`` for the loop reconstruction on the loop grid.
+
+        ``1 - RMSE / RMS(truth)`` over the non-absorber sample region (1 = perfect); 0 before
+        the first image. Raises ``CtGymError`` where it cannot be computed (its reason).
+        """
         if self.volume is None:
             return 0.0
         q = reconstruction_quality(self.volume, self._truth(), self.sample, self.loop_vol)
+        if q["quality"] is None:
+            raise CtGymError(f"loop quality of sample {self.sample.name!r}: {q['missing']['quality']}")
         return float(q["quality"])
 
     def final_reconstruction(self, iterations: int | None = None) -> torch.Tensor:
@@ -357,7 +363,11 @@ class AcquisitionSession:
         )
 
     def evaluate_final(self, *, with_ssim: bool = True) -> FinalEvaluation:
-        """The final reconstruction of the pool and its quality figures on the final grid."""
+        """The final reconstruction of the pool and its quality figures on the final grid.
+
+        ``metrics`` holds every name of ``ctgym.metrics.METRIC_NAMES`` (the SSIMs only with
+        ``with_ssim``), each a float or ``None``, and ``"missing"``: ``{name: reason}``.
+        """
         volume = self.final_reconstruction()
         truth = ground_truth_volume(self.sample, self.final_vol, self.config.physics)
         metrics = reconstruction_quality(volume, truth, self.sample, self.final_vol, with_ssim=with_ssim)

@@ -62,11 +62,12 @@ class RoboticCTEnv(gym.Env):
     ## Rewards (``reward=``), terms in ``info["reward_terms"]``
     | name | per step | notes |
     | --- | --- | --- |
-    | ``"quality"`` (default) | ``q_t - q_{t-1}`` with ``q = 1 - RMSE/RMS(truth)`` of the loop reconstruction over the sample region, ``q_{-1} = 0`` | sums to the quality after the last step; scout included in the first step |
-    | ``"absorption"`` | ``-score / detector pixels`` of the new pose | the paper's objective |
-    | ``"final"`` | 0, then the final reconstruction's quality at episode end | sparse |
-    Every reward subtracts ``motion_cost_per_s`` times the seconds of robot motion of the step.
-    A failed pose (unreachable, hardware or calibration failure) earns no quality term.
+    | ``"quality"`` (default) | ``q_t - q_{t-1}``, ``q`` the headline ``quality`` of ``ctgym.metrics`` (``1 - RMSE / RMS(truth)`` over the non-absorber sample region, the figure the benchmark ranks by) of the loop reconstruction, computed on the loop grid; ``q_{-1} = 0`` | sums to the loop quality after the last step; scout included in the first step |
+    | ``"absorption"`` | ``-score / loop-image pixels`` of the new pose (its L0 absorption score) | the paper's objective; never positive |
+    | ``"final"`` | 0, then at episode end the same ``quality`` of the final reconstruction on the final grid | sparse |
+    Every reward adds the term ``"motion"``: ``-motion_cost_per_s`` times the seconds of robot
+    motion of the step. A failed pose (unreachable, hardware or calibration failure) earns no
+    quality or absorption term. The reward is the sum of ``info["reward_terms"]``.
 
     ## Episode end
     Terminated when the image pool reaches ``budget`` (scout included; the paper acquired
@@ -209,8 +210,11 @@ class RoboticCTEnv(gym.Env):
 
     # ------------------------------------------------------------------ helpers
     def final_quality(self) -> float:
-        """Quality of the full reconstruction of the pool on the final grid (30 CG iterations)."""
-        return float(self.session.evaluate_final(with_ssim=False).metrics["quality"])
+        """The headline ``quality`` of the full reconstruction of the pool on the final grid."""
+        metrics = self.session.evaluate_final(with_ssim=False).metrics
+        if metrics["quality"] is None:
+            raise CtGymError(f"final quality of sample {self.session.sample.name!r}: {metrics['missing']['quality']}")
+        return float(metrics["quality"])
 
     def _obs(self) -> dict[str, np.ndarray]:
         return build_observation(self.session, self.config.acquisition.budget, self.config.env.coarse_recon_obs)
