@@ -6,6 +6,11 @@ import numpy as np
 import pytest
 
 from ctgym.cli import main
+from ctgym.metrics import METRIC_NAMES
+
+
+def _no_constant(name):
+    raise ValueError(f"report.json holds {name}, which strict JSON parsers reject")
 
 
 def test_help_lists_subcommands(capsys):
@@ -54,12 +59,16 @@ def test_run_writes_every_output_and_refuses_to_overwrite(tmp_path, capsys):
         "joints.csv",
         "scores.fits",
     } <= names
-    report = json.loads((out / "report.json").read_text())
+    report = json.loads((out / "report.json").read_text(), parse_constant=_no_constant)  # strict JSON
     n = report["totals"]["acquired"]
     assert n == np.load(out / "geometry.npy").shape[0] and np.load(out / "geometry.npy").shape[1] == 12
     assert len((out / "joints.csv").read_text().strip().splitlines()) == n + 1
     assert np.load(out / "recon.npy").shape == (16, 16, 16)
     assert np.isfinite(report["quality"]["rmse"])
+    for name in METRIC_NAMES:  # a figure or null with its reason
+        value = report["quality"][name]
+        assert (value is None) == (name in report["quality"]["missing"]), name
+        assert value is None or np.isfinite(value)
     import healpy as hp
 
     assert hp.read_map(str(out / "scores.fits")).size == 48

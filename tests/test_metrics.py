@@ -198,3 +198,18 @@ def test_a_sample_without_profiles_reports_why():
     truth = ground_truth_volume(bare, GRID, FAST.physics).numpy()
     q = reconstruction_quality(truth, truth, bare, GRID)
     assert q["gradient_profile_1"] is None and "0 line profile" in q["missing"]["gradient_profile_1"]
+
+
+def test_every_figure_is_finite_on_a_real_tiny_episode():
+    from ctgym.envs.robotic_ct_v0 import RoboticCTEnv
+
+    # tiny's loop and scout, with a 32^3 final grid (3.1 mm voxels): fine enough for every mask.
+    env = RoboticCTEnv(config="tiny", sample="paper-1", overrides={"recon.final_shape": 32})
+    env.reset(seed=1)
+    for _ in range(4):
+        env.step(int(np.flatnonzero(env.action_masks())[0]))
+    metrics = env.session.evaluate_final(with_ssim=True).metrics
+    assert metrics["missing"] == {}
+    for name in METRIC_NAMES:
+        assert math.isfinite(metrics[name]), name
+    assert 0 < metrics["quality"] < 1 and 0 < metrics["ssim"] < 1 and metrics["streak"] > 0
