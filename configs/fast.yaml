@@ -10,6 +10,9 @@ scanner:
   pixel_mm: 1.6875
   binning: 4          # 64 x 64 images of 6.75 mm pixels; field of view about 108 mm
 recon:
+  # Tikhonov weight (relative to the mean row sum of A^T W A), tuned once on procedural
+  # samples, never on paper-1 / paper-2 (rule: ctgym/ct/reconstruct.py; scripts/bench_recon_floor.py).
+  tikhonov: 1.0e-3
   extent_mm: 100.0
   loop_shape: 32
   # The loop grid's voxels are 3.1 mm: its images are binned once more to 32 x 32 rays of 3.4 mm

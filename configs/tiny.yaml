@@ -10,6 +10,9 @@ scanner:
   pixel_mm: 3.375
   binning: 4
 recon:
+  # Tikhonov weight: the fast scale's tuned value (not tuned at this scale; the rule is in
+  # ctgym/ct/reconstruct.py, the study in scripts/bench_recon_floor.py).
+  tikhonov: 1.0e-3
   extent_mm: 100.0
   loop_shape: 16
   loop_binning: 1

@@ -13,6 +13,13 @@ statistical weights per detector pixel (e.g. the counts), and ``s`` the *mean ro
 of a volume of ones. It is a lower bound of the largest eigenvalue of ``A^T W A`` and of the
 same order, so ``tikhonov`` is dimensionless and independent of grid, units and number of views.
 
+**Choosing the weight.** Each configuration fixes one weight, ``recon.tikhonov`` in its YAML,
+tuned once on procedural samples and never on the paper's samples, which are test samples: of
+the weights 1e-2, 1e-3 and 1e-4, the one whose final-grid reconstructions from the config's
+budget of random views, simulated with the config's physics and noise, score the best headline
+``quality`` of ``ctgym.metrics`` (``scripts/bench_recon_floor.py``). The loop's warm-started
+updates use the same weight.
+
 SIRT (``method="sirt"``) is the classic simultaneous iteration
 ``x <- x + omega C A^T R (b - A x)`` with ``R = W / A 1`` per ray and ``C = 1 / A^T W`` per
 voxel (the plain row and column sums for ``W = 1``), optionally projected onto ``x >= 0``. The
