@@ -3,7 +3,12 @@
 ``load_config("fast")`` reads the built-in ``configs/fast.yaml``; any other string is a path.
 Overrides are given as nested dicts or dotted keys: ``load_config("fast", {"sphere.s": 10})``.
 An unknown key, a wrong type or an out-of-range value raises ``ConfigError`` naming the key,
-the value and what is allowed. Angles are in degrees at this surface (``*_deg``) only.
+the value and what is allowed. Every float is finite (no ``.inf`` or ``.nan``). Angles are in
+degrees at this surface (``*_deg``) only.
+
+``device`` is checked for its form when loaded and against what this machine's torch offers by
+:func:`torch_device`, which the environment and the acquisition session call before they
+allocate anything (so the paper config can be read on a machine without CUDA).
 """
 
 from __future__ import annotations
@@ -17,7 +22,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from ctgym.errors import ConfigError
 from ctgym.geometry import ScannerSetup, VolumeGeometry
@@ -36,22 +41,23 @@ __all__ = [
     "config_dir",
     "config_hash",
     "load_config",
+    "torch_device",
 ]
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=False, validate_default=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=False, validate_default=True, allow_inf_nan=False)
 
 
 class ScannerConfig(_Section):
     """Source, detector and binning. Default distances give magnification 4 and a field of
     view of about 108 mm, which holds either paper sample on its holder with margin."""
 
-    sod_mm: float = Field(300.0, gt=0, description="source to isocentre distance, mm")
-    sdd_mm: float = Field(1200.0, gt=0, description="source to detector distance, mm")
+    sod_mm: float = Field(300.0, gt=0, le=1e5, description="source to isocentre distance, mm")
+    sdd_mm: float = Field(1200.0, gt=0, le=1e5, description="source to detector distance, mm")
     det_rows: int = Field(2880, ge=4, description="unbinned detector rows")
     det_cols: int = Field(2880, ge=4, description="unbinned detector columns")
-    pixel_mm: float = Field(0.15, gt=0, description="unbinned pixel pitch, mm")
+    pixel_mm: float = Field(0.15, gt=0, le=100, description="unbinned pixel pitch, mm")
     binning: int = Field(4, ge=1, description="binning of the acquired images")
 
     @model_validator(mode="after")
@@ -71,14 +77,14 @@ class ScannerConfig(_Section):
 class ReconConfig(_Section):
     """Reconstruction grids and solver. Both grids are cubes spanning ``extent_mm``."""
 
-    extent_mm: float = Field(100.0, gt=0, description="edge of the reconstructed cube, mm")
+    extent_mm: float = Field(100.0, gt=0, le=1e4, description="edge of the reconstructed cube, mm")
     loop_shape: int = Field(288, ge=8, le=2048, description="voxels per edge of the loop reconstruction")
     loop_binning: int = Field(2, ge=1, description="extra binning of images used in the loop")
     loop_iterations: int = Field(5, ge=1, le=500, description="CG iterations per loop update (warm start)")
     final_shape: int = Field(720, ge=8, le=4096, description="voxels per edge of the final reconstruction")
     iterations: int = Field(30, ge=1, le=1000, description="CG iterations of a full reconstruction")
     method: Literal["cg", "sirt"] = "cg"
-    tikhonov: float = Field(1e-2, ge=0, description="Tikhonov weight, relative to the mean row sum of A^T A")
+    tikhonov: float = Field(1e-2, ge=0, le=1e6, description="Tikhonov weight, relative to the mean row sum of A^T A")
     weighted: bool = Field(True, description="statistical weights from the counts")
 
     def loop_geometry(self) -> VolumeGeometry:
@@ -93,17 +99,25 @@ class PhysicsConfig(_Section):
 
     polychromatic: bool = Field(True, description="tungsten spectrum and beam hardening; else monochromatic")
     kvp: float = Field(90.0, ge=20, le=450, description="tube voltage, kV")
-    filter_al_mm: float = Field(1.0, ge=0, description="aluminium pre-filter, mm")
+    filter_al_mm: float = Field(1.0, ge=0, le=100, description="aluminium pre-filter, mm")
     energy_bin_kev: float = Field(2.0, gt=0, le=20, description="spectrum sampling step, keV")
     noise: bool = Field(True, description="Poisson photon noise and electronic noise")
-    photons_per_pixel: float = Field(2e4, gt=0, description="unattenuated photons per binned pixel")
-    electronic_noise: float = Field(2.0, ge=0, description="electronic noise std, photons")
+    photons_per_pixel: float = Field(2e4, ge=1e-3, le=1e12, description="unattenuated photons per binned pixel")
+    electronic_noise: float = Field(2.0, ge=0, le=1e6, description="electronic noise std, photons")
+    noise_seed: int = Field(
+        0,
+        ge=0,
+        lt=2**63,
+        description="noise realisation: an image's photon noise and pose error are a function of the sample, the "
+        "pose and this seed (0: the recorded realisation); the env's reset(options={'noise_seed': n}) overrides it",
+    )
     supersample: int = Field(2, ge=1, le=4, description="simulation grid = final grid refined by this factor")
-    mono_energy_kev: float = Field(45.0, gt=0, description="energy of the monochromatic mode, keV")
-    window_be_mm: float = Field(0.5, ge=0, description="beryllium exit window of the tube, mm")
+    mono_energy_kev: float = Field(45.0, ge=5, le=450, description="energy of the monochromatic mode, keV")
+    window_be_mm: float = Field(0.5, ge=0, le=100, description="beryllium exit window of the tube, mm")
     antialias_mm: float = Field(
         0.25,
         ge=0,
+        le=100,
         description="sub-sample spacing for material fractions of the simulation grid, mm; 0: voxel centres only",
     )
 
@@ -117,16 +131,24 @@ class RobotConfig(_Section):
     flange_to_sample_mm: float = Field(
         253.4,
         gt=0,
+        le=2000,
         description="flange to sample origin along the flange z axis (hand 103.4 mm + the holder's "
         "150 mm stem below the sample origin, ctgym.samples.GRIP_Z_MM)",
     )
     n_rolls: int = Field(8, ge=1, le=72, description="rolls about the beam tried per direction")
     n_seeds: int = Field(3, ge=1, le=32, description="IK seeds per roll")
-    pose_error_deg: float = Field(0.1, ge=0, description="std of the real pose's rotation error, deg")
-    pose_error_mm: float = Field(0.2, ge=0, description="std of the real pose's translation error, mm")
+    pose_error_deg: float = Field(0.1, ge=0, le=180, description="std of the real pose's rotation error, deg")
+    pose_error_mm: float = Field(0.2, ge=0, le=1000, description="std of the real pose's translation error, mm")
     hardware_failure_prob: float = Field(0.0, ge=0, le=1, description="probability a move fails")
-    exposure_s: float = Field(1.0, ge=0, description="exposure time per image, s")
+    exposure_s: float = Field(1.0, ge=0, le=3600, description="exposure time per image, s")
     limits: Literal["hardware", "moveit"] = Field("moveit", description="Panda acceleration/jerk limits used")
+
+    @field_validator("isocentre_m")
+    @classmethod
+    def _isocentre_within_reach(cls, value):
+        if any(abs(v) > 2.0 for v in value):
+            raise ValueError("each coordinate must be within 2 m of the robot base (the Panda reaches about 0.86 m)")
+        return value
 
 
 class CalibrationConfig(_Section):
@@ -169,7 +191,7 @@ class SphereConfig(_Section):
     scout_nside: int = Field(3, ge=1, le=64)
     loop_nside: int = Field(19, ge=1, le=256)
     r_deg: float = Field(5.0, ge=0, le=90, description="disc update radius, deg")
-    s: float = Field(20.0, ge=1, description="inverse-power penalty exponent")
+    s: float = Field(20.0, ge=1, le=1000, description="inverse-power penalty exponent")
     unreachable: Literal["zero", "positive"] = Field(
         "zero", description="dense pixels under an unreachable coarse pixel: weight 0 (paper) or a positive score"
     )
@@ -191,9 +213,9 @@ class AcquisitionConfig(_Section):
 
 class EnvConfig(_Section):
     reward: Literal["quality", "absorption", "final"] = "quality"
-    motion_cost_per_s: float = Field(0.0, ge=0, description="reward cost per second of robot motion")
+    motion_cost_per_s: float = Field(0.0, ge=0, le=1e6, description="reward cost per second of robot motion")
     invalid_action: Literal["penalty", "raise"] = "penalty"
-    invalid_penalty: float = Field(1.0, ge=0)
+    invalid_penalty: float = Field(1.0, ge=0, le=1e6)
     max_invalid_in_row: int = Field(10, ge=1)
     max_episode_steps: int = Field(1000, ge=1)
     coarse_recon_obs: bool = Field(False, description="add a coarse reconstruction summary to the observation")
@@ -204,6 +226,13 @@ class Config(_Section):
 
     name: str = "custom"
     device: str = Field("cpu", description="torch device of the CT core: 'cpu', 'cuda', 'cuda:N'")
+
+    @field_validator("device")
+    @classmethod
+    def _device_form(cls, value: str) -> str:
+        _parse_device(value)
+        return value
+
     scanner: ScannerConfig = ScannerConfig()
     recon: ReconConfig = ReconConfig()
     physics: PhysicsConfig = PhysicsConfig()
@@ -215,6 +244,52 @@ class Config(_Section):
 
     def with_overrides(self, overrides: Mapping[str, Any]) -> Config:
         return _validate(_merge(self.model_dump(), _nest(overrides)), source="overrides")
+
+
+_DEVICE_KINDS = ("cpu", "cuda", "mps")
+_PAPER_ON_CPU = (
+    "to run the paper scale on the CPU, set device: cpu and coarsen the simulation grid "
+    "(recon.final_shape: 90, physics.supersample: 1) in a copy of the YAML or as overrides"
+)
+
+
+def _parse_device(value: str):
+    import torch
+
+    try:
+        dev = torch.device(value)
+    except (RuntimeError, TypeError, ValueError):
+        raise ValueError(f"not a torch device; allowed: {', '.join(_DEVICE_KINDS)} or 'cuda:N'") from None
+    if dev.type not in _DEVICE_KINDS:
+        raise ValueError(f"device type {dev.type!r} is not supported; allowed: {', '.join(_DEVICE_KINDS)} or 'cuda:N'")
+    return dev
+
+
+def torch_device(config: Config):
+    """``config.device`` as a ``torch.device``, checked against what torch offers on this machine.
+
+    Raises:
+        ConfigError: naming the device and how to run without it.
+    """
+    import torch
+
+    dev = _parse_device(config.device)
+    if dev.type == "cuda":
+        if not torch.backends.cuda.is_built():
+            raise ConfigError(
+                f"device = {config.device!r}: this torch ({torch.__version__}) is not a CUDA build; "
+                f"install a CUDA build of torch, or {_PAPER_ON_CPU}"
+            )
+        n = torch.cuda.device_count()
+        if n == 0:
+            raise ConfigError(f"device = {config.device!r}: torch finds no CUDA GPU on this machine; {_PAPER_ON_CPU}")
+        if dev.index is not None and dev.index >= n:
+            raise ConfigError(
+                f"device = {config.device!r}: this machine has {n} CUDA device(s), cuda:0 to cuda:{n - 1}"
+            )
+    elif dev.type == "mps" and not torch.backends.mps.is_available():
+        raise ConfigError(f"device = {config.device!r}: torch offers no MPS device on this machine; use device=cpu")
+    return dev
 
 
 def _nest(overrides: Mapping[str, Any]) -> dict:
@@ -297,22 +372,41 @@ def load_config(config: str | Path | Config | None = "fast", overrides: Mapping[
         text_path = str(config)
         names = builtin_config_names()
         if text_path in names:
-            text = (config_dir() / f"{text_path}.yaml").read_text()
-            source = f"config {text_path!r}"
+            path, source = config_dir() / f"{text_path}.yaml", f"config {text_path!r}"
         else:
-            path = Path(text_path)
+            path, source = Path(text_path), text_path
             if not path.is_file():
                 raise ConfigError(f"config {text_path!r} is neither a built-in ({', '.join(names)}) nor a file")
-            text = path.read_text()
-            source = str(path)
-        try:
-            data = yaml.safe_load(text) or {}
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{source}: not valid YAML ({exc})") from None
-        cfg = _validate(data, source)
+        data = _read_yaml(path, source)
+        # overrides are merged before validation, so they can repair a value this machine refuses
+        return _validate(_merge(data, _nest(overrides or {})), source if not overrides else f"{source} + overrides")
     if overrides:
         cfg = cfg.with_overrides(overrides)
     return cfg
+
+
+def _read_yaml(path: Path, source: str) -> dict:
+    """The mapping a YAML config file holds; ``ConfigError`` for unreadable, non-UTF-8, empty or invalid files."""
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{source}: cannot read the file ({exc.strerror or exc})") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            f"{source}: not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset {exc.start})"
+        ) from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{source}: not valid YAML ({exc})") from None
+    if data is None:
+        raise ConfigError(
+            f"{source}: the file is empty; a config names at least one section (or 'name'); "
+            "start from a built-in, e.g. configs/fast.yaml"
+        )
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{source}: the configuration must be a mapping of sections, got {type(data).__name__}")
+    return dict(data)
 
 
 def config_hash(*parts: Any) -> str:

@@ -12,6 +12,7 @@ __all__ = [
     "ConfigError",
     "CtGymError",
     "GeometryError",
+    "NonFiniteError",
     "RobotError",
     "SampleError",
 ]
@@ -39,3 +40,7 @@ class CalibrationError(CtGymError):
 
 class RobotError(CtGymError):
     """The robot model or a motion request is malformed."""
+
+
+class NonFiniteError(CtGymError, FloatingPointError):
+    """A value the environment would return (reward, observation, info) is NaN or infinite."""
