@@ -36,7 +36,7 @@ from ctgym.errors import SampleError
 from ctgym.samples.holder import Holder, standard_holder
 from ctgym.samples.materials import REFERENCE_ENERGY_KEV, get_material, mu_per_mm
 from ctgym.samples.sample import MAX_RADIUS_MM, Part, Sample
-from ctgym.samples.shapes import MeshShape, Shape, VoxelShape
+from ctgym.samples.shapes import MeshShape, Shape, VoxelShape, label_extent
 
 __all__ = [
     "IMPORT_SUFFIXES",
@@ -78,10 +78,20 @@ def _voxel_size(value, source: str) -> tuple[float, float, float]:
     return (float(arr[0]), float(arr[1]), float(arr[2]))
 
 
+def _names(value, source: str, key: str) -> tuple[str, ...]:
+    """A list of material names from a file: a list (or 1-D array) of strings, nothing else."""
+    if isinstance(value, np.ndarray) and value.ndim <= 1:
+        value = value.reshape(-1).tolist()
+    if isinstance(value, str) or not isinstance(value, (list, tuple)) or not all(isinstance(m, str) for m in value):
+        hint = f' (one name is still a list: ["{value}"])' if isinstance(value, str) else ""
+        raise SampleError(f"{source}: {key} must be a list of material names, got {value!r}{hint}")
+    return tuple(value)
+
+
 def _materials(value, source: str) -> tuple[str, ...]:
     if value is None:
         raise SampleError(f"{source}: missing materials (names, index = label, materials[0] = 'air')")
-    names = tuple(str(m) for m in np.asarray(value).reshape(-1))
+    names = _names(value, source, "materials")
     if not names or names[0] != "air":
         raise SampleError(f"{source}: materials[0] must be 'air' (label 0), got {names!r}")
     for m in names:
@@ -131,7 +141,11 @@ def mount_shapes(
             f"isocentre; allowed at most {MAX_RADIUS_MM} mm (samples are never scaled)"
         )
     materials = [m for _, m in placed]
-    absorbers = default_absorbers(materials) if absorber_materials is None else tuple(absorber_materials)
+    absorbers = (
+        default_absorbers(materials)
+        if absorber_materials is None
+        else _names(absorber_materials, source or name, "absorber_materials")
+    )
     for a in absorbers:
         if a not in materials:
             raise SampleError(
@@ -159,23 +173,22 @@ def sample_from_labels(
         raise SampleError(f"{src}: labels must be integers, got dtype {lab.dtype} ({_VOLUME_HELP})")
     vs = _voxel_size(voxel_size, src)
     names = _materials(materials, src)
+    if lab.dtype == bool:
+        lab = lab.view(np.uint8)
     if lab.size and lab.min() < 0:
         raise SampleError(f"{src}: labels must be >= 0, got {int(lab.min())}")
-    present = np.unique(lab)
-    missing = [int(k) for k in present if k >= len(names)]
-    if missing:
+    if lab.size and int(lab.max()) >= len(names):
         raise SampleError(
-            f"{src}: label {missing[0]} has no material; materials has {len(names)} entries "
+            f"{src}: label {int(lab.max())} has no material; materials has {len(names)} entries "
             f"({', '.join(f'{i}={m}' for i, m in enumerate(names))})"
         )
-    used = [int(k) for k in present if k != 0]
-    if not used:
+    # crop to the non-air content (the scans of label_extent and _present hold one slab at a time)
+    lo, hi, count = label_extent(lab) if lab.size else (None, None, 0)
+    if not count:
         raise SampleError(f"{src}: the volume holds only air (label 0)")
-    # crop to the non-air content
-    nz = np.nonzero(lab != 0)
-    k0, j0, i0 = (int(a.min()) for a in nz)
-    k1, j1, i1 = (int(a.max()) + 1 for a in nz)
+    (k0, j0, i0), (k1, j1, i1) = lo, hi + 1
     crop = np.ascontiguousarray(lab[k0:k1, j0:j1, i0:i1]).astype(np.uint8 if len(names) <= 256 else np.uint16)
+    used = [k for k in _present(crop, len(names)) if k != 0]
     crop.setflags(write=False)
     dz, dy, dx = vs
     shapes = [
@@ -183,6 +196,15 @@ def sample_from_labels(
         for k in used
     ]
     return mount_shapes(name, shapes, absorber_materials=absorber_materials, holder=holder, source=src)
+
+
+def _present(labels: np.ndarray, n: int) -> list[int]:
+    """The label values in ``[0, n)`` that occur in ``labels``, counted one ``z`` slab at a time."""
+    seen = np.zeros(n, bool)
+    step = max(1, (1 << 22) // max(1, labels[0].size))
+    for k in range(0, labels.shape[0], step):
+        seen |= np.bincount(labels[k : k + step].reshape(-1), minlength=n)[:n] > 0
+    return [int(k) for k in np.flatnonzero(seen)]
 
 
 def sample_from_mesh(
@@ -218,7 +240,11 @@ def _sidecar(path: Path, required: bool) -> dict:
             )
         return {}
     try:
-        data = json.loads(side.read_text())
+        data = json.loads(side.read_bytes().decode("utf-8"))
+    except OSError as exc:
+        raise SampleError(f"{side}: cannot read the sidecar ({exc.strerror or exc})") from None
+    except UnicodeDecodeError as exc:
+        raise SampleError(f"{side}: not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset {exc.start})") from None
     except json.JSONDecodeError as exc:
         raise SampleError(f"{side}: not valid JSON ({exc})") from None
     if not isinstance(data, dict):
@@ -227,7 +253,44 @@ def _sidecar(path: Path, required: bool) -> dict:
     unknown = sorted(set(data) - allowed)
     if unknown:
         raise SampleError(f"{side}: unknown keys {unknown}; allowed: {', '.join(sorted(allowed))}")
+    for key in ("name", "material"):
+        if key in data and not isinstance(data[key], str):
+            raise SampleError(f"{side}: {key} must be a string, got {data[key]!r}")
+    if "absorber_materials" in data:
+        data["absorber_materials"] = _names(data["absorber_materials"], str(side), "absorber_materials")
     return data
+
+
+def _npz_array(data, key: str, path: Path) -> np.ndarray:
+    try:
+        return data[key]
+    except _READ_ERRORS as exc:  # an object array (pickled), a truncated or corrupt member
+        raise SampleError(
+            f"{path}: cannot read array {key!r} ({exc}); .npz arrays must be plain numbers or strings"
+        ) from None
+
+
+def _read_npz(p: Path) -> tuple:
+    """``(labels, voxel_size, materials, absorber_materials)`` of an ``.npz``; ``None`` for a missing array."""
+    src = str(p)
+    with open(p, "rb") as fh:  # closed even when np.load fails on a corrupt file
+        try:
+            data = np.load(fh, allow_pickle=False)
+        except _READ_ERRORS as exc:
+            raise SampleError(f"{p}: cannot read the .npz ({exc})") from None
+        if not hasattr(data, "files"):  # a single .npy array under an .npz name
+            raise SampleError(f"{p}: not an .npz archive (np.savez writes one; {_VOLUME_HELP})")
+        keys = set(data.files)
+        if "labels" not in keys:
+            raise SampleError(f"{p}: missing array 'labels' (arrays: {sorted(keys)}; {_VOLUME_HELP})")
+        labels, vs, mats, file_abs = (
+            _npz_array(data, key, p) if key in keys else None
+            for key in ("labels", "voxel_size", "materials", "absorber_materials")
+        )
+        data.close()
+        if file_abs is not None:
+            file_abs = _names(file_abs, src, "absorber_materials")
+    return labels, vs, mats, file_abs
 
 
 def load_sample(
@@ -282,20 +345,7 @@ def load_sample(
     if material is not None:
         raise SampleError(f"{p}: the material keyword is for meshes; a labelled volume names its materials")
     if suffix == ".npz":
-        try:
-            data = np.load(p, allow_pickle=False)
-        except _READ_ERRORS as exc:
-            raise SampleError(f"{p}: cannot read the .npz ({exc})") from None
-        with data:
-            keys = set(data.files)
-            if "labels" not in keys:
-                raise SampleError(f"{p}: missing array 'labels' (arrays: {sorted(keys)}; {_VOLUME_HELP})")
-            labels = data["labels"]
-            vs = data["voxel_size"] if "voxel_size" in keys else None
-            mats = data["materials"] if "materials" in keys else None
-            file_abs = (
-                [str(a) for a in data["absorber_materials"].reshape(-1)] if "absorber_materials" in keys else None
-            )
+        labels, vs, mats, file_abs = _read_npz(p)
         side = {}
     else:
         side = _sidecar(p, required=True)

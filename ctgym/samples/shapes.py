@@ -29,8 +29,34 @@ __all__ = [
     "Shape",
     "Sphere",
     "VoxelShape",
+    "label_extent",
     "random_rotation",
 ]
+
+_SLAB_VOXELS = 1 << 22  # voxels a slab of a labelled grid holds while it is scanned
+
+
+def label_extent(labels: np.ndarray, value: int | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+    """Index bounds ``(lo, hi)`` (``(z, y, x)``, inclusive) and count of the voxels equal to
+    ``value`` (``None``: not 0) in an integer ``(z, y, x)`` grid, scanned in ``z`` slabs so the
+    memory used is a few MB whatever the grid's size. ``count == 0``: ``lo``, ``hi`` are empty."""
+    nz, ny, nx = labels.shape
+    step = max(1, _SLAB_VOXELS // max(1, ny * nx))
+    any_z = np.zeros(nz, bool)
+    any_y = np.zeros(ny, bool)
+    any_x = np.zeros(nx, bool)
+    count = 0
+    for k in range(0, nz, step):
+        slab = labels[k : k + step]
+        hit = slab != 0 if value is None else slab == value  # (nz', ny, nx)
+        count += int(np.count_nonzero(hit))
+        any_z[k : k + step] = hit.any(axis=(1, 2))
+        any_y |= hit.any(axis=(0, 2))
+        any_x |= hit.any(axis=(0, 1))
+    if not count:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), 0
+    axes = (np.flatnonzero(any_z), np.flatnonzero(any_y), np.flatnonzero(any_x))
+    return np.array([a[0] for a in axes]), np.array([a[-1] for a in axes]), count
 
 
 def _vec3(value, name: str) -> tuple[float, float, float]:
@@ -287,7 +313,7 @@ def _digest(*arrays: np.ndarray) -> str:
     for a in arrays:
         a = np.ascontiguousarray(a)
         h.update(str((a.dtype.str, a.shape)).encode())
-        h.update(a.tobytes())
+        h.update(a.reshape(-1).view(np.uint8).data if a.size else b"")  # the bytes, not a copy of them
     return h.hexdigest()[:16]
 
 
@@ -327,13 +353,13 @@ class VoxelShape(Shape):
         object.__setattr__(self, "voxel_size_mm", vs)
         object.__setattr__(self, "centre_mm", _vec3(self.centre_mm, "VoxelShape centre_mm"))
         object.__setattr__(self, "value", int(self.value))
-        sel = np.nonzero(arr == self.value)
-        if sel[0].size == 0:
+        lo, hi, count = label_extent(arr, self.value)
+        if not count:
             raise SampleError(f"label {self.value} does not occur in the labelled grid")
         # Tight index bounds (z, y, x) and the voxel count, computed once.
-        object.__setattr__(self, "_lo_idx", np.array([s.min() for s in sel]))
-        object.__setattr__(self, "_hi_idx", np.array([s.max() for s in sel]))
-        object.__setattr__(self, "_count", int(sel[0].size))
+        object.__setattr__(self, "_lo_idx", lo)
+        object.__setattr__(self, "_hi_idx", hi)
+        object.__setattr__(self, "_count", count)
         object.__setattr__(self, "_digest", _digest(arr))
 
     def __repr__(self) -> str:
