@@ -14,7 +14,26 @@ from pathlib import Path
 
 from ctgym.errors import CtGymError
 
+MAX_NSIDE = 256  # as ctgym.robot.reachability.MAX_NSIDE (not imported: --help stays fast)
+
 __all__ = ["build_parser", "main"]
+
+
+def _int_at_least(low: int, high: int | None = None) -> Callable[[str], int]:
+    """An argparse type: an integer in ``[low, high]``; argparse names the option in its message."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < low or (high is not None and value > high):
+            allowed = f"between {low} and {high}" if high is not None else f">= {low}"
+            raise argparse.ArgumentTypeError(f"must be an integer {allowed}, got {value}")
+        return value
+
+    parse.__name__ = "integer"
+    return parse
 
 
 def _cmd_samples(args: argparse.Namespace) -> int:
@@ -54,7 +73,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         config=args.config,
         policy=args.policy,
         sample=args.sample,
-        out_dir=Path(args.out),
+        out_dir=args.out,
         seed=args.seed,
         force=args.force,
         budget=args.budget,
@@ -86,15 +105,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", default="inverse-power", help="policy name (default: inverse-power)")
     p.add_argument("--sample", default="paper-1", help="built-in sample name or a sample file (default: paper-1)")
     p.add_argument("--out", default="runs/episode", help="output folder (default: runs/episode)")
-    p.add_argument("--seed", type=int, default=0, help="episode seed (default: 0)")
-    p.add_argument("--budget", type=int, default=None, help="override the acquisition budget (images)")
+    p.add_argument("--seed", type=_int_at_least(0), default=0, help="episode seed, >= 0 (default: 0)")
+    p.add_argument(
+        "--budget", type=_int_at_least(1), default=None, help="override the acquisition budget (images, >= 1)"
+    )
     p.add_argument("--force", action="store_true", help="overwrite an existing output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("reachability", help="compute the arm's reachability map on a HEALPix sphere")
     p.add_argument("--config", default="fast", help="built-in config name or YAML path (default: fast)")
-    p.add_argument("--nside", type=int, default=19, help="HEALPix Nside (default: 19)")
+    p.add_argument(
+        "--nside",
+        type=_int_at_least(1, MAX_NSIDE),
+        default=19,
+        help=f"HEALPix Nside, 1 to {MAX_NSIDE} (default: 19)",
+    )
     p.add_argument("--out", default="runs/reachability", help="output folder")
     p.set_defaults(func=_cmd_reachability)
     return parser

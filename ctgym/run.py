@@ -1,7 +1,10 @@
 """``ctgym run``: one acquisition episode with a policy, and everything it produced on disk.
 
 Outputs in ``out_dir`` (written into a temporary sibling folder and renamed at the end, so a
-crash leaves no half-written result; an existing folder is replaced only with ``force``):
+crash, Ctrl-C or SIGTERM leaves no half-written result). The output path is checked before the
+episode starts: its parent must be a folder this process can write (or creatable under one),
+and an existing ``out_dir`` is replaced only with ``force`` and only if it is a folder an earlier
+``ctgym run`` wrote (it holds ``report.json``). Folders are created with the umask's mode.
 
 | file | content |
 | --- | --- |
@@ -18,9 +21,12 @@ from __future__ import annotations
 
 import csv
 import json
+import secrets
 import shutil
-import tempfile
+import signal
+import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import healpy as hp
@@ -45,7 +51,7 @@ def run_episode(
     config="fast",
     policy: str = "inverse-power",
     sample: str = "paper-1",
-    out_dir: Path = Path("runs/episode"),
+    out_dir: str | Path = "runs/episode",
     seed: int = 0,
     force: bool = False,
     budget: int | None = None,
@@ -57,11 +63,8 @@ def run_episode(
     """
     from ctgym.baselines import make_policy
     from ctgym.envs.robotic_ct_v0 import RoboticCTEnv
-    from ctgym.plots import slices_figure, trajectory_figure
 
-    out_dir = Path(out_dir)
-    if out_dir.exists() and not force:
-        raise ConfigError(f"output folder {str(out_dir)!r} exists; pass --force to replace it")
+    out_dir = check_out_dir(out_dir, force)
     overrides = {"acquisition.budget": budget} if budget is not None else {}
     try:
         agent = make_policy(policy, rng=np.random.default_rng([seed, 1]))
@@ -89,10 +92,75 @@ def run_episode(
     volume, quality = session.evaluate_final(with_ssim=True)
     report = _report(session, cfg, policy, seed, quality, loop_s, time.perf_counter() - t0)
 
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    with _sigterm_as_exit():
+        _write_outputs(out_dir, force, session, report, volume, policy)
+    return report
+
+
+def check_out_dir(out_dir, force: bool) -> Path:
+    """``out_dir`` as a ``Path`` once it is known the outputs can be written there.
+
+    Raises:
+        ConfigError: an empty path; an existing ``out_dir`` without ``force``, or one that is not a
+            folder ``ctgym run`` wrote; a parent that is not a folder or cannot be written.
+    """
+    if not str(out_dir).strip():
+        raise ConfigError("--out is empty; name the output folder, e.g. --out runs/episode")
+    out_dir = Path(out_dir)
+    if out_dir.exists() or out_dir.is_symlink():
+        if not out_dir.is_dir():
+            raise ConfigError(f"--out {str(out_dir)!r} exists and is not a folder; --force replaces only a folder")
+        if not force:
+            raise ConfigError(f"output folder {str(out_dir)!r} exists; pass --force to replace it")
+        if not (out_dir / "report.json").is_file():
+            raise ConfigError(
+                f"output folder {str(out_dir)!r} was not written by ctgym run (no report.json in it); --force "
+                "replaces only such a folder"
+            )
+    parent = out_dir.absolute().parent
+    existing = parent
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise ConfigError(f"--out {str(out_dir)!r} lies under {str(existing)!r}, which is a file, not a folder")
+    try:  # a real probe: permissions, read-only mounts and pseudo-filesystems (/proc) alike
+        probe = existing / f".ctgym-probe.{secrets.token_hex(4)}"
+        probe.mkdir()
+        probe.rmdir()
+    except OSError as exc:
+        raise ConfigError(
+            f"--out {str(out_dir)!r}: cannot create folders in {str(existing)!r} ({exc.strerror or exc})"
+        ) from None
+    return out_dir
+
+
+@contextmanager
+def _sigterm_as_exit():
+    """SIGTERM raises ``SystemExit(143)`` inside the block, so cleanup handlers run (main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise SystemExit(128 + signum)
+
+    previous = signal.signal(signal.SIGTERM, handler)
     try:
-        (tmp / "report.json").write_text(json.dumps(report, indent=2))
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _write_outputs(out_dir: Path, force: bool, session, report: dict, volume, policy: str) -> None:
+    """Write every output into a hidden sibling folder, then rename it to ``out_dir``."""
+    from ctgym.plots import slices_figure, trajectory_figure
+
+    check_out_dir(out_dir, force)  # again: the episode took a while
+    out_dir.parent.mkdir(parents=True, exist_ok=True)  # mkdir applies the umask
+    tmp = out_dir.parent / f".{out_dir.name}.run.{secrets.token_hex(4)}"
+    tmp.mkdir()
+    try:
+        (tmp / "report.json").write_text(json.dumps(report, indent=2, allow_nan=False))
         np.save(tmp / "recon.npy", volume.detach().cpu().numpy().astype(np.float32))
         acquired = [a.final_geom for a in session.pool.items]
         np.save(tmp / "geometry.npy", np.concatenate([g.to_astra_vec() for g in acquired]))
@@ -107,17 +175,19 @@ def run_episode(
         trajectory_figure(session, tmp / "trajectory.png")
         slices_figure(volume, tmp / "slices.png", title=f"{session.sample.name}, {policy}, {session.n_acquired} images")
         if out_dir.exists():
-            old = out_dir.with_name(f".{out_dir.name}.old")
-            shutil.rmtree(old, ignore_errors=True)
+            old = out_dir.with_name(f".{out_dir.name}.old.{secrets.token_hex(4)}")
             out_dir.rename(old)
-            tmp.rename(out_dir)
+            try:
+                tmp.rename(out_dir)
+            except BaseException:
+                old.rename(out_dir)
+                raise
             shutil.rmtree(old, ignore_errors=True)
         else:
             tmp.rename(out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return report
 
 
 def _report(session, cfg, policy: str, seed: int, quality: dict, loop_s: float, total_s: float) -> dict:

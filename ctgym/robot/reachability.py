@@ -32,6 +32,7 @@ import multiprocessing as mp
 import os
 import tempfile
 import time
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,7 +42,10 @@ import numpy as np
 from ctgym.config import Config, config_hash, load_config
 from ctgym.errors import RobotError
 
-__all__ = ["ReachabilityMap", "cache_root", "reachability_map", "write_reachability"]
+__all__ = ["MAX_NSIDE", "ReachabilityMap", "cache_root", "reachability_map", "write_reachability"]
+
+MAX_NSIDE = 256  # 786,432 directions, each an IK solve; the loop sphere's bound too (sphere.loop_nside)
+_CACHE_READ_ERRORS = (OSError, EOFError, ValueError, KeyError, TypeError, zipfile.BadZipFile, RobotError)
 
 
 @dataclass(frozen=True, eq=False)
@@ -98,8 +102,16 @@ class ReachabilityMap:
 
     @classmethod
     def load(cls, path: str | Path) -> ReachabilityMap:
-        with np.load(path) as f:
-            return cls(int(f["nside"]), f["reachable"], f["roll_rad"], f["q"], str(f["key"]))
+        """Read a map written by :meth:`save`.
+
+        Raises:
+            RobotError: the file is empty, truncated, not an ``.npz`` or lacks an array.
+        """
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                return cls(int(f["nside"]), f["reachable"], f["roll_rad"], f["q"], str(f["key"]))
+        except _CACHE_READ_ERRORS as exc:
+            raise RobotError(f"{path}: not a readable reachability map ({type(exc).__name__}: {exc})") from None
 
 
 def cache_root() -> Path:
@@ -188,9 +200,7 @@ def reachability_map(
         cache_dir: folder of the cache (default ``cache_root() / "reachability"``).
         n_workers: processes (default: the cores this process may use).
     """
-    if int(nside) != nside or nside < 1:
-        raise RobotError(f"nside must be a positive integer, got {nside!r}")
-    nside = int(nside)
+    nside = _check_nside(nside)
     folder = Path(cache_dir) if cache_dir is not None else cache_root() / "reachability"
     key = config_hash(cell.cache_key(), {"nside": nside})
     path = folder / f"reachability_nside{nside}_{key}.npz"
@@ -199,8 +209,8 @@ def reachability_map(
             cached = ReachabilityMap.load(path)
             if cached.key == key and cached.nside == nside:
                 return cached
-        except (OSError, ValueError, KeyError, RobotError):
-            pass  # unreadable or stale: recompute and overwrite
+        except RobotError:
+            pass  # empty, corrupt or stale: recompute and overwrite
     if n_workers is None:
         n_workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     n_workers = max(1, min(int(n_workers), 4 * nside - 1))
@@ -210,6 +220,16 @@ def reachability_map(
     result = ReachabilityMap(nside, reachable, rolls, qs, key)
     result.save(path)
     return result
+
+
+def _check_nside(nside) -> int:
+    try:
+        ok = int(nside) == nside and 1 <= nside <= MAX_NSIDE
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if not ok:
+        raise RobotError(f"nside must be an integer from 1 to {MAX_NSIDE}, got {nside!r}")
+    return int(nside)
 
 
 def write_reachability(config: Config | str | None, nside: int, out_dir: str | Path) -> dict:
@@ -229,13 +249,16 @@ def write_reachability(config: Config | str | None, nside: int, out_dir: str | P
 
     from ctgym.robot.cell import RobotCell
 
+    nside = _check_nside(nside)
     cfg = config if isinstance(config, Config) else load_config(config)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise RobotError(f"output folder {str(out)!r} exists and is not a folder")
     t0 = time.perf_counter()
     cell = RobotCell(cfg)
     rmap = reachability_map(cell, nside)
     seconds = time.perf_counter() - t0
+    out.mkdir(parents=True, exist_ok=True)  # only once there is something to write
     fits = out / f"reachability_nside{rmap.nside}.fits"
     png = out / f"reachability_nside{rmap.nside}.png"
     roll = np.where(rmap.reachable, rmap.roll_rad, hp.UNSEEN)
