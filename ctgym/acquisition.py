@@ -12,14 +12,21 @@ the arm reaches (pose error) -> physics.simulate at raw detector resolution -> c
 the raw image (calibration failure) -> binned image and calibrated geometry into the pool.
 
 Randomness: hardware faults are drawn from the episode's generator. The pose error and the
-photon noise of an image are drawn from a generator seeded by (sample, direction, roll), so an
-image is a fixed function of the sample and the pose -- like a recorded data set -- and a
-measurement cache shared across episodes changes speed, never results.
+photon noise of an image are drawn from a generator seeded by (sample, direction, roll,
+``noise_seed``), so an image is a fixed function of the sample, the pose and the noise seed --
+like a recorded data set -- and a measurement cache shared across episodes changes speed, never
+results. ``noise_seed`` 0 (the default of ``physics.noise_seed``) is the recorded realisation;
+any other value draws another realisation of the same noise and pose error.
+
+A scout scan that acquires no image, or whose first ``SCOUT_PROBE`` imaged poses all fail
+calibration, raises ``CtGymError`` naming how many poses failed and the most common reason.
 """
 
 from __future__ import annotations
 
 import hashlib
+import re
+from collections import Counter
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -27,19 +34,21 @@ import numpy as np
 import torch
 
 from ctgym.calibration import calibrate
-from ctgym.config import Config
+from ctgym.config import Config, torch_device
 from ctgym.ct.physics import Measurement, bin_measurement, ground_truth_volume, simulate
 from ctgym.ct.reconstruct import IncrementalCG, reconstruct
 from ctgym.ct.score import l0_scores
 from ctgym.ct.segment import segment, segmentation_regions
-from ctgym.errors import CalibrationError
+from ctgym.errors import CalibrationError, CtGymError, SampleError
 from ctgym.geometry import ConeBeamGeometry, VolumeGeometry
 from ctgym.metrics import reconstruction_quality
 from ctgym.robot import RobotCell
 from ctgym.samples import Sample
 from ctgym.sphere import Outcome, ScoreMap
 
-__all__ = ["Acquired", "AcquisitionSession", "FinalEvaluation", "PoseRecord", "StepResult"]
+__all__ = ["SCOUT_PROBE", "Acquired", "AcquisitionSession", "FinalEvaluation", "PoseRecord", "StepResult"]
+
+SCOUT_PROBE = 8  # the scout gives up when this many imaged poses in a row fail calibration from its start
 
 
 @dataclass
@@ -58,6 +67,7 @@ class PoseRecord:
     score: float | None = None
     reprojection_px: float | None = None
     pool_index: int | None = None
+    failure: str | None = None  # why a calibration failed (the CalibrationError's message)
 
 
 class Acquired(NamedTuple):
@@ -108,7 +118,14 @@ class AcquisitionSession:
             from it, so the same seed gives the same episode.
         robot: a ``RobotCell`` to reuse across episodes (built from ``config`` if omitted).
         measurement_cache: optional dict shared by sessions of the same config; maps (sample,
-            direction, roll) to the image an attempt produced, so training re-uses images.
+            direction, roll, noise seed) to the image an attempt produced, so training re-uses
+            images.
+        noise_seed: the noise realisation (default ``config.physics.noise_seed``); 0 is the
+            recorded one, see the module docstring.
+
+    Raises:
+        SampleError: the sample's region holds no voxel of the loop or final reconstruction grid.
+        ConfigError: ``config.device`` is not available on this machine.
     """
 
     def __init__(
@@ -119,15 +136,20 @@ class AcquisitionSession:
         *,
         robot: RobotCell | None = None,
         measurement_cache: dict | None = None,
+        noise_seed: int | None = None,
     ):
         self.config = config
         self.sample = sample
         self.rng = rng
-        self.device = torch.device(config.device)
+        self.device = torch_device(config)
         self.scanner = config.scanner.setup()
         self.robot = robot if robot is not None else RobotCell(config)
         self.loop_vol: VolumeGeometry = config.recon.loop_geometry()
         self.final_vol: VolumeGeometry = config.recon.final_geometry()
+        _check_resolved(sample, self.loop_vol, self.final_vol)
+        self.noise_seed = int(config.physics.noise_seed if noise_seed is None else noise_seed)
+        if self.noise_seed < 0:
+            raise ValueError(f"noise_seed must be a non-negative integer, got {noise_seed!r}")
         self.coarse = ScoreMap(config.sphere.scout_nside)
         self.dense: ScoreMap | None = None
         self.records: list[PoseRecord] = []
@@ -173,23 +195,27 @@ class AcquisitionSession:
         self.measurement_time_s += record.exposure_s
 
         key = (self._sample_key, tuple(np.round(direction, 9)), round(float(solution.roll_rad), 9))
+        if self.noise_seed:  # seed 0 keeps the key (and so the images) of the recorded realisation
+            key = (*key, self.noise_seed)
         hit = self._cache.get(key) if self._cache is not None else None
         if hit is None:
             hit = self._image(solution, key)
             if self._cache is not None:
                 self._cache[key] = hit
-        acquired, reprojection_px = hit
+        acquired, reprojection_px, failure = hit
         record.reprojection_px = reprojection_px
         if acquired is None:
             record.outcome = Outcome.CALIBRATION_FAILURE
+            record.failure = failure
             return record
         self.pool.items.append(acquired)
         record.outcome = Outcome.ACQUIRED
         record.pool_index = self.n_acquired - 1
         return record
 
-    def _image(self, solution, key) -> tuple[Acquired | None, float | None]:
-        """Simulate and calibrate the image of a pose; ``(None, _)`` on a calibration failure."""
+    def _image(self, solution, key) -> tuple[Acquired | None, float | None, str | None]:
+        """Simulate and calibrate the image of a pose: ``(acquired, reprojection px, None)``, or
+        ``(None, None, reason)`` on a calibration failure."""
         cfg = self.config
         seed = int.from_bytes(hashlib.sha256(repr(key).encode()).digest()[:8], "little")
         rng = np.random.default_rng(seed)
@@ -208,8 +234,8 @@ class AcquisitionSession:
                     cfg.calibration,
                     physics=cfg.physics,
                 )
-            except CalibrationError:
-                return None, None
+            except CalibrationError as exc:
+                return None, None, str(exc)
             rot_used, t_used = cal.rotation, cal.translation_mm
             reprojection_px = float(cal.reprojection_px)
         else:
@@ -228,7 +254,7 @@ class AcquisitionSession:
             final_geom=self.scanner.geometry(rot_used, t_used, binning=b_final),
             true_geom=self.scanner.geometry(rot_real, t_real, binning=b_final),
         )
-        return acquired, reprojection_px
+        return acquired, reprojection_px, None
 
     # ------------------------------------------------------------------ scout (I, II)
     def scout(self, progress=None) -> None:
@@ -243,13 +269,40 @@ class AcquisitionSession:
             self.coarse.set_outcome(pix, rec.outcome)
             if progress is not None:
                 progress(rec)
-        if self.n_acquired:
-            self._update_reconstruction(self.config.recon.iterations)
-            self._rescore()
+            failed = [r for r in self.records if r.outcome == Outcome.CALIBRATION_FAILURE]
+            if not self.n_acquired and len(failed) >= SCOUT_PROBE:
+                self._scout_failed(len(directions), stopped=True)
+        if not self.n_acquired:
+            self._scout_failed(len(directions), stopped=False)
+        self._update_reconstruction(self.config.recon.iterations)
+        self._rescore()
         self.dense = ScoreMap.from_coarse(self.coarse, sph.loop_nside, unreachable=sph.unreachable)
         for rec in self.records:
             self.dense.set_outcome(rec.dense_pixel, rec.outcome)
         self._write_scores()
+
+    def _scout_failed(self, n_directions: int, *, stopped: bool) -> None:
+        """Raise ``CtGymError``: the scout scan acquired no image to reconstruct from."""
+        counts = Counter(Outcome(r.outcome).name.lower() for r in self.records)
+        heads = [r.failure.split(" (")[0] for r in self.records if r.failure]  # the message without its details
+        reasons = Counter(re.sub(r"\d+(\.\d+)?", "N", h) for h in heads)  # grouped, numbers aside
+        seen = ", ".join(f"{n} {name.replace('_', ' ')}" for name, n in counts.most_common())
+        where = f"the first {len(self.records)} of {n_directions}" if stopped else f"all {n_directions}"
+        msg = (
+            f"the scout scan of sample {self.sample.name!r} acquired no image to reconstruct from: "
+            f"{where} scout poses failed ({seen})"
+        )
+        if reasons:
+            reason, n = reasons.most_common(1)[0]
+            example = next(h for h in heads if re.sub(r"\d+(\.\d+)?", "N", h) == reason)
+            msg += f"; most common calibration failure ({n} of {len(heads)}): {example}"
+            msg += (
+                "; check physics.photons_per_pixel, the detector's pixel size against the holder's spheres, "
+                "or set calibration.enabled: false"
+            )
+        elif counts.get("unreachable"):
+            msg += "; the arm reached no scout direction (check robot.isocentre_m and robot.flange_to_sample_mm)"
+        raise CtGymError(msg)
 
     # ------------------------------------------------------------------ loop (III)
     def step(self, dense_pixel: int) -> StepResult:
@@ -362,6 +415,21 @@ class AcquisitionSession:
         truth = ground_truth_volume(self.sample, self.final_vol, self.config.physics)
         metrics = reconstruction_quality(volume, truth, self.sample, self.final_vol, with_ssim=with_ssim)
         return FinalEvaluation(volume, metrics)
+
+
+def _check_resolved(sample: Sample, *grids: VolumeGeometry) -> None:
+    """``SampleError`` if the sample's region holds no voxel centre of one of ``grids``."""
+    for grid in grids:
+        if not sample.sample_mask(grid).any():
+            parts = [p.shape.bounds() for p in sample.parts]
+            size = np.max([hi for _, hi in parts], axis=0) - np.min([lo for lo, _ in parts], axis=0)
+            voxel = max(grid.voxel_size)
+            raise SampleError(
+                f"sample {sample.name!r} is too small for the reconstruction grid: its content spans "
+                f"{size[0]:.3g} x {size[1]:.3g} x {size[2]:.3g} mm (x, y, z) and holds no voxel centre of the "
+                f"{' x '.join(map(str, grid.shape))} grid of {voxel:.3g} mm voxels; a sample must span at least "
+                f"one voxel ({voxel:.3g} mm) on every axis"
+            )
 
 
 def _weights(m: Measurement) -> torch.Tensor:

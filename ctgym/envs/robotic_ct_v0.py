@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from numbers import Integral
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -9,14 +11,16 @@ import numpy as np
 from gymnasium import spaces
 
 from ctgym.acquisition import AcquisitionSession
-from ctgym.config import Config, load_config
-from ctgym.errors import CtGymError, RobotError
+from ctgym.config import Config, load_config, torch_device
+from ctgym.errors import ConfigError, CtGymError, NonFiniteError, RobotError
 from ctgym.observation import build_observation, observation_space
 from ctgym.robot import RobotCell
 from ctgym.samples import Sample, get_sample, random_sample
 from ctgym.sphere import Outcome
 
 __all__ = ["RoboticCTEnv"]
+
+_MEASUREMENT_CACHES = 2  # image caches of the fixed sample kept for distinct noise seeds
 
 _KEYWORD_OVERRIDES = {
     "budget": "acquisition.budget",
@@ -53,11 +57,26 @@ class RoboticCTEnv(gym.Env):
     | --- | --- | --- |
     | effect | no acquisition, reward ``-invalid_penalty``, ``info["invalid_action"] = True``; truncation after ``max_invalid_in_row`` in a row | ``ValueError`` naming the pixel |
 
+    ## Reset
+    ``reset(seed=None, options=None)``; ``options`` is ``None`` or a dict with keys ``"sample"``
+    (as the ``sample`` argument, this episode only) and ``"noise_seed"`` (a non-negative integer,
+    this episode only; default the config's ``physics.noise_seed``, 0).
+
+    What the seed changes: the random sample drawn when ``sample="random"`` and the robot's
+    hardware faults (``robot.hardware_failure_prob``). What it does not: the images. An image's
+    photon noise and the arm's pose error are a fixed function of the sample, the pose and the
+    noise seed (a recorded data set, so images can be cached and shared between episodes), so
+    with a fixed sample and no hardware faults seeds 0 and 1 give the same episode for the same
+    actions. To draw another noise realisation, pass ``options={"noise_seed": n}`` (or set
+    ``physics.noise_seed``); the same seed and noise seed reproduce an episode bit for bit.
+
     ## Observation space
     A ``Dict`` of float32 ``Box``es, see ``ctgym.observation``: ``score``, ``score_known``,
     ``attempted``, ``acquired``, ``failed``, ``unreachable``, ``action_mask`` over the dense
     pixels, ``budget_used`` and ``time_used`` scalars, and ``recon`` (8^3) when
-    ``coarse_recon_obs`` is set. No NaN or sentinel ever appears.
+    ``coarse_recon_obs`` is set. No NaN or sentinel ever appears: ``reset`` and ``step`` check
+    every float they return (observation, reward, info) and raise ``NonFiniteError`` naming the
+    key rather than return a NaN or infinity.
 
     ## Rewards (``reward=``), terms in ``info["reward_terms"]``
     | name | per step | notes |
@@ -114,6 +133,7 @@ class RoboticCTEnv(gym.Env):
         merged = dict(overrides or {})
         merged.update({_KEYWORD_OVERRIDES[k]: v for k, v in keywords.items()})
         self.config: Config = load_config(config, merged)
+        torch_device(self.config)  # an unavailable device fails here, before anything is allocated
         self.render_mode = render_mode
         self._sample_spec = sample
         self._fixed_sample = None if (isinstance(sample, str) and sample == "random") else _resolve_sample(sample)
@@ -121,7 +141,7 @@ class RoboticCTEnv(gym.Env):
         self.action_space = spaces.Discrete(npix)
         self.observation_space = observation_space(npix, self.config.env.coarse_recon_obs)
         self._robot: RobotCell | None = None
-        self._caches: dict[str, dict] = {}
+        self._caches: dict[tuple, dict] = {}  # (sample key, noise seed) -> measurement cache, newest last
         self.session: AcquisitionSession | None = None
         self._quality = 0.0
         self._invalid_in_row = 0
@@ -129,11 +149,23 @@ class RoboticCTEnv(gym.Env):
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, Integral) or seed < 0):
+            raise ConfigError(f"reset seed must be None or a non-negative integer, got {seed!r}")
+        if options is not None and not isinstance(options, Mapping):
+            raise ConfigError(
+                f"reset options must be None or a dict (keys: sample, noise_seed), got {type(options).__name__} "
+                f"{options!r}"
+            )
         super().reset(seed=seed)
         options = dict(options or {})
         spec = options.pop("sample", None)
+        noise_seed = options.pop("noise_seed", None)
         if options:
-            raise ValueError(f"unknown reset option(s) {sorted(options)}; allowed: sample")
+            raise ConfigError(f"unknown reset option(s) {sorted(map(str, options))}; allowed: sample, noise_seed")
+        if noise_seed is not None and (
+            isinstance(noise_seed, bool) or not isinstance(noise_seed, Integral) or not 0 <= noise_seed < 2**63
+        ):
+            raise ConfigError(f"reset option noise_seed must be a non-negative integer, got {noise_seed!r}")
         if spec is None:
             sample = self._fixed_sample
         else:
@@ -142,9 +174,9 @@ class RoboticCTEnv(gym.Env):
             sample = random_sample(self.np_random)
         if self._robot is None:
             self._robot = RobotCell(self.config)
-        cache = self._caches.setdefault(sample.key, {}) if sample is self._fixed_sample else None
+        cache = self._measurement_cache(sample, noise_seed) if sample is self._fixed_sample else None
         self.session = AcquisitionSession(
-            self.config, sample, self.np_random, robot=self._robot, measurement_cache=cache
+            self.config, sample, self.np_random, robot=self._robot, measurement_cache=cache, noise_seed=noise_seed
         )
         self.session.scout()
         if not self.action_masks().any():
@@ -155,7 +187,9 @@ class RoboticCTEnv(gym.Env):
         self._quality = 0.0
         self._invalid_in_row = 0
         self._steps = 0
-        return self._obs(), self._info(None, invalid=False, terms={})
+        obs, info = self._obs(), self._info(None, invalid=False, terms={})
+        _check_finite({"observation": obs, "info": info})
+        return obs, info
 
     def step(self, action):
         if self.session is None:
@@ -172,7 +206,9 @@ class RoboticCTEnv(gym.Env):
             self._invalid_in_row += 1
             terms = {"invalid": -cfg.invalid_penalty}
             truncated = self._invalid_in_row >= cfg.max_invalid_in_row or out_of_steps
-            return self._obs(), -cfg.invalid_penalty, False, truncated, self._info(None, invalid=True, terms=terms)
+            return self._checked(
+                self._obs(), -cfg.invalid_penalty, False, truncated, self._info(None, invalid=True, terms=terms)
+            )
         self._invalid_in_row = 0
         result = self.session.step(pixel)
         terms: dict[str, float] = {"motion": -cfg.motion_cost_per_s * result.record.move_s}
@@ -188,7 +224,7 @@ class RoboticCTEnv(gym.Env):
             terms["final"] = self.final_quality()
         reward = float(sum(terms.values()))
         info = self._info(result, invalid=False, terms=terms)
-        return self._obs(), reward, terminated, truncated, info
+        return self._checked(self._obs(), reward, terminated, truncated, info)
 
     def action_masks(self) -> np.ndarray:
         """``(npix,)`` bool, True where the pixel is a valid action (sb3-contrib's MaskablePPO reads this)."""
@@ -211,6 +247,22 @@ class RoboticCTEnv(gym.Env):
     def final_quality(self) -> float:
         """Quality of the full reconstruction of the pool on the final grid (30 CG iterations)."""
         return float(self.session.evaluate_final(with_ssim=False).metrics["quality"])
+
+    def _measurement_cache(self, sample: Sample, noise_seed: int | None) -> dict:
+        """The fixed sample's image cache for this noise seed; the caches of other noise seeds
+        beyond the newest ``_MEASUREMENT_CACHES`` are dropped, so memory stays bounded."""
+        key = (sample.key, self.config.physics.noise_seed if noise_seed is None else int(noise_seed))
+        cache = self._caches.pop(key, {})
+        self._caches[key] = cache
+        while len(self._caches) > _MEASUREMENT_CACHES:
+            self._caches.pop(next(iter(self._caches)))
+        return cache
+
+    @staticmethod
+    def _checked(obs, reward, terminated, truncated, info):
+        """``step``'s return value, after checking every float in it is finite."""
+        _check_finite({"observation": obs, "reward": reward, "info": info})
+        return obs, reward, terminated, truncated, info
 
     def _obs(self) -> dict[str, np.ndarray]:
         return build_observation(self.session, self.config.acquisition.budget, self.config.env.coarse_recon_obs)
@@ -238,6 +290,24 @@ class RoboticCTEnv(gym.Env):
         state["_robot"] = None
         state["session"] = None
         return state
+
+
+def _check_finite(value, key: str = "") -> None:
+    """Raise ``NonFiniteError`` naming the first NaN or infinite float in nested dicts, lists and arrays."""
+    if isinstance(value, Mapping):
+        for k, v in value.items():
+            _check_finite(v, f"{key}[{k!r}]" if key else str(k))
+    elif isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            _check_finite(v, f"{key}[{i}]")
+    elif isinstance(value, (float, np.floating, np.ndarray)) or hasattr(value, "detach"):
+        arr = np.asarray(value.detach().cpu() if hasattr(value, "detach") else value)
+        if arr.dtype.kind in "fc" and not np.all(np.isfinite(arr)):
+            bad = np.flatnonzero(~np.isfinite(arr.reshape(-1)))
+            raise NonFiniteError(
+                f"the environment computed a non-finite value for {key}: {arr.reshape(-1)[bad[0]]} "
+                f"({bad.size} of {arr.size} entries); this is a bug or an input ctgym should have refused"
+            )
 
 
 def _resolve_sample(spec) -> Sample:
