@@ -17,6 +17,13 @@ Figures (steps/s count env steps; the vectorised ones all envs' steps):
 * ``episode_steps_per_s``, ``episode_steps_per_s_vec``: the rate over reset plus steps, what
   training with episodes of ``--steps`` steps would see.
 
+``--soak STEPS``: memory over a training-like run instead: ``--config`` (e.g. ``tiny``) with a
+new random sample every episode, random valid actions, ``STEPS`` steps in all (resets not
+counted). Prints resident memory (RSS, MB) and the number of live torch tensors every
+``--soak-every`` steps, and the growth of RSS from the end of the first 100 steps to the end::
+
+    nice python scripts/bench_env.py --config tiny --soak 10000 [--soak-every 500] [--json]
+
 Torch threads: the single env gets every core; each of ``--n-envs`` workers gets
 ``cores // n_envs`` (``agents.train.make_vec_env``), so the two figures use the same cores.
 """
@@ -93,21 +100,94 @@ def _vectorised(config: str, sample: str, steps: int, n_envs: int) -> dict:
     return {"steps_per_s_vec": n / steps_s, "reset_s_vec": reset_s, "episode_steps_per_s_vec": n / (reset_s + steps_s)}
 
 
+def _rss_mb() -> float:
+    """Resident memory of this process now, MB (Linux ``/proc``)."""
+    with open("/proc/self/statm") as fh:
+        return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def _live_tensors() -> int:
+    import gc
+    import warnings
+
+    gc.collect()
+    with warnings.catch_warnings():  # isinstance on some of torch's lazy module attributes warns
+        warnings.simplefilter("ignore")
+        return sum(1 for o in gc.get_objects() if isinstance(o, torch.Tensor))
+
+
+def _soak(config: str, steps: int, every: int, echo: bool) -> dict:
+    """Random samples, random valid actions: RSS and live tensors every ``every`` steps."""
+    import gymnasium as gym
+
+    import ctgym  # noqa: F401
+
+    env = gym.make("ctgym/RoboticCT-v0", config=config, sample="random")
+    rng = np.random.default_rng(0)
+    rows, episodes, done, n = [], 0, True, 0
+    t0 = time.perf_counter()
+    marks = sorted({100, *range(every, steps + 1, every), steps})
+    while n < steps:
+        if done:
+            env.reset(seed=episodes)
+            episodes += 1
+        mask = env.unwrapped.action_masks()
+        _, _, terminated, truncated, _ = env.step(int(rng.choice(np.flatnonzero(mask))))
+        done = terminated or truncated
+        n += 1
+        if n in marks:
+            rows.append(
+                {
+                    "step": n,
+                    "episodes": episodes,
+                    "rss_mb": _rss_mb(),
+                    "live_tensors": _live_tensors(),
+                    "s": time.perf_counter() - t0,
+                }
+            )
+            if echo:
+                r = rows[-1]
+                print(
+                    f"{r['step']:>7}{r['episodes']:>10}{r['rss_mb']:>10.1f}{r['live_tensors']:>10}{r['s']:>9.1f}",
+                    flush=True,
+                )
+    env.close()
+    base = next(r for r in rows if r["step"] >= min(100, steps))
+    return {
+        "config": config,
+        "steps": steps,
+        "episodes": episodes,
+        "rss_growth_pct": 100 * (rows[-1]["rss_mb"] / base["rss_mb"] - 1),
+        "rows": rows,
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default="fast")
     parser.add_argument("--sample", default="paper-1")
     parser.add_argument("--steps", type=int, default=30, help="timed steps per env (below an episode's length)")
     parser.add_argument("--n-envs", type=int, default=2)
+    parser.add_argument("--soak", type=int, default=0, metavar="STEPS", help="memory soak of STEPS steps instead")
+    parser.add_argument("--soak-every", type=int, default=500, help="soak: a table row every this many steps")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     torch.set_num_threads(cores)
+    if args.soak:
+        if not args.json:
+            print(f"{'step':>7}{'episodes':>10}{'RSS MB':>10}{'tensors':>10}{'s':>9}", flush=True)
+        soak = _soak(args.config, args.soak, max(1, args.soak_every), echo=not args.json)
+        if args.json:
+            print(json.dumps(soak, allow_nan=False))
+            return
+        print(f"RSS growth from step 100 to step {soak['steps']}: {soak['rss_growth_pct']:+.1f} %")
+        return
     result = {"config": args.config, "cores": cores, "n_envs": args.n_envs}
     result.update(_single(args.config, args.sample, args.steps))
     result.update(_vectorised(args.config, args.sample, args.steps, args.n_envs))
     if args.json:
-        print(json.dumps(result))
+        print(json.dumps(result, allow_nan=False))
         return
     print(f"{'figure':<26}{'value':>10}")
     for k, v in result.items():

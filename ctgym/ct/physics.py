@@ -591,7 +591,7 @@ def material_paths(
         (len(names), geom.n_views, *geom.det_shape), dtype=torch.float32, device=dev
     )  # (M, V, rows, cols)
     for frac, slab, offset, _ in slabs:  # every material of a slab in one pass: one plan, shared grids
-        paths += Projector(slab, _shifted(geom, offset), dev).forward(frac)
+        paths += Projector(slab, _shifted(geom, offset), dev, share_plans=False).forward(frac)  # planned once
     return tuple(names), paths
 
 

@@ -212,6 +212,9 @@ class Projector:
         max_samples: bound on (slice, ray) points per ``grid_sample`` call; default
             :func:`default_max_samples`.
         cache_grids: keep the sampling grids between calls.
+        share_plans: take and put per-view plans in the module's cache (views planned again and
+            again, as a reconstruction's are); ``False`` for views planned once (a simulation on
+            a grid of its own), which would only crowd the cache.
     """
 
     def __init__(
@@ -221,6 +224,7 @@ class Projector:
         device: torch.device | str = "cpu",
         max_samples: int | None = None,
         cache_grids: bool = False,
+        share_plans: bool = True,
     ):
         if not isinstance(vol_geom, VolumeGeometry):
             raise GeometryError(f"vol_geom must be a VolumeGeometry, got {type(vol_geom).__name__}")
@@ -229,6 +233,7 @@ class Projector:
         self.vol_geom = vol_geom
         self.geom = geom
         self.device = torch.device(device)
+        self._share_plans = bool(share_plans)
         kind = "cuda" if self.device.type == "cuda" else "cpu"
         self.max_samples = int(max_samples) if max_samples is not None else default_max_samples(self.device)
         if self.max_samples < 1:
@@ -384,7 +389,7 @@ class Projector:
         if v_hi <= v_lo or n_px == 0:
             return []
         views = np.arange(v_lo, v_hi)
-        if n_px <= _VIEW_CACHE_MAX_RAYS:
+        if n_px <= _VIEW_CACHE_MAX_RAYS and self._share_plans:
             keys = [_view_key(vg, dev, g, i) for i in views]
             tables = [_VIEW_PLANS.get(k) for k in keys]
             missing = [j for j, t in enumerate(tables) if t is None]
