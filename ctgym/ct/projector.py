@@ -80,9 +80,11 @@ _EPS = 1e-3  # slices; ranges are widened by this much (samples beyond them are 
 
 # Per-view plans (the ray table of :meth:`Projector._ray_table`) are cached for views of at most
 # this many rays (reconstruction-sized detectors, planned again and again as a pool of views
-# grows), up to this many bytes per device kind, least recently used first out.
+# grows), up to this many bytes per device kind, least recently used first out. The CPU bound
+# holds the loop views of an episode at the CPU scales; views of earlier episodes on random
+# samples never recur and would only grow the process.
 _VIEW_CACHE_MAX_RAYS = 1 << 14
-_VIEW_CACHE_BYTES = {"cpu": 256 << 20, "cuda": 1 << 30}
+_VIEW_CACHE_BYTES = {"cpu": 32 << 20, "cuda": 1 << 30}
 
 
 class _ViewPlanCache:
