@@ -21,6 +21,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import pickle
 from pathlib import Path
 from typing import Any
 
@@ -54,25 +55,32 @@ class SampleMeasurements:
         if not path.is_file():
             self.misses += 1
             return default
-        entry = torch.load(path, map_location=self.device, weights_only=False)
-        if entry["key"] != repr(key):  # a hash collision: not this pose
+        try:
+            entry = torch.load(path, map_location=self.device, weights_only=False)
+            found = entry["key"] == repr(key)  # False on a hash collision: not this pose
+            value = (entry["acquired"], entry["reprojection_px"], entry["failure"])
+        except (OSError, EOFError, RuntimeError, pickle.UnpicklingError, KeyError, TypeError):
+            found = False  # an unreadable entry (a torn or foreign file) is simulated again
+        if not found:
             self.misses += 1
             return default
         self.hits += 1
-        return entry["acquired"], entry["reprojection_px"]
+        return value
 
     def __contains__(self, key) -> bool:
         return self._path(key).is_file()
 
     def __setitem__(self, key, value) -> None:
-        acquired, reprojection_px = value
+        acquired, reprojection_px, failure = value
         if acquired is not None:
             tensors = {f: getattr(acquired, f).cpu() for f in acquired._fields if f.endswith(("_image", "_weight"))}
             acquired = acquired._replace(**tensors)
         path = self._path(key)
         self.folder.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-        torch.save({"key": repr(key), "acquired": acquired, "reprojection_px": reprojection_px}, tmp)
+        torch.save(
+            {"key": repr(key), "acquired": acquired, "reprojection_px": reprojection_px, "failure": failure}, tmp
+        )
         os.replace(tmp, path)
 
     def __len__(self) -> int:
