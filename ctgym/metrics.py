@@ -52,9 +52,9 @@ import torch
 from scipy import ndimage
 from skimage.metrics import structural_similarity
 
+from ctgym.cache import LRUCache
 from ctgym.errors import GeometryError
 from ctgym.geometry import VolumeGeometry
-from ctgym.samples.sample import LRUCache
 
 __all__ = [
     "METRIC_NAMES",

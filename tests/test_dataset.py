@@ -9,17 +9,6 @@ from ctgym.dataset import MeasurementStore, build_dataset
 from ctgym.envs.robotic_ct_v0 import RoboticCTEnv
 from ctgym.samples import get_sample
 
-# tiny made cheaper (8^3 loop grid, few IK tries, a 14-image budget): the identity holds at any scale
-MICRO = {
-    "recon.loop_shape": 8,
-    "recon.loop_iterations": 1,
-    "recon.final_shape": 8,
-    "recon.iterations": 2,
-    "robot.n_rolls": 2,
-    "robot.n_seeds": 1,
-    "acquisition.budget": 14,
-}
-
 
 def _episode(env, seed: int):
     """Observations, rewards and infos of an episode of random valid poses (actions seeded like build_dataset's)."""
@@ -45,13 +34,13 @@ def _assert_same(a, b):
             np.testing.assert_array_equal(np.asarray(info_a[k], dtype=object), np.asarray(info_b[k], dtype=object))
 
 
-def test_served_episode_equals_live_one_and_build_resumes(tmp_path):
-    live_env = RoboticCTEnv(config="tiny", sample="paper-1", overrides=MICRO)
+def test_served_episode_equals_live_one_and_build_resumes(micro, tmp_path):
+    live_env = RoboticCTEnv(config="tiny", sample="paper-1", overrides=micro)
     live = _episode(live_env, seed=3)
-    summary = build_dataset("tiny", "random:train:5", tmp_path / "ds", seed=3, progress=False, overrides=MICRO)
+    summary = build_dataset("tiny", "random:train:5", tmp_path / "ds", seed=3, progress=False, overrides=micro)
     assert summary["built"] == 1 and summary["entries"] > 0
 
-    served_env = RoboticCTEnv(config="tiny", sample="paper-1", overrides=MICRO, measurement_store=str(tmp_path / "ds"))
+    served_env = RoboticCTEnv(config="tiny", sample="paper-1", overrides=micro, measurement_store=str(tmp_path / "ds"))
     served = _episode(served_env, seed=3)
     cache = served_env.session._cache
     assert cache.hits == summary["entries"] and cache.misses == 0  # every image came from the data set
@@ -59,7 +48,7 @@ def test_served_episode_equals_live_one_and_build_resumes(tmp_path):
     assert served_env.final_quality() == live_env.final_quality()
 
     # resumable: a built sample is skipped; the CLI says so and exits 0
-    again = build_dataset("tiny", "random:train:5", tmp_path / "ds", seed=3, progress=False, overrides=MICRO)
+    again = build_dataset("tiny", "random:train:5", tmp_path / "ds", seed=3, progress=False, overrides=micro)
     assert again["built"] == 0 and again["skipped"] == 1 and again["entries"] == summary["entries"]
     store = MeasurementStore(tmp_path / "ds", served_env.config)
     built = json.loads((store.folder / get_sample("random:train:5").key / "built.json").read_text())

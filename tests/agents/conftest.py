@@ -2,27 +2,9 @@
 
 import pytest
 
-# tiny with an 8^3 loop grid, one CG iteration, few IK tries and a 14-image budget (about 9 steps
-# an episode): enough for the agents' plumbing and a learning signal, seconds per episode.
-MICRO = {
-    "recon.loop_shape": 8,
-    "recon.loop_iterations": 1,
-    "recon.final_shape": 8,
-    "recon.iterations": 2,
-    "robot.n_rolls": 2,
-    "robot.n_seeds": 1,
-    "acquisition.budget": 14,
-}
-
 
 @pytest.fixture
-def micro():
-    """The MICRO env overrides."""
-    return dict(MICRO)
-
-
-@pytest.fixture
-def micro_train_config():
+def micro_train_config(micro):
     """A training config on MICRO tiny: train on paper-1, validate on one validation sample."""
 
     def make(**changes):
@@ -30,7 +12,7 @@ def micro_train_config():
             "name": "test",
             "env": {
                 "config": "tiny",
-                "overrides": dict(MICRO),
+                "overrides": dict(micro),
                 "train_samples": "paper-1",
                 "val_samples": "random:val",
             },
