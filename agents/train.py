@@ -24,6 +24,7 @@ Output folder (refused when it exists, unless ``force``, or ``resume`` into it):
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import shutil
@@ -39,7 +40,7 @@ from ctgym.agents.config import TrainConfig, load_train_config
 from ctgym.agents.features import SphereConvExtractor
 from ctgym.agents.masked import MaskedModelProxy, algorithm_class, saved_algorithm
 
-from ctgym.errors import ConfigError
+from ctgym.errors import ConfigError, CtGymError
 
 __all__ = ["FixedSamples", "make_env_fn", "make_vec_env", "train"]
 
@@ -258,6 +259,10 @@ def train(
             raise ConfigError(
                 f"checkpoint {str(resume)!r} is a {saved_algorithm(resume)} model; the config trains {cfg.algorithm}"
             )
+    if importlib.util.find_spec("tensorboard") is None:
+        raise CtGymError(
+            "ctgym train writes TensorBoard logs and needs the tensorboard package: pip install 'ctgym[train]'"
+        )
     _prepare_out(out, cfg, force=force, resume=resume)
     vec = VecMonitor(
         make_vec_env(

@@ -424,17 +424,21 @@ class AcquisitionSession:
 
 
 def _check_resolved(sample: Sample, *grids: VolumeGeometry) -> None:
-    """``SampleError`` if the sample's region holds no voxel centre of one of ``grids``."""
+    """``SampleError`` if the sample's content is smaller than one voxel of a grid on every axis,
+    or leaves the quality figures' non-absorber region empty there (``ctgym.metrics``)."""
+    from ctgym.metrics import quality_masks
+
+    lo = np.min([p.shape.bounds()[0] for p in sample.parts if p.role == "sample"], axis=0)
+    hi = np.max([p.shape.bounds()[1] for p in sample.parts if p.role == "sample"], axis=0)
+    size = hi - lo
     for grid in grids:
-        if not sample.sample_mask(grid).any():
-            parts = [p.shape.bounds() for p in sample.parts]
-            size = np.max([hi for _, hi in parts], axis=0) - np.min([lo for lo, _ in parts], axis=0)
-            voxel = max(grid.voxel_size)
+        voxel = max(grid.voxel_size)
+        if np.all(size < voxel) or not quality_masks(sample, grid).region.any():
             raise SampleError(
                 f"sample {sample.name!r} is too small for the reconstruction grid: its content spans "
-                f"{size[0]:.3g} x {size[1]:.3g} x {size[2]:.3g} mm (x, y, z) and holds no voxel centre of the "
-                f"{' x '.join(map(str, grid.shape))} grid of {voxel:.3g} mm voxels; a sample must span at least "
-                f"one voxel ({voxel:.3g} mm) on every axis"
+                f"{size[0]:.3g} x {size[1]:.3g} x {size[2]:.3g} mm (x, y, z), under one voxel of the "
+                f"{' x '.join(map(str, grid.shape))} grid of {voxel:.3g} mm voxels; the grid resolves samples "
+                f"that span at least one voxel ({voxel:.3g} mm) on some axis"
             )
 
 
