@@ -6,3 +6,12 @@ repos:
     hooks:
       - id: ruff-check
       - id: ruff-format
+  # Commit subjects of at most 72 characters (install with: pre-commit install --hook-type commit-msg).
+  - repo: local
+    hooks:
+      - id: subject-length
+        name: commit subject at most 72 characters
+        language: pygrep
+        entry: '\A[^\n]{73,}'
+        args: [--multiline]
+        stages: [commit-msg]
