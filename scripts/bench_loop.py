@@ -28,11 +28,10 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
-    from ctgym.baselines import make_policy
-
     from ctgym.acquisition import AcquisitionSession
     from ctgym.config import load_config
     from ctgym.observation import build_observation
+    from ctgym.policies import build_policy
     from ctgym.robot import RobotCell
     from ctgym.samples import get_sample
     from ctgym.sphere import Outcome
@@ -46,9 +45,7 @@ def main() -> None:
     t0 = time.perf_counter()
     session.scout()
     scout_s = time.perf_counter() - t0
-    policy = make_policy(
-        "inverse-power", rng=np.random.default_rng([args.seed, 1]), r_deg=cfg.sphere.r_deg, s=cfg.sphere.s
-    )
+    policy = build_policy("inverse-power", config=cfg, seed=args.seed)
     iteration_s = []
     t_loop = time.perf_counter()
     while session.n_acquired < cfg.acquisition.budget:
