@@ -41,7 +41,7 @@ from ctgym.ct.score import l0_scores
 from ctgym.ct.segment import segment, segmentation_regions
 from ctgym.errors import CalibrationError, CtGymError, SampleError
 from ctgym.geometry import ConeBeamGeometry, VolumeGeometry
-from ctgym.metrics import reconstruction_quality
+from ctgym.metrics import quality_masks, reconstruction_quality
 from ctgym.robot import RobotCell
 from ctgym.samples import Sample
 from ctgym.sphere import Outcome, ScoreMap
@@ -426,8 +426,6 @@ class AcquisitionSession:
 def _check_resolved(sample: Sample, *grids: VolumeGeometry) -> None:
     """``SampleError`` if the sample's content is smaller than one voxel of a grid on every axis,
     or leaves the quality figures' non-absorber region empty there (``ctgym.metrics``)."""
-    from ctgym.metrics import quality_masks
-
     lo = np.min([p.shape.bounds()[0] for p in sample.parts if p.role == "sample"], axis=0)
     hi = np.max([p.shape.bounds()[1] for p in sample.parts if p.role == "sample"], axis=0)
     size = hi - lo
