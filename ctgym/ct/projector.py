@@ -26,6 +26,12 @@ bounded by processing rays in chunks of at most ``max_samples`` (slice, ray) poi
 
 ``Projector`` holds the per-ray set-up of one geometry for reuse (e.g. across CG iterations);
 ``forward_project`` and ``back_project`` are the public one-shot functions.
+
+On the CPU a projector can also keep ``A`` itself (:meth:`Projector.keep_matrix`): the same
+bilinear weights, read off the sampling grids once, as a SciPy CSR matrix and its transpose.
+``forward`` and ``adjoint`` are then sparse products, about three times faster than
+``grid_sample`` and its backward for reconstruction-sized views, for about 64 bytes per
+(slice, ray) point instead of the grids' 8; results agree to float32 rounding.
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sparse
 import torch
 import torch.nn.functional as F
 
@@ -220,6 +227,7 @@ class Projector:
         n_rays = geom.n_views * rows * cols
         self._plans: list[list[_Chunk]] | None = None
         self._grids: list[list[torch.Tensor]] | None = None
+        self._matrix: tuple[sparse.csr_matrix, sparse.csr_matrix] | None = None  # (A, A^T)
         if n_rays * _PLAN_BYTES_PER_RAY <= _PLAN_CACHE_BYTES[kind]:
             self._plans = [self._plan_block(lo, hi) for lo, hi in self._blocks]
         if cache_grids:
@@ -247,6 +255,72 @@ class Projector:
             self._plans = [self._plan_block(lo, hi) for lo, hi in self._blocks]
         self._grids = [[self._grid(c) for c in plan] for plan in self._plans]
         return True
+
+    def matrix_bytes(self) -> int:
+        """Memory ``A`` and ``A^T`` take as CSR matrices, bytes; before :meth:`keep_matrix`, an
+        upper bound (four bilinear weights of 4 + 4 bytes per (slice, ray) point, twice)."""
+        if self._matrix is not None:
+            return sum(m.data.nbytes + m.indices.nbytes + m.indptr.nbytes for m in self._matrix)
+        return sum(64 * c.n_k * c.rays.numel() for c in self.chunks)
+
+    @property
+    def matrix_kept(self) -> bool:
+        """Whether ``A`` is kept as a sparse matrix (``forward`` and ``adjoint`` use it)."""
+        return self._matrix is not None
+
+    def keep_matrix(self, max_bytes: int | None = None) -> bool:
+        """Keep ``A`` and ``A^T`` as SciPy CSR matrices if they fit ``max_bytes`` (default: always).
+
+        CPU only (``False`` on other devices). The matrix holds exactly the bilinear weights
+        ``grid_sample`` applies (``align_corners=False``, zero padding) times each ray's step,
+        rows the flat rays of ``(V, rows, cols)``, columns the flat voxels of ``(nz, ny, nx)``.
+        Returns whether it is kept.
+        """
+        if self._matrix is not None:
+            return True
+        if self.device.type != "cpu" or (max_bytes is not None and self.matrix_bytes() > max_bytes):
+            return False
+        rows_, cols_, vals_ = [], [], []
+        for chunk, grid in self._iter_chunks():
+            r, c, v = self._chunk_entries(chunk, grid)
+            rows_.append(r)
+            cols_.append(c)
+            vals_.append(v)
+        shape = (int(np.prod(self.proj_shape)), self.vol_geom.n_voxels)
+        if rows_:
+            coo = sparse.coo_matrix(
+                (np.concatenate(vals_), (np.concatenate(rows_), np.concatenate(cols_))), shape=shape, dtype=np.float32
+            )
+            coo.has_canonical_format = True  # no (ray, voxel) pair twice: skip the duplicate sort
+            a = coo.tocsr()
+        else:
+            a = sparse.csr_matrix(shape, dtype=np.float32)
+        self._matrix = (a, a.T.tocsr())
+        self._grids = None  # the matrix replaces them
+        return True
+
+    def _chunk_entries(self, chunk: _Chunk, grid: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The non-zero entries ``(ray, voxel, weight)`` of a chunk: ``grid_sample``'s bilinear
+        weights (``align_corners=False``, zeros outside, float32 as it computes them) times the
+        ray's step; int64, int64, float32 arrays."""
+        perm = _AXIS_LAYOUT[chunk.axis][0]
+        n_h, n_w = (self.vol_geom.shape[i] for i in perm[1:])
+        strides = [int(np.prod(self.vol_geom.shape[i + 1 :])) for i in range(3)]  # of (z, y, x)
+        s_a, s_h, s_w = (strides[i] for i in perm)
+        g = grid[:, :, 0, :].cpu().numpy()  # (n_k, R, 2) as (W, H)
+        ix = ((g[..., 0] + np.float32(1)) * np.float32(n_w) - np.float32(1)) / np.float32(2)
+        iy = ((g[..., 1] + np.float32(1)) * np.float32(n_h) - np.float32(1)) / np.float32(2)
+        x0, y0 = np.floor(ix), np.floor(iy)
+        fx, fy = ix - x0, iy - y0
+        gx, gy = 1 - fx, 1 - fy
+        weights = np.stack([gx * gy, fx * gy, gx * fy, fx * fy]) * chunk.step.cpu().numpy()  # (4, n_k, R)
+        xx = x0.astype(np.int64)[None] + np.array([0, 1, 0, 1])[:, None, None]
+        yy = y0.astype(np.int64)[None] + np.array([0, 0, 1, 1])[:, None, None]
+        ok = (xx >= 0) & (xx < n_w) & (yy >= 0) & (yy < n_h) & (weights > 0)  # (4, n_k, R)
+        k = np.arange(chunk.k0, chunk.k0 + chunk.n_k, dtype=np.int64)[None, :, None]
+        voxel = k * s_a + yy * s_h + xx * s_w
+        ray = np.broadcast_to(chunk.rays.cpu().numpy()[None, None, :], ok.shape)
+        return ray[ok], voxel[ok], weights[ok].astype(np.float32)
 
     # ------------------------------------------------------------------ set-up
 
@@ -482,6 +556,9 @@ class Projector:
         n_c = self._channels(volume, self.vol_geom.shape, "volume")
         vols = volume.unsqueeze(0) if n_c is None else volume  # (C, nz, ny, nx)
         c = vols.shape[0]
+        if self._matrix is not None:
+            out = _sparse_apply(self._matrix[0], vols.reshape(c, -1)).view(c, *self.proj_shape)
+            return out[0] if n_c is None else out
         out = torch.zeros(
             (c, int(np.prod(self.proj_shape))), dtype=torch.float32, device=volume.device
         )  # (C, V*rows*cols)
@@ -506,6 +583,9 @@ class Projector:
         n_c = self._channels(projections, self.proj_shape, "projections")
         c = 1 if n_c is None else n_c
         flat = projections.reshape(c, -1)
+        if self._matrix is not None:
+            out = _sparse_apply(self._matrix[1], flat).view(c, *self.vol_geom.shape)
+            return out[0] if n_c is None else out
         acc: dict[int, torch.Tensor] = {}
         zero = torch.zeros((), dtype=torch.float32, device=projections.device)
         with torch.no_grad():
@@ -530,6 +610,13 @@ class Projector:
         return out[0] if n_c is None else out
 
     __call__ = forward
+
+
+def _sparse_apply(matrix: sparse.csr_matrix, x: torch.Tensor) -> torch.Tensor:
+    """``matrix @ x`` per channel: ``x`` ``(C, N)`` float32 CPU tensor -> ``(C, M)`` float32."""
+    xs = x.detach().numpy()
+    out = matrix @ (xs[0] if xs.shape[0] == 1 else xs.T)  # (M,) or (M, C)
+    return torch.from_numpy(np.ascontiguousarray(out.reshape(matrix.shape[0], -1).T))
 
 
 def forward_project(volume: torch.Tensor, vol_geom: VolumeGeometry, geom: ConeBeamGeometry) -> torch.Tensor:

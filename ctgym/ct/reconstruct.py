@@ -53,6 +53,9 @@ Callback = Callable[[int, torch.Tensor, float], None]
 
 # Kept sampling grids make each projection about 20 % faster on CPU; keep them up to this size.
 _GRID_BYTES = {"cpu": 512 << 20, "cuda": 8 << 30}
+# A full group of IncrementalCG keeps A as a sparse matrix on the CPU (forward and adjoint about
+# 2 and 5 times faster than with grids, building it costs about 14 ms a 32 x 32 view), up to this size.
+_MATRIX_BYTES = 768 << 20
 
 
 def _dot(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -124,7 +127,8 @@ class IncrementalCG:
 
     Views are kept in groups of at most ``group_views`` (each with its own :class:`Projector`
     and, within the memory bound, kept sampling grids), so adding a view re-plans one small
-    group, not the whole set.
+    group, not the whole set. On the CPU a full group keeps its ``A`` as a sparse matrix
+    (:meth:`Projector.keep_matrix`, within ``_MATRIX_BYTES``), which the iterations then apply.
 
     Args:
         vol_geom: the grid of ``x``.
@@ -132,6 +136,8 @@ class IncrementalCG:
         tikhonov: ``lam`` relative to the mean row sum of ``A^T W A`` (>= 0).
         x0: ``(nz, ny, nx)`` float32 start (copied); None for zeros.
         group_views: views per group.
+        keep_matrices: let full groups keep sparse matrices on the CPU (worth it when the views
+            are iterated over again and again, as in the acquisition loop).
     """
 
     def __init__(
@@ -142,6 +148,7 @@ class IncrementalCG:
         tikhonov: float = 1e-2,
         x0: torch.Tensor | None = None,
         group_views: int = 16,
+        keep_matrices: bool = True,
     ):
         if not tikhonov >= 0:
             raise ConfigError(f"tikhonov must be >= 0, got {tikhonov!r}")
@@ -151,6 +158,7 @@ class IncrementalCG:
         self.device = torch.device(device)
         self.tikhonov = float(tikhonov)
         self.group_views = int(group_views)
+        self.keep_matrices = bool(keep_matrices) and self.device.type == "cpu"
         self._groups: list[_Group] = []
         self._zero_start = x0 is None
         if x0 is None:
@@ -199,8 +207,11 @@ class IncrementalCG:
         )
         if projector is not None:
             op_new = _projector(projections, self.vol_geom, geom, projector)
-        else:  # a view about to join the open group plans its rays but keeps no grids
-            op_new = _projector(projections, self.vol_geom, geom, None, keep=not merge and self._grid_budget())
+        else:  # a view about to join the open group plans its rays but keeps no grids, nor does a full group
+            full = self.keep_matrices and geom.n_views >= self.group_views
+            op_new = _projector(
+                projections, self.vol_geom, geom, None, keep=not (merge or full) and self._grid_budget()
+            )
         if op_new.device != self.device:
             raise GeometryError(f"projections are on {op_new.device}, the reconstruction on {self.device}")
         w = _weights(weights, op_new)
@@ -228,15 +239,59 @@ class IncrementalCG:
                     ]
                 )
             )
-            op = _projector(projections, self.vol_geom, merged, None, check=False, keep=self._grid_budget())
+            full = self.keep_matrices and merged.n_views >= self.group_views
+            op = _projector(
+                projections, self.vol_geom, merged, None, check=False, keep=not full and self._grid_budget()
+            )
             self._groups.append(_Group(op, torch.cat([last.r, r]), w_all, sealed=False))
         else:
             self._groups.append(_Group(op_new, r, w, sealed=projector is not None or geom.n_views >= self.group_views))
+        self._keep_matrix(self._groups[-1])
+
+    def _keep_matrix(self, grp: _Group) -> None:
+        """A full group (it takes no more views: worth the set-up) keeps its sparse matrix within
+        the matrices' bound, else its sampling grids within theirs."""
+        if self.keep_matrices and grp.op.geom.n_views >= self.group_views:
+            if not grp.op.keep_matrix(self._matrix_budget()):
+                grp.op.keep_grids(self._grid_budget())
+
+    def _matrix_budget(self) -> int:
+        """Bytes of sparse matrices a full group may still keep: all groups share one bound."""
+        return max(0, _MATRIX_BYTES - sum(grp.op.matrix_bytes() for grp in self._groups if grp.op.matrix_kept))
 
     def _grid_budget(self) -> int:
         """Bytes of sampling grids a new group may still keep: all groups share one bound."""
         kept = sum(grp.op.grid_bytes() for grp in self._groups if grp.op.grids_kept)
         return max(0, _GRID_BYTES["cuda" if self.device.type == "cuda" else "cpu"] - kept)
+
+    def state(self) -> dict:
+        """The solver's state without its projectors: tensors (cloned), the groups' geometries and
+        scalars, for :meth:`from_state` (a snapshot to store or to restore many times)."""
+        return {
+            "x": self.x.clone(),
+            "g": self._g.clone(),
+            "ref": self._ref.clone(),
+            "scale_sum": self._scale_sum,
+            "zero_start": self._zero_start,
+            "groups": [(grp.op.geom, grp.r.clone(), grp.w, grp.sealed) for grp in self._groups],
+        }
+
+    @classmethod
+    def from_state(cls, state: dict, vol_geom: VolumeGeometry, device, **kwargs) -> IncrementalCG:
+        """The solver of a :meth:`state` snapshot, its projectors planned anew (``kwargs`` as the
+        constructor's: ``tikhonov``, ``group_views``, ``keep_matrices``). Continues exactly
+        where the snapshot's solver was."""
+        out = cls(vol_geom, device, **kwargs)
+        out.x, out._g, out._ref = (state[k].to(out.device).clone() for k in ("x", "g", "ref"))
+        out._scale_sum = float(state["scale_sum"])
+        out._zero_start = bool(state["zero_start"])
+        for geom, r, w, sealed in state["groups"]:
+            r = r.to(out.device).clone()
+            keep = out._grid_budget() if not (out.keep_matrices and geom.n_views >= out.group_views) else 0
+            op = _projector(r, vol_geom, geom, None, check=False, keep=keep)
+            out._groups.append(_Group(op, r, None if w is None else w.to(out.device), sealed))
+            out._keep_matrix(out._groups[-1])
+        return out
 
     def solve(self, iterations: int, *, tol: float = 1e-6, callback: Callback | None = None) -> torch.Tensor:
         """Run at most ``iterations`` CG iterations from the current ``x``; returns the live ``x``.
@@ -330,7 +385,9 @@ def cg(
     op = _projector(projections, vol_geom, geom, projector)
     if x0 is not None:
         op.check_tensor(x0, op.vol_geom.shape, "x0")
-    state = IncrementalCG(vol_geom, projections.device, tikhonov=tikhonov, x0=x0, group_views=geom.n_views)
+    state = IncrementalCG(
+        vol_geom, projections.device, tikhonov=tikhonov, x0=x0, group_views=geom.n_views, keep_matrices=False
+    )
     state.add_views(projections, geom, weights, projector=op)
     x = state.solve(iterations, tol=tol, callback=callback)
     if nonneg:

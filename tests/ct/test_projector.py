@@ -294,3 +294,36 @@ def test_cached_view_plans_give_the_same_operator():
     assert torch.equal(mixed.forward(x), fresh_f)
     assert torch.equal(mixed.adjoint(y), fresh_b)
     projector.clear_plan_cache()
+
+
+@pytest.mark.parametrize(
+    ("vol_geom", "geom"),
+    [
+        (VolumeGeometry((20, 24, 28), (1.1, 0.9, 1.0)), _views(DIRECTIONS)),
+        (VolumeGeometry((17, 16, 9), (1.0, 1.25, 2.5)), _views(DIRECTIONS)),
+        (VolumeGeometry((16, 16, 16), 2.0), _views(DIRECTIONS[:4], sod=20.0, sdd=60.0, pixel=3.0)),
+    ],
+    ids=["non-cubic", "anisotropic", "truncated-rays"],
+)
+def test_kept_matrix_is_the_same_operator(vol_geom, geom):
+    """The sparse matrix holds grid_sample's own weights: forward and adjoint agree with the
+    grid path to float32 rounding, channels included, and its transpose is exact."""
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn((2, *vol_geom.shape), generator=g)
+    y = torch.randn((2, geom.n_views, *geom.det_shape), generator=g)
+    grid_op, matrix_op = Projector(vol_geom, geom), Projector(vol_geom, geom)
+    assert matrix_op.keep_matrix() and matrix_op.matrix_kept and not grid_op.matrix_kept
+    for a, b in ((grid_op.forward(x), matrix_op.forward(x)), (grid_op.adjoint(y), matrix_op.adjoint(y))):
+        assert a.shape == b.shape and b.dtype == torch.float32
+        assert (a - b).abs().max() <= 1e-5 * a.abs().max()
+    assert torch.equal(matrix_op.forward(x[0]), matrix_op.forward(x)[0])
+    lhs = (matrix_op.forward(x[0]).double() * y[0].double()).sum()
+    rhs = (x[0].double() * matrix_op.adjoint(y[0]).double()).sum()
+    assert abs(lhs - rhs) <= 1e-6 * abs(lhs)
+
+
+def test_keep_matrix_respects_its_bound():
+    op = Projector(VolumeGeometry((8, 8, 8), 2.0), _views(DIRECTIONS[:2]))
+    assert op.keep_matrix(max_bytes=op.matrix_bytes() - 1) is False and not op.matrix_kept
+    bound = op.matrix_bytes()
+    assert op.keep_matrix(max_bytes=bound) and 0 < op.matrix_bytes() <= bound

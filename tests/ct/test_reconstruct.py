@@ -239,6 +239,7 @@ def test_incremental_cg_groups_share_one_grid_memory_bound(problem, monkeypatch)
     _, b, _ = problem
     one_view = Projector(VOL, GEOM[:1]).grid_bytes()
     monkeypatch.setitem(rec._GRID_BYTES, "cpu", int(8.5 * one_view))  # room for about 8 views' grids
+    monkeypatch.setattr(rec, "_MATRIX_BYTES", 0)  # full groups would keep matrices instead
     state = IncrementalCG(VOL, tikhonov=1e-2, group_views=4)
     for n in range(20):
         state.add_views(b[n : n + 1], GEOM[n : n + 1])
@@ -246,3 +247,37 @@ def test_incremental_cg_groups_share_one_grid_memory_bound(problem, monkeypatch)
     assert 0 < sum(kept) <= 8.5 * one_view * 1.2 and len(kept) < len(state._groups)
     x = state.solve(4).clone()
     assert _rel(x, cg(b[:20], VOL, GEOM[:20], iterations=4, tikhonov=1e-2)) < 1e-4
+
+
+def test_incremental_cg_full_groups_keep_matrices_within_one_bound(problem, monkeypatch):
+    """Full groups apply A as a sparse matrix, the matrices of all groups within one bound, and
+    the result is the same as with sampling grids (and as one-shot CG)."""
+    import importlib
+
+    rec = importlib.import_module("ctgym.ct.reconstruct")
+    _, b, _ = problem
+    four_views = Projector(VOL, GEOM[:4]).matrix_bytes()
+    monkeypatch.setattr(rec, "_MATRIX_BYTES", int(2.5 * four_views))  # room for two full groups
+    state = IncrementalCG(VOL, tikhonov=1e-2, group_views=4)
+    for n in range(18):
+        state.add_views(b[n : n + 1], GEOM[n : n + 1])
+    kept = [g.op.matrix_kept for g in state._groups]
+    assert kept[:2] == [True, True] and not any(kept[2:]), kept
+    x = state.solve(4).clone()
+    assert _rel(x, cg(b[:18], VOL, GEOM[:18], iterations=4, tikhonov=1e-2)) < 1e-4
+
+
+@pytest.mark.parametrize("matrices", [True, False], ids=["matrices", "grids"])
+def test_incremental_cg_state_restores_the_solver_exactly(problem, matrices):
+    """A solver rebuilt from its state() continues exactly as the original does."""
+    _, b, _ = problem
+    kwargs = {"tikhonov": 1e-2, "group_views": 4, "keep_matrices": matrices}
+    original = IncrementalCG(VOL, **kwargs)
+    for n in range(10):
+        original.add_views(b[n : n + 1], GEOM[n : n + 1])
+    original.solve(3)
+    restored = IncrementalCG.from_state(original.state(), VOL, "cpu", **kwargs)
+    assert [g.op.matrix_kept for g in restored._groups] == [g.op.matrix_kept for g in original._groups]
+    for state in (original, restored):
+        state.add_views(b[10:11], GEOM[10:11])
+    assert torch.equal(restored.solve(2), original.solve(2))
