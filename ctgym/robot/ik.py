@@ -162,6 +162,7 @@ class PoseSolver:
         self._seed_qs = np.array([q for _, q in SEED_CONFIGURATIONS.values()], dtype=float)
         self._init_rigid()
         self.stats = {"ik_runs": 0, "ik_iters": 0, "prechecks": 0, "precheck_rejects": 0}
+        self._candidate_cache: dict[tuple, list] = {}
 
     # -- setup ------------------------------------------------------------------------------
     def _collision_pairs(self) -> list[tuple[list[int], list[int]]]:
@@ -281,13 +282,12 @@ class PoseSolver:
         d_vec = d_vec / norm
         if q_start is not None:
             q_start = np.asarray(q_start, dtype=float).reshape(7)
-        candidates = []
-        for roll in self.rolls() if rolls is None else np.asarray(rolls, dtype=float).reshape(-1):
-            if any(abs(np.angle(np.exp(1j * (roll - r)))) < 1e-9 for r in exclude_rolls):
-                continue
-            r_lab, pos, rot = self.target(d_vec, roll)
-            if self.rigid_ok(pos, rot):
-                candidates.append((roll, r_lab, pos, rot))
+        roll_list = self.rolls() if rolls is None else np.asarray(rolls, dtype=float).reshape(-1)
+        candidates = [
+            c
+            for c in self._candidates(d_vec, roll_list)
+            if not any(abs(np.angle(np.exp(1j * (c[0] - r)))) < 1e-9 for r in exclude_rolls)
+        ]
         if not candidates:
             return
         ref_rot = None
@@ -295,8 +295,9 @@ class PoseSolver:
             self.scene.kinematics(self.data, q_start)
             ref_rot = self.data.site_xmat[self.scene.sample_site].reshape(3, 3).copy()
         ranked = []
-        for roll, r_lab, pos, rot in candidates:
-            seeds = self._ranked_seeds(pos, rot, q_start)
+        for roll, r_lab, pos, rot, fixed in candidates:
+            seeds = fixed if q_start is None else [(0.0, self._align_q7(np.clip(q_start, self._lo, self._hi), rot))]
+            seeds = seeds + ([] if q_start is None else fixed)
             # With a start configuration, the roll nearest to the current pose first (short moves);
             # else the roll that some fixed seed matches best (fast convergence).
             key = seeds[0][0] if ref_rot is None else _rot_angle(ref_rot, rot)
@@ -319,6 +320,31 @@ class PoseSolver:
                 )
 
     # -- internals --------------------------------------------------------------------------
+    def _candidates(self, d_vec: np.ndarray, rolls: np.ndarray) -> list[tuple]:
+        """The rolls of a direction whose rigid parts clear the beam and the scene, each as
+        ``(roll, R_lab, pos, rot, fixed seeds ranked)`` (:meth:`target`, :meth:`_ranked_seeds`).
+
+        A pure function of the direction and the rolls, so it is kept per direction (at most
+        ``_CANDIDATE_CACHE`` of them): the acquisition loop asks again and again for the same
+        sphere pixels, and only the IK from the current configuration depends on where the arm is.
+        """
+        key = (d_vec.tobytes(), rolls.tobytes())
+        hit = self._candidate_cache.get(key)
+        if hit is not None:
+            return hit
+        out = []
+        for roll in rolls:
+            r_lab, pos, rot = self.target(d_vec, roll)
+            if self.rigid_ok(pos, rot):
+                seeds = self._ranked_seeds(pos, rot, None)
+                for arr in (r_lab, pos, rot, *(q for _, q in seeds)):
+                    arr.setflags(write=False)  # shared by every later call: never written in place
+                out.append((float(roll), r_lab, pos, rot, seeds))
+        if len(self._candidate_cache) >= _CANDIDATE_CACHE:
+            self._candidate_cache.pop(next(iter(self._candidate_cache)))  # the oldest first out
+        self._candidate_cache[key] = out
+        return out
+
     def _ranked_seeds(self, pos: np.ndarray, rot: np.ndarray, q_start) -> list[tuple[float, np.ndarray]]:
         """Seeds with joint 7 aligned to the target: ``q_start`` first if given, then the fixed
         seeds sorted by their remaining distance to the target (rotation angle in rad plus the
@@ -401,6 +427,10 @@ class PoseSolver:
         self.stats["ik_iters"] += it
         return None
 
+
+_CANDIDATE_CACHE = 8192
+"""Directions whose roll candidates a ``PoseSolver`` keeps (a few kB each; the paper's loop
+sphere has 4,332 pixels)."""
 
 _VMAX = np.array([2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61])
 """Panda joint velocity limits, rad/s (``docs/robot.md``): the solution closest to ``q_start`` is the one
