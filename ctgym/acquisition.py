@@ -20,10 +20,18 @@ any other value draws another realisation of the same noise and pose error.
 
 A scout scan that acquires no image, or whose first ``SCOUT_PROBE`` imaged poses all fail
 calibration, raises ``CtGymError`` naming how many poses failed and the most common reason.
+
+The scout scan is replayed where it can be: with no hardware faults (``robot.
+hardware_failure_prob`` 0) and its motion planner seeded by the scout pixel, not by the episode,
+the whole scan -- poses, images, reconstruction, scores -- is a fixed function of the sample,
+the noise seed and the config. Its result (``ScoutState``) is then kept in the measurement cache
+under ``scout_key()`` and restored by later sessions on the same sample, which advance the
+episode's generator as the scan's moves would have, so a replayed episode is the live one.
 """
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import re
 from collections import Counter
@@ -34,7 +42,7 @@ import numpy as np
 import torch
 
 from ctgym.calibration import calibrated_or_commanded
-from ctgym.config import Config, torch_device
+from ctgym.config import Config, config_hash, torch_device
 from ctgym.ct.physics import Measurement, bin_measurement, ground_truth_volume, simulate
 from ctgym.ct.reconstruct import IncrementalCG, reconstruct
 from ctgym.ct.score import l0_scores
@@ -46,7 +54,15 @@ from ctgym.robot import RobotCell
 from ctgym.samples import Sample
 from ctgym.sphere import Outcome, ScoreMap
 
-__all__ = ["SCOUT_PROBE", "Acquired", "AcquisitionSession", "FinalEvaluation", "PoseRecord", "StepResult"]
+__all__ = [
+    "SCOUT_PROBE",
+    "Acquired",
+    "AcquisitionSession",
+    "FinalEvaluation",
+    "PoseRecord",
+    "ScoutState",
+    "StepResult",
+]
 
 SCOUT_PROBE = 8  # the scout gives up when this many imaged poses in a row fail calibration from its start
 
@@ -81,6 +97,11 @@ class Acquired(NamedTuple):
     final_geom: ConeBeamGeometry
     true_geom: ConeBeamGeometry  # one view at the real pose, scanner binning (for diagnostics)
 
+    def to(self, device) -> Acquired:
+        """This entry with its images and weights on ``device`` (itself where they are already)."""
+        tensors = {f: getattr(self, f).to(device) for f in self._fields if f.endswith(("_image", "_weight"))}
+        return self._replace(**tensors)
+
 
 class FinalEvaluation(NamedTuple):
     """The final reconstruction of an episode and its figures against the ground truth."""
@@ -93,6 +114,26 @@ class StepResult(NamedTuple):
     outcome: Outcome
     record: PoseRecord
     quality: float | None  # loop-reconstruction quality after the step (None if not acquired)
+
+
+class ScoutState(NamedTuple):
+    """Everything a finished scout scan leaves in a session (see the module docstring)."""
+
+    records: list  # [PoseRecord]
+    items: list  # [Acquired], the pool
+    q: np.ndarray  # (7,) where the arm stopped
+    measurement_time_s: float
+    n_moves: int  # RobotCell.move calls (three draws of the episode's generator each)
+    volume: torch.Tensor  # (nz, ny, nx) loop reconstruction
+    recon: dict | None  # IncrementalCG.state() (method "cg")
+    coarse: ScoreMap
+    dense: ScoreMap
+    segmentation: object
+
+
+def _stable_seed(*parts) -> int:
+    """A 64-bit seed that is a fixed function of ``parts`` (their ``repr``)."""
+    return int.from_bytes(hashlib.sha256(repr(parts).encode()).digest()[:8], "little")
 
 
 @dataclass
@@ -163,6 +204,8 @@ class AcquisitionSession:
         self._truth_loop: torch.Tensor | None = None
         self.segmentation = None  # the latest Segmentation of the loop reconstruction
         self._segment_regions = None
+        self._n_moves = 0
+        self.scout_replayed = False  # the scout scan was restored from the measurement cache
 
     # ------------------------------------------------------------------ attempts
     @property
@@ -179,7 +222,10 @@ class AcquisitionSession:
         solution = self.robot.solve(direction, q_start=self.q)
         if solution is None:
             return record
-        move = self.robot.move(self.q, solution, self.rng)
+        # The scout's planner is seeded by its pixel, so that the scan does not depend on the episode.
+        planner_seed = _stable_seed("scout", int(pixel)) if phase == "scout" else None
+        move = self.robot.move(self.q, solution, self.rng, planner_seed=planner_seed)
+        self._n_moves += 1
         if move is None:  # no collision-free path to any valid roll
             return record
         solution = move.solution  # the roll really moved to
@@ -217,8 +263,7 @@ class AcquisitionSession:
         """Simulate and calibrate the image of a pose: ``(acquired, reprojection px, None)``, or
         ``(None, None, reason)`` on a calibration failure."""
         cfg = self.config
-        seed = int.from_bytes(hashlib.sha256(repr(key).encode()).digest()[:8], "little")
-        rng = np.random.default_rng(seed)
+        rng = np.random.default_rng(_stable_seed(*key))
         rot_real, t_real = self.robot.real_pose(solution, rng)
         raw_geom = self.scanner.geometry(rot_real, t_real, binning=1)
         measurement = simulate(self.sample, raw_geom, cfg, rng)
@@ -257,6 +302,61 @@ class AcquisitionSession:
         """Attempt every coarse direction, reconstruct, segment, score, initialise the dense map."""
         if self.records:
             raise RuntimeError("scout() runs once, at the start of a session")
+        key = self.scout_key()
+        stored = self._cache.get(key) if key is not None and self._cache is not None else None
+        if stored is not None:
+            self._restore_scout(stored)
+            if progress is not None:
+                for rec in self.records:
+                    progress(rec)
+            return
+        self._scout_live(progress)
+        if key is not None and self._cache is not None:
+            self._cache[key] = self._scout_state()
+
+    def scout_key(self) -> tuple | None:
+        """The cache key of this session's scout scan, or ``None`` where it cannot be replayed
+        (hardware faults on: the scan then depends on the episode's generator)."""
+        cfg = self.config
+        if cfg.robot.hardware_failure_prob > 0:
+            return None
+        parts = (cfg.scanner, cfg.physics, cfg.robot, cfg.calibration, cfg.recon, cfg.sphere, cfg.device)
+        return ("scout", self._sample_key, self.noise_seed, config_hash(*parts))
+
+    def _scout_state(self) -> ScoutState:
+        return ScoutState(
+            records=copy.deepcopy(self.records),
+            items=list(self.pool.items),
+            q=self.q.copy(),
+            measurement_time_s=self.measurement_time_s,
+            n_moves=self._n_moves,
+            volume=self.volume.clone(),
+            recon=self._recon.state() if self._recon is not None else None,
+            coarse=copy.deepcopy(self.coarse),
+            dense=copy.deepcopy(self.dense),
+            segmentation=self.segmentation,
+        )
+
+    def _restore_scout(self, state: ScoutState) -> None:
+        """Continue from a stored scout scan as if it had just run (the episode's generator too)."""
+        self.records = copy.deepcopy(state.records)
+        self.pool.items = [a.to(self.device) for a in state.items]
+        self.q = np.array(state.q, dtype=np.float64)
+        self.measurement_time_s = float(state.measurement_time_s)
+        self._n_moves = int(state.n_moves)
+        self.robot.skip_move_draws(self.rng, state.n_moves)
+        rc = self.config.recon
+        if state.recon is not None:
+            self._recon = IncrementalCG.from_state(state.recon, self.loop_vol, self.device, tikhonov=rc.tikhonov)
+            self.volume = self._recon.x.clone()
+        else:
+            self.volume = state.volume.to(self.device).clone()
+        self.coarse = copy.deepcopy(state.coarse)
+        self.dense = copy.deepcopy(state.dense)
+        self.segmentation = state.segmentation
+        self.scout_replayed = True
+
+    def _scout_live(self, progress) -> None:
         sph = self.config.sphere
         directions = self.coarse.directions()  # (npix_coarse, 3)
         dense_pixels = ScoreMap(sph.loop_nside).pixel_of(directions)

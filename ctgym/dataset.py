@@ -3,8 +3,9 @@
 An image is a fixed function of the sample and the pose: its noise and pose error are seeded by
 ``(sample key, direction, roll)``, the key ``AcquisitionSession`` caches measurements under. A
 ``MeasurementStore`` keeps those entries (the simulated, calibrated ``Acquired`` and its
-reprojection error) as files, one per key, under a folder per config (the hash of the sections
-an image depends on) and sample::
+reprojection error), and each sample's scout scan (``ScoutState``, where it can be replayed), as
+files, one per key, under a folder per config (the hash of the sections an image depends on)
+and sample::
 
     DIR/<config hash>/<sample key>/<key hash>.pt
     DIR/<config hash>/<sample key>/built.json     the sample's build finished
@@ -28,6 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ctgym.acquisition import ScoutState
 from ctgym.config import Config, config_hash, load_config
 
 __all__ = ["MeasurementStore", "SampleMeasurements", "build_dataset"]
@@ -58,7 +60,10 @@ class SampleMeasurements:
         try:
             entry = torch.load(path, map_location=self.device, weights_only=False)
             found = entry["key"] == repr(key)  # False on a hash collision: not this pose
-            value = (entry["acquired"], entry["reprojection_px"], entry["failure"])
+            if "scout" in entry:
+                value = entry["scout"]
+            else:
+                value = (entry["acquired"], entry["reprojection_px"], entry["failure"])
         except (OSError, EOFError, RuntimeError, pickle.UnpicklingError, KeyError, TypeError):
             found = False  # an unreadable entry (a torn or foreign file) is simulated again
         if not found:
@@ -71,16 +76,16 @@ class SampleMeasurements:
         return self._path(key).is_file()
 
     def __setitem__(self, key, value) -> None:
-        acquired, reprojection_px, failure = value
-        if acquired is not None:
-            tensors = {f: getattr(acquired, f).cpu() for f in acquired._fields if f.endswith(("_image", "_weight"))}
-            acquired = acquired._replace(**tensors)
+        if isinstance(value, ScoutState):  # a scout scan's result, the pool's tensors on the CPU
+            entry = {"key": repr(key), "scout": value._replace(items=[a.to("cpu") for a in value.items])}
+        else:
+            acquired, reprojection_px, failure = value
+            acquired = acquired.to("cpu") if acquired is not None else None
+            entry = {"key": repr(key), "acquired": acquired, "reprojection_px": reprojection_px, "failure": failure}
         path = self._path(key)
         self.folder.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-        torch.save(
-            {"key": repr(key), "acquired": acquired, "reprojection_px": reprojection_px, "failure": failure}, tmp
-        )
+        torch.save(entry, tmp)
         os.replace(tmp, path)
 
     def __len__(self) -> int:

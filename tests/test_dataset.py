@@ -43,7 +43,8 @@ def test_served_episode_equals_live_one_and_build_resumes(micro, tmp_path):
     served_env = RoboticCTEnv(config="tiny", sample="paper-1", overrides=micro, measurement_store=str(tmp_path / "ds"))
     served = _episode(served_env, seed=3)
     cache = served_env.session._cache
-    assert cache.hits == summary["entries"] and cache.misses == 0  # every image came from the data set
+    assert served_env.session.scout_replayed  # the scout scan came whole from the data set ...
+    assert cache.hits > 0 and cache.misses == 0  # ... and every loop image too
     _assert_same(live, served)
     assert served_env.final_quality() == live_env.final_quality()
 
@@ -58,3 +59,24 @@ def test_served_episode_equals_live_one_and_build_resumes(micro, tmp_path):
 def test_dataset_cli_errors_exit_2(tmp_path):
     assert main(["dataset", "build", "--config", "nope", "--samples", "random:val:0", "--out", str(tmp_path)]) == 2
     assert main(["dataset", "build", "--config", "tiny", "--samples", "random:val:999", "--out", str(tmp_path)]) == 2
+
+
+def test_replayed_scout_gives_the_live_episode_of_any_seed(micro, tmp_path):
+    """The scout scan stored by an episode of one seed replays into the live episode of another:
+    same poses, images, scores, rewards, and the episode's generator advanced as the live scan's."""
+    build_dataset("tiny", "random:train:5", tmp_path / "ds", seed=3, progress=False, overrides=micro)
+    served_env = RoboticCTEnv(config="tiny", sample="paper-1", overrides=micro, measurement_store=str(tmp_path / "ds"))
+    live_env = RoboticCTEnv(config="tiny", sample="paper-1", overrides=micro)
+    served, live = _episode(served_env, seed=11), _episode(live_env, seed=11)
+    assert served_env.session.scout_replayed and not live_env.session.scout_replayed
+    _assert_same(live, served)
+    assert served_env.np_random.random() == live_env.np_random.random()
+
+
+def test_scout_with_hardware_faults_is_never_replayed(micro, tmp_path):
+    """Faults make the scan depend on the episode's generator: nothing is stored or replayed."""
+    faulty = {**micro, "robot.hardware_failure_prob": 0.2}
+    env = RoboticCTEnv(config="tiny", sample="random:train:5", overrides=faulty, measurement_store=str(tmp_path))
+    for seed in (0, 1):
+        env.reset(seed=seed)
+        assert env.session.scout_key() is None and not env.session.scout_replayed

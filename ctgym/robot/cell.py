@@ -108,18 +108,22 @@ class RobotCell:
         return r_err @ np.asarray(solution.rotation), np.asarray(solution.translation_mm) + dt
 
     # -- motion -----------------------------------------------------------------------------
-    def move(self, q_from, solution: PoseSolution, rng: np.random.Generator) -> MoveResult | None:
+    def move(
+        self, q_from, solution: PoseSolution, rng: np.random.Generator, planner_seed: int | None = None
+    ) -> MoveResult | None:
         """Move from ``q_from`` to ``solution``; ``None`` if no collision-free path reaches any roll.
 
         Tries the straight joint path, then RRTConnect, then the direction's other valid rolls
         (each straight, then RRTConnect). A hardware failure (probability
         ``hardware_failure_prob``) stops the arm at a uniformly random time of the motion.
-        Always draws three numbers from ``rng`` first (failure, failure time, planner seed), so
-        the generator advances the same way whatever happens.
+        Always draws three numbers from ``rng`` first (failure, failure time, planner seed;
+        :meth:`skip_move_draws`), so the generator advances the same way whatever happens;
+        ``planner_seed`` replaces the drawn planner seed (it is drawn all the same).
         """
         q_from = self._as_q(q_from, "q_from")
         rc = self.config.robot
-        fail_draw, fail_time, seed = rng.random(), rng.random(), int(rng.integers(0, 2**31 - 1))
+        fail_draw, fail_time, seed = self._move_draws(rng)
+        seed = seed if planner_seed is None else int(planner_seed) % (2**31 - 1)
         planned = self.planner.plan(q_from, solution.q, seed)
         target = solution
         if planned is None:
@@ -136,6 +140,15 @@ class RobotCell:
             t_fail = fail_time * motion_s
             return MoveResult(t_fail, self.planner.stop_at(path, t_fail), True, target, t_fail, how)
         return MoveResult(motion_s + rc.exposure_s, path, False, target, motion_s, how)
+
+    @staticmethod
+    def _move_draws(rng: np.random.Generator) -> tuple[float, float, int]:
+        return rng.random(), rng.random(), int(rng.integers(0, 2**31 - 1))
+
+    def skip_move_draws(self, rng: np.random.Generator, n_moves: int) -> None:
+        """Advance ``rng`` as ``n_moves`` calls of :meth:`move` do (a replayed scan's moves)."""
+        for _ in range(int(n_moves)):
+            self._move_draws(rng)
 
     # -- rendering --------------------------------------------------------------------------
     def render(self, q=None, width: int = 480, height: int = 360) -> np.ndarray:
