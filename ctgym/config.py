@@ -84,7 +84,9 @@ class ReconConfig(_Section):
     final_shape: int = Field(720, ge=8, le=4096, description="voxels per edge of the final reconstruction")
     iterations: int = Field(30, ge=1, le=1000, description="CG iterations of a full reconstruction")
     method: Literal["cg", "sirt"] = "cg"
-    tikhonov: float = Field(1e-2, ge=0, le=1e6, description="Tikhonov weight, relative to the mean row sum of A^T A")
+    tikhonov: float = Field(
+        1e-3, ge=0, le=1e6, description="Tikhonov weight, relative to the mean row sum of A^T W A (as every YAML)"
+    )
     weighted: bool = Field(True, description="statistical weights from the counts")
 
     def loop_geometry(self) -> VolumeGeometry:
