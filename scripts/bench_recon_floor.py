@@ -118,6 +118,11 @@ def _cached_scan(path: str, sample, rotations: list[np.ndarray], cfg, rng: np.ra
     return images, weights
 
 
+def _fmt(value, spec: str) -> str:
+    """``value`` formatted by ``spec``, or ``n/a`` for a figure that could not be computed (``None``)."""
+    return "n/a" if value is None else format(value, spec)
+
+
 def _padded(grid, pad: int):
     """``grid`` grown by ``pad`` voxels of the same size on every side."""
     from ctgym.geometry import VolumeGeometry
@@ -240,8 +245,9 @@ def main() -> None:
                     r = rows[-1]
                     print(
                         f"{r['sample']:>12} {r['views']:5d} views noise={r['noise']!s:5} tikhonov {w:8.1e} "
-                        f"it {k:4d}: quality {r['quality']:.4f}  rmse {r['rmse']:.5f}  streak {r['streak']:.5f}  "
-                        f"rmse_all {r['rmse_all']:.5f}  (simulate {simulate_s:.0f} s, solve {reconstruct_s:.0f} s)",
+                        f"it {k:4d}: quality {_fmt(r['quality'], '.4f')}  rmse {_fmt(r['rmse'], '.5f')}  "
+                        f"streak {_fmt(r['streak'], '.5f')}  rmse_all {_fmt(r['rmse_all'], '.5f')}  "
+                        f"(simulate {simulate_s:.0f} s, solve {reconstruct_s:.0f} s)",
                         flush=True,
                     )
     if args.json:
