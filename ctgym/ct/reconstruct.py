@@ -208,10 +208,8 @@ class IncrementalCG:
         if projector is not None:
             op_new = _projector(projections, self.vol_geom, geom, projector)
         else:  # a view about to join the open group plans its rays but keeps no grids, nor does a full group
-            full = self.keep_matrices and geom.n_views >= self.group_views
-            op_new = _projector(
-                projections, self.vol_geom, geom, None, keep=not (merge or full) and self._grid_budget()
-            )
+            keep = not (merge or self._takes_matrix(geom.n_views)) and self._grid_budget()
+            op_new = _projector(projections, self.vol_geom, geom, None, keep=keep)
         if op_new.device != self.device:
             raise GeometryError(f"projections are on {op_new.device}, the reconstruction on {self.device}")
         w = _weights(weights, op_new)
@@ -239,21 +237,23 @@ class IncrementalCG:
                     ]
                 )
             )
-            full = self.keep_matrices and merged.n_views >= self.group_views
-            op = _projector(
-                projections, self.vol_geom, merged, None, check=False, keep=not full and self._grid_budget()
-            )
+            keep = not self._takes_matrix(merged.n_views) and self._grid_budget()
+            op = _projector(projections, self.vol_geom, merged, None, check=False, keep=keep)
             self._groups.append(_Group(op, torch.cat([last.r, r]), w_all, sealed=False))
         else:
             self._groups.append(_Group(op_new, r, w, sealed=projector is not None or geom.n_views >= self.group_views))
         self._keep_matrix(self._groups[-1])
 
+    def _takes_matrix(self, n_views: int) -> bool:
+        """Whether a group of ``n_views`` views is full and so tries to keep a sparse matrix (it
+        takes no more views: worth the set-up) rather than sampling grids."""
+        return self.keep_matrices and n_views >= self.group_views
+
     def _keep_matrix(self, grp: _Group) -> None:
-        """A full group (it takes no more views: worth the set-up) keeps its sparse matrix within
-        the matrices' bound, else its sampling grids within theirs."""
-        if self.keep_matrices and grp.op.geom.n_views >= self.group_views:
-            if not grp.op.keep_matrix(self._matrix_budget()):
-                grp.op.keep_grids(self._grid_budget())
+        """A full group keeps its sparse matrix within the matrices' bound, else its sampling
+        grids within theirs."""
+        if self._takes_matrix(grp.op.geom.n_views) and not grp.op.keep_matrix(self._matrix_budget()):
+            grp.op.keep_grids(self._grid_budget())
 
     def _matrix_budget(self) -> int:
         """Bytes of sparse matrices a full group may still keep: all groups share one bound."""
@@ -287,7 +287,7 @@ class IncrementalCG:
         out._zero_start = bool(state["zero_start"])
         for geom, r, w, sealed in state["groups"]:
             r = r.to(out.device).clone()
-            keep = out._grid_budget() if not (out.keep_matrices and geom.n_views >= out.group_views) else 0
+            keep = not out._takes_matrix(geom.n_views) and out._grid_budget()
             op = _projector(r, vol_geom, geom, None, check=False, keep=keep)
             out._groups.append(_Group(op, r, None if w is None else w.to(out.device), sealed))
             out._keep_matrix(out._groups[-1])

@@ -39,6 +39,7 @@ import mink
 import mujoco
 import numpy as np
 
+from ctgym.cache import LRUCache
 from ctgym.errors import RobotError
 from ctgym.geometry import rotation_from_direction
 from ctgym.robot.scene import EXCLUDED_LINK_PAIRS, Scene
@@ -162,7 +163,7 @@ class PoseSolver:
         self._seed_qs = np.array([q for _, q in SEED_CONFIGURATIONS.values()], dtype=float)
         self._init_rigid()
         self.stats = {"ik_runs": 0, "ik_iters": 0, "prechecks": 0, "precheck_rejects": 0}
-        self._candidate_cache: dict[tuple, list] = {}
+        self._candidate_cache = LRUCache(maxsize=_CANDIDATE_CACHE)
 
     # -- setup ------------------------------------------------------------------------------
     def _collision_pairs(self) -> list[tuple[list[int], list[int]]]:
@@ -296,8 +297,9 @@ class PoseSolver:
             ref_rot = self.data.site_xmat[self.scene.sample_site].reshape(3, 3).copy()
         ranked = []
         for roll, r_lab, pos, rot, fixed in candidates:
-            seeds = fixed if q_start is None else [(0.0, self._align_q7(np.clip(q_start, self._lo, self._hi), rot))]
-            seeds = seeds + ([] if q_start is None else fixed)
+            seeds = fixed
+            if q_start is not None:  # tried first, joint 7 aligned to the target
+                seeds = [(0.0, self._align_q7(np.clip(q_start, self._lo, self._hi), rot)), *fixed]
             # With a start configuration, the roll nearest to the current pose first (short moves);
             # else the roll that some fixed seed matches best (fast convergence).
             key = seeds[0][0] if ref_rot is None else _rot_angle(ref_rot, rot)
@@ -336,19 +338,17 @@ class PoseSolver:
         for roll in rolls:
             r_lab, pos, rot = self.target(d_vec, roll)
             if self.rigid_ok(pos, rot):
-                seeds = self._ranked_seeds(pos, rot, None)
+                seeds = self._ranked_seeds(pos, rot)
                 for arr in (r_lab, pos, rot, *(q for _, q in seeds)):
                     arr.setflags(write=False)  # shared by every later call: never written in place
                 out.append((float(roll), r_lab, pos, rot, seeds))
-        if len(self._candidate_cache) >= _CANDIDATE_CACHE:
-            self._candidate_cache.pop(next(iter(self._candidate_cache)))  # the oldest first out
-        self._candidate_cache[key] = out
+        self._candidate_cache.put(key, out)
         return out
 
-    def _ranked_seeds(self, pos: np.ndarray, rot: np.ndarray, q_start) -> list[tuple[float, np.ndarray]]:
-        """Seeds with joint 7 aligned to the target: ``q_start`` first if given, then the fixed
-        seeds sorted by their remaining distance to the target (rotation angle in rad plus the
-        position error over 0.2 m). Returns ``[(residual, q_aligned), ...]``.
+    def _ranked_seeds(self, pos: np.ndarray, rot: np.ndarray) -> list[tuple[float, np.ndarray]]:
+        """The fixed seeds with joint 7 aligned to the target, sorted by their remaining distance
+        to it (rotation angle in rad plus the position error over 0.2 m). Returns
+        ``[(residual, q_aligned), ...]``.
         """
         out = []
         for q in self._seed_qs:
@@ -358,8 +358,6 @@ class PoseSolver:
             res = _rot_angle(cur, rot) + float(np.linalg.norm(self.data.site_xpos[self.scene.sample_site] - pos)) / 0.2
             out.append((res, qa))
         out.sort(key=lambda x: x[0])
-        if q_start is not None:
-            out.insert(0, (0.0, self._align_q7(np.clip(q_start, self._lo, self._hi), rot)))
         return out
 
     def _align_q7(self, q: np.ndarray, rot: np.ndarray) -> np.ndarray:
