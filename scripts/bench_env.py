@@ -26,7 +26,7 @@ Figures (steps/s count env steps; the vectorised ones all envs' steps):
 ``--soak STEPS``: memory over a training-like run instead: ``--config`` (e.g. ``tiny``) with a
 new random sample every episode, random valid actions, ``STEPS`` steps in all (resets not
 counted). Prints resident memory (RSS, MB) and the number of live torch tensors every
-``--soak-every`` steps, and the growth of RSS from the end of the first 100 steps to the end::
+``--soak-every`` steps (on stderr with ``--json``), and the growth of RSS from the end of the first 100 steps to the end::
 
     nice python scripts/bench_env.py --config tiny --soak 10000 [--soak-every 500] [--json]
 
@@ -39,6 +39,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 
 import numpy as np
@@ -169,12 +170,13 @@ def _soak(config: str, steps: int, every: int, echo: bool) -> dict:
                     "s": time.perf_counter() - t0,
                 }
             )
-            if echo:
-                r = rows[-1]
-                print(
-                    f"{r['step']:>7}{r['episodes']:>10}{r['rss_mb']:>10.1f}{r['live_tensors']:>10}{r['s']:>9.1f}",
-                    flush=True,
-                )
+            r = rows[-1]
+            # with --json the table goes to stderr, so a long soak is not blind
+            print(
+                f"{r['step']:>7}{r['episodes']:>10}{r['rss_mb']:>10.1f}{r['live_tensors']:>10}{r['s']:>9.1f}",
+                file=sys.stdout if echo else sys.stderr,
+                flush=True,
+            )
     env.close()
     base = next(r for r in rows if r["step"] >= min(100, steps))
     return {

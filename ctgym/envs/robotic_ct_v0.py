@@ -13,6 +13,7 @@ from gymnasium import spaces
 from ctgym.acquisition import AcquisitionSession
 from ctgym.config import Config, load_config, torch_device
 from ctgym.errors import ConfigError, CtGymError, NonFiniteError, RobotError
+from ctgym.memory import release_free_memory
 from ctgym.observation import build_observation, observation_space
 from ctgym.robot import RobotCell
 from ctgym.samples import Sample, draw_sample, get_sample, is_sample_set
@@ -183,6 +184,8 @@ class RoboticCTEnv(gym.Env):
             sample = draw_sample(spec, self.np_random)
         if self._robot is None:
             self._robot = RobotCell(self.config)
+        self.session = None  # the last episode's arrays are freed before the trim, not after
+        release_free_memory()
         if self._store is not None:
             cache = self._store.for_sample(sample.key)
         else:
