@@ -26,7 +26,8 @@ Figures (steps/s count env steps; the vectorised ones all envs' steps):
 ``--soak STEPS``: memory over a training-like run instead: ``--config`` (e.g. ``tiny``) with a
 new random sample every episode, random valid actions, ``STEPS`` steps in all (resets not
 counted). Prints resident memory (RSS, MB) and the number of live torch tensors every
-``--soak-every`` steps (on stderr with ``--json``), and the growth of RSS from the end of the first 100 steps to the end::
+``--soak-every`` steps (on stderr with ``--json``), and the growth of RSS from the end of the
+first 100 steps to the end::
 
     nice python scripts/bench_env.py --config tiny --soak 10000 [--soak-every 500] [--json]
 
