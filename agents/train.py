@@ -129,7 +129,15 @@ def _validation_callback(cfg: TrainConfig, out: Path):
 
     names = sample_names(cfg.env.val_samples)[: cfg.eval.episodes]
     # options of the env are resolved in the worker, so the val env uses the first name as its default
-    env_fn = make_env_fn(cfg.env.config, names[0], cfg.seed, overrides=cfg.env.overrides or None)
+    # the store is a cache of simulated images: reading it changes no figure, and spares each
+    # validation the scout scans of its samples
+    env_fn = make_env_fn(
+        cfg.env.config,
+        names[0],
+        cfg.seed,
+        overrides=cfg.env.overrides or None,
+        measurement_store=cfg.env.measurement_store,
+    )
 
     def _make():
         return FixedSamples(env_fn(), names, seed=cfg.seed)

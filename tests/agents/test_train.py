@@ -103,3 +103,14 @@ def test_train_save_load_predict_and_resume(micro_train_config, micro, tmp_path)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["resumed_at_timesteps"] == 8 and summary["num_timesteps"] == 24
     assert (out / "checkpoints" / "model_24_steps.zip").is_file()
+
+
+def test_training_and_validation_envs_read_the_measurement_store(micro_train_config, tmp_path):
+    """Both the training envs and the validation env serve and fill ``env.measurement_store``:
+    after a run the store holds the training sample and the validation sample."""
+    store = tmp_path / "store"
+    cfg = micro_train_config(env={"measurement_store": str(store)}, checkpoint={"freq": 0})
+    train(cfg, tmp_path / "run", progress=False)
+    (config_folder,) = [p for p in store.iterdir() if p.is_dir()]
+    samples = sorted(p.name for p in config_folder.iterdir() if p.is_dir())
+    assert len(samples) == 2, samples  # paper-1 (training) and random:val member 0 (validation)
