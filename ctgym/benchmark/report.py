@@ -69,6 +69,58 @@ def _paper_table(policies, by, sample, metrics) -> list[str]:
     return lines
 
 
+def _sampler(policies: Sequence[str]) -> str | None:
+    from ctgym.policies import parse_policy
+
+    return next((p for p in policies if parse_policy(p).name == "inverse-power"), None)
+
+
+def _per_sample(by, policy, samples, figure) -> dict[str, float]:
+    """Each sample's mean of ``figure`` (a metric, or ``measurement_time_min``) for ``policy``."""
+    out = {}
+    for s in samples:
+        recs = by.get((policy, s), [])
+        if figure == "measurement_time_min":
+            vals = [r["measurement_time_s"] / 60 for r in recs]
+        else:
+            vals = _values(recs, figure)
+        if vals:
+            out[s] = float(np.mean(vals))
+    return out
+
+
+def _samples_table(policies, by, samples, metrics) -> list[str]:
+    """Figures over the samples: each sample counts once (its mean over seeds); beside each
+    policy's mean, its change against the paper's sampler, paired by sample, with the 95 %
+    interval over the samples."""
+    reference = _sampler(policies) or _whole_sphere(policies) or policies[0]
+    lines = [
+        f"Each sample's mean over its seeds counts once; `[low, high]` is the 95 % interval over the "
+        f"{len(samples)} samples. The change (in parentheses) is against `{reference}`, paired by sample: "
+        "the mean of each sample's ratio minus 1, with its interval.",
+        "",
+        "| figure | " + " | ".join(f"`{p}`" for p in policies) + " |",
+        "|---" * (len(policies) + 1) + "|",
+    ]
+    for m in [*metrics, "measurement_time_min"]:
+        ref = _per_sample(by, reference, samples, m)
+        cells = []
+        for p in policies:
+            mine = _per_sample(by, p, samples, m)
+            cell = _cell(list(mine.values()), len(samples))
+            paired = [mine[s] / ref[s] - 1 for s in mine if s in ref and ref[s] != 0]
+            if p != reference and paired:
+                mean, half = interval(paired)
+                cell += (
+                    f" ({mean * 100:+.1f} %"
+                    + ("" if half is None else f" [{(mean - half) * 100:+.1f}, {(mean + half) * 100:+.1f}]")
+                    + ")"
+                )
+            cells.append(cell)
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def _episodes_table(policies, samples, by) -> list[str]:
     lines = [
         "| policy | sample | episodes | budget | images acquired | failures (unreachable / hardware / calibration) "
@@ -127,6 +179,8 @@ def write_report(out_dir: Path, records: list[dict], tasks, manifest: dict, metr
         "",
         *_episodes_table(policies, samples, by),
     ]
+    if len(samples) > 1:
+        lines += ["", "## Over the samples", "", *_samples_table(policies, by, samples, metrics)]
     cfg = load_config(manifest["config"])
     vol_geom = cfg.recon.final_geometry()
     for s in samples:

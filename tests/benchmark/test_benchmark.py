@@ -175,3 +175,27 @@ def test_sweep_runs_the_grid_on_sample_1(tmp_path):
     assert "## Hyperparameter sweep on paper-1" in report and "![sweep](figures/sweep.png)" in report
     assert len([line for line in report.splitlines() if line.startswith(("| 20 |", "| 40 |"))]) == 4
     assert (out / "figures" / "sweep.png").stat().st_size > 0
+
+
+def test_samples_table_pairs_each_sample_against_the_sampler():
+    """Over the samples, each sample counts once, and the change against the sampler is the mean
+    of the per-sample ratios (paired), not the ratio of the means."""
+    from ctgym.benchmark.report import _samples_table
+
+    def rec(rmse, minutes):
+        return {"metrics": {"rmse": rmse}, "measurement_time_s": 60 * minutes}
+
+    by = {
+        ("inverse-power", "a"): [rec(1.0, 2.0), rec(1.0, 2.0)],
+        ("inverse-power", "b"): [rec(2.0, 4.0)],
+        ("random", "a"): [rec(1.1, 1.0)],
+        ("random", "b"): [rec(1.6, 3.0), rec(2.0, 3.0)],  # mean 1.8: -10 %
+    }
+    lines = _samples_table(["inverse-power", "random"], by, ["a", "b"], ["rmse"])
+    rows = {line.split(" | ")[0]: line for line in lines if line.startswith("| ")}
+    # sampler: 1.5 over the samples; random: 1.45; paired ratios +10 % and -10 %: mean 0, and a
+    # 95 % half width of t(0.975, 1) * sd / sqrt(2) = 12.706 * 0.1414 / 1.414 = 127.1 %
+    assert rows["| rmse"] == ("| rmse | 1.5 [-4.853, 7.853] | 1.45 [-2.997, 5.897] (+0.0 % [-127.1, +127.1]) |"), rows[
+        "| rmse"
+    ]
+    assert "(-37.5 %" in rows["| measurement_time_min"]  # (1/2 - 1 + 3/4 - 1) / 2
