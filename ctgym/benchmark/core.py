@@ -163,6 +163,9 @@ def run_benchmark(
         if bar is not None:
             bar.total = (bar.total or 0) + len(tasks)
             bar.update(len(tasks) - len(todo))
+        # a sample's episodes back to back: a worker keeps an env per sample, whose cache then
+        # replays the sample's scout scan for every policy after the first (same figures, less time)
+        todo.sort(key=lambda t: (t.sample, t.config))
         for task, record, volume in execute(todo, executor=executor, workers=workers, address=ray_address):
             write_episode(out_dir, task, record, volume)
             out[task] = record

@@ -86,8 +86,10 @@ def episode_key(task: EpisodeTask) -> str:
 
 
 def _paths(out_dir: Path, task: EpisodeTask) -> tuple[Path, Path]:
-    base = Path(out_dir) / "episodes" / episode_key(task)
-    return base.with_suffix(".json"), base.with_suffix(".npy")
+    # appended, not with_suffix: a key holds dots (ppo:PATH.zip, r=7.5), and with_suffix would
+    # cut the key at its last dot, so tasks that differ after it would share one file
+    base = str(Path(out_dir) / "episodes" / episode_key(task))
+    return Path(base + ".json"), Path(base + ".npy")
 
 
 def write_episode(out_dir: Path, task: EpisodeTask, record: dict, volume: np.ndarray) -> None:
@@ -104,7 +106,8 @@ def read_episode(out_dir: Path, task: EpisodeTask) -> dict | None:
     json_path, _ = _paths(out_dir, task)
     if not json_path.is_file():
         return None
-    return json.loads(json_path.read_text())
+    record = json.loads(json_path.read_text())
+    return record if record.get("task") == json.loads(json.dumps(task.as_dict())) else None
 
 
 def read_volume(out_dir: Path, task: EpisodeTask) -> np.ndarray | None:

@@ -199,3 +199,25 @@ def test_samples_table_pairs_each_sample_against_the_sampler():
         "| rmse"
     ]
     assert "(-37.5 %" in rows["| measurement_time_min"]  # (1/2 - 1 + 3/4 - 1) / 2
+
+
+def test_tasks_that_differ_after_a_dot_keep_their_own_files(tmp_path):
+    """Specs hold dots (a trained agent's .zip, a decimal parameter): each task still has its
+    own record and volume, and a record is only ever read back for its own task."""
+    import numpy as np
+
+    from ctgym.benchmark.episode import EpisodeTask
+    from ctgym.benchmark.store import read_episode, read_volume, write_episode
+
+    tasks = [
+        EpisodeTask("ppo:agents/pretrained/model.zip", "random:test:0", 0, 120, "fast"),
+        EpisodeTask("ppo:agents/pretrained/model.zip", "random:test:1", 0, 120, "fast"),
+        EpisodeTask("inverse-power:r=7.5:s=20", "paper-1", 0, 120, "fast"),
+        EpisodeTask("inverse-power:r=7.5:s=30", "paper-1", 0, 120, "fast"),
+    ]
+    for i, task in enumerate(tasks):
+        write_episode(tmp_path, task, {"task": task.as_dict(), "i": i}, np.full((2, 2, 2), i, np.float32))
+    assert len(list((tmp_path / "episodes").glob("*.json"))) == len(tasks)
+    for i, task in enumerate(tasks):
+        assert read_episode(tmp_path, task)["i"] == i
+        assert float(read_volume(tmp_path, task)[0, 0, 0]) == i
