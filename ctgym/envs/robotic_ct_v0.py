@@ -12,6 +12,7 @@ from gymnasium import spaces
 
 from ctgym.acquisition import AcquisitionSession
 from ctgym.config import Config, load_config, torch_device
+from ctgym.ct.projector import clear_plan_cache
 from ctgym.errors import ConfigError, CtGymError, NonFiniteError, RobotError
 from ctgym.memory import release_free_memory
 from ctgym.observation import build_observation, observation_space
@@ -152,6 +153,7 @@ class RoboticCTEnv(gym.Env):
 
             self._store = MeasurementStore(measurement_store, self.config)
         self.session: AcquisitionSession | None = None
+        self._last_sample_key = None
         self._quality = 0.0
         self._invalid_in_row = 0
         self._steps = 0
@@ -185,6 +187,11 @@ class RoboticCTEnv(gym.Env):
         if self._robot is None:
             self._robot = RobotCell(self.config)
         self.session = None  # the last episode's arrays are freed before the trim, not after
+        if sample.key != self._last_sample_key:
+            # view plans are keyed by the real poses, which follow the sample: another sample's
+            # plans never hit again, and on a stream of new samples would fill the cache for nothing
+            clear_plan_cache()
+            self._last_sample_key = sample.key
         release_free_memory()
         if self._store is not None:
             cache = self._store.for_sample(sample.key)
