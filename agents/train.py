@@ -42,7 +42,7 @@ from ctgym.agents.masked import MaskedModelProxy, algorithm_class, saved_algorit
 
 from ctgym.errors import ConfigError, CtGymError
 
-__all__ = ["FixedSamples", "make_env_fn", "make_vec_env", "train"]
+__all__ = ["FixedSamples", "make_env_fn", "make_vec_env", "train", "validation_env"]
 
 
 def make_env_fn(
@@ -121,16 +121,15 @@ class FixedSamples(gym.Wrapper):
         return self.env.reset(seed=self.base_seed + k, options={"sample": self.names[k % len(self.names)]})
 
 
-def _validation_callback(cfg: TrainConfig, out: Path):
-    from sb3_contrib.common.maskable.callbacks import MaskableEvalCallback
-    from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
-
+def validation_env(cfg: TrainConfig) -> FixedSamples:
+    """The env of a run's validation: its first ``eval.episodes`` validation samples in order,
+    episode ``k`` seeded ``seed + k`` (call ``restart()`` before each validation)."""
     from ctgym.samples import sample_names
 
     names = sample_names(cfg.env.val_samples)[: cfg.eval.episodes]
-    # options of the env are resolved in the worker, so the val env uses the first name as its default
-    # the store is a cache of simulated images: reading it changes no figure, and spares each
-    # validation the scout scans of its samples
+    # options of the env are resolved in the worker, so the val env uses the first name as its
+    # default; the store is a cache of simulated images: reading it changes no figure, and spares
+    # each validation the scout scans of its samples
     env_fn = make_env_fn(
         cfg.env.config,
         names[0],
@@ -138,11 +137,14 @@ def _validation_callback(cfg: TrainConfig, out: Path):
         overrides=cfg.env.overrides or None,
         measurement_store=cfg.env.measurement_store,
     )
+    return FixedSamples(env_fn(), names, seed=cfg.seed)
 
-    def _make():
-        return FixedSamples(env_fn(), names, seed=cfg.seed)
 
-    eval_env = VecMonitor(DummyVecEnv([_make]))
+def _validation_callback(cfg: TrainConfig, out: Path):
+    from sb3_contrib.common.maskable.callbacks import MaskableEvalCallback
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
+
+    eval_env = VecMonitor(DummyVecEnv([lambda: validation_env(cfg)]))
 
     class _Validation(MaskableEvalCallback):
         def init_callback(self, model):

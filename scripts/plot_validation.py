@@ -33,32 +33,15 @@ def interval95(values) -> tuple[float, float]:
     return mean - (half or 0.0), mean + (half or 0.0)
 
 
-def baseline_returns(run: Path, spec: str) -> list[float]:
-    """The returns of policy ``spec`` on the run's validation episodes, in order."""
-    from ctgym.agents.config import load_train_config
-    from ctgym.agents.train import FixedSamples, make_env_fn
-
+def baseline_returns(env, seed: int, spec: str) -> list[float]:
+    """The returns of policy ``spec`` on a run's validation episodes (``validation_env``), in order."""
     from ctgym.policies import build_policy
-    from ctgym.samples import sample_names
 
-    cfg = load_train_config(run / "train.yaml")
-    names = sample_names(cfg.env.val_samples)[: cfg.eval.episodes]
-    env = FixedSamples(
-        make_env_fn(
-            cfg.env.config,
-            names[0],
-            cfg.seed,
-            overrides=cfg.env.overrides or None,
-            measurement_store=cfg.env.measurement_store,
-        )(),
-        names,
-        seed=cfg.seed,
-    )
     env.restart()
     returns = []
-    for k in range(len(names)):
+    for k in range(len(env.names)):
         obs, _ = env.reset()
-        policy = build_policy(spec, config=env.unwrapped.config, seed=cfg.seed + k)
+        policy = build_policy(spec, config=env.unwrapped.config, seed=seed + k)
         total, done = 0.0, False
         while not done:
             action, _ = policy.predict(obs, deterministic=False)
@@ -66,7 +49,6 @@ def baseline_returns(run: Path, spec: str) -> list[float]:
             total += float(reward)
             done = terminated or truncated
         returns.append(total)
-    env.close()
     return returns
 
 
@@ -91,7 +73,13 @@ def main() -> None:
     curve = [
         {"steps": int(s), "mean": float(r.mean()), "ci95": interval95(r)} for s, r in zip(steps, results, strict=True)
     ]
-    baselines = {spec: baseline_returns(args.run, spec) for spec in args.baselines.split(",") if spec}
+    from ctgym.agents.config import load_train_config
+    from ctgym.agents.train import validation_env
+
+    cfg = load_train_config(args.run / "train.yaml")
+    env = validation_env(cfg)
+    baselines = {spec: baseline_returns(env, cfg.seed, spec) for spec in args.baselines.split(",") if spec}
+    env.close()
 
     fig, ax = plt.subplots(figsize=(6, 3.6), dpi=120)
     ax.plot(steps, [c["mean"] for c in curve], "o-", color="C0", label="agent (deterministic)")

@@ -46,14 +46,15 @@ def _values(records, metric) -> list[float]:
     return [r["metrics"][metric] for r in records if r["metrics"].get(metric) is not None]
 
 
-def _whole_sphere(policies: Sequence[str]) -> str | None:
+def _first_named(policies: Sequence[str], name: str) -> str | None:
+    """The first spec of ``policies`` that plays the registered baseline ``name``."""
     from ctgym.policies import parse_policy
 
-    return next((p for p in policies if parse_policy(p).name == "whole-sphere"), None)
+    return next((p for p in policies if parse_policy(p).name == name), None)
 
 
 def _paper_table(policies, by, sample, metrics) -> list[str]:
-    reference = _whole_sphere(policies)
+    reference = _first_named(policies, "whole-sphere")
     lines = ["| figure | " + " | ".join(f"`{p}`" for p in policies) + " |", "|---" * (len(policies) + 1) + "|"]
     for m in metrics:
         cells = []
@@ -67,12 +68,6 @@ def _paper_table(policies, by, sample, metrics) -> list[str]:
             cells.append(cell)
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
     return lines
-
-
-def _sampler(policies: Sequence[str]) -> str | None:
-    from ctgym.policies import parse_policy
-
-    return next((p for p in policies if parse_policy(p).name == "inverse-power"), None)
 
 
 def _per_sample(by, policy, samples, figure) -> dict[str, float]:
@@ -93,7 +88,7 @@ def _samples_table(policies, by, samples, metrics) -> list[str]:
     """Figures over the samples: each sample counts once (its mean over seeds); beside each
     policy's mean, its change against the paper's sampler, paired by sample, with the 95 %
     interval over the samples."""
-    reference = _sampler(policies) or _whole_sphere(policies) or policies[0]
+    reference = _first_named(policies, "inverse-power") or _first_named(policies, "whole-sphere") or policies[0]
     lines = [
         f"Each sample's mean over its seeds counts once; `[low, high]` is the 95 % interval over the "
         f"{len(samples)} samples. The change (in parentheses) is against `{reference}`, paired by sample: "

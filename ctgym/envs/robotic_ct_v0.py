@@ -153,7 +153,6 @@ class RoboticCTEnv(gym.Env):
 
             self._store = MeasurementStore(measurement_store, self.config)
         self.session: AcquisitionSession | None = None
-        self._last_sample_key = None
         self._quality = 0.0
         self._invalid_in_row = 0
         self._steps = 0
@@ -186,12 +185,11 @@ class RoboticCTEnv(gym.Env):
             sample = draw_sample(spec, self.np_random)
         if self._robot is None:
             self._robot = RobotCell(self.config)
-        self.session = None  # the last episode's arrays are freed before the trim, not after
-        if sample.key != self._last_sample_key:
+        if self.session is None or self.session.sample.key != sample.key:
             # view plans are keyed by the real poses, which follow the sample: another sample's
             # plans never hit again, and on a stream of new samples would fill the cache for nothing
             clear_plan_cache()
-            self._last_sample_key = sample.key
+        self.session = None  # the last episode's arrays are freed before the trim, not after
         release_free_memory()
         if self._store is not None:
             cache = self._store.for_sample(sample.key)
