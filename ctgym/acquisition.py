@@ -34,7 +34,9 @@ from __future__ import annotations
 import copy
 import hashlib
 import re
+import time
 from collections import Counter
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -206,6 +208,16 @@ class AcquisitionSession:
         self._segment_regions = None
         self._n_moves = 0
         self.scout_replayed = False  # the scout scan was restored from the measurement cache
+        # Wall seconds spent per phase (PHASES), scout and loop together; read by scripts/bench_env.py.
+        self.timings: Counter[str] = Counter()
+
+    @contextmanager
+    def _timed(self, phase: str):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timings[phase] += time.perf_counter() - t0
 
     # ------------------------------------------------------------------ attempts
     @property
@@ -219,12 +231,14 @@ class AcquisitionSession:
             phase, int(pixel), int(dense_pixel), tuple(float(x) for x in direction), Outcome.UNREACHABLE
         )
         self.records.append(record)
-        solution = self.robot.solve(direction, q_start=self.q)
+        with self._timed("ik"):
+            solution = self.robot.solve(direction, q_start=self.q)
         if solution is None:
             return record
         # The scout's planner is seeded by its pixel, so that the scan does not depend on the episode.
         planner_seed = _stable_seed("scout", int(pixel)) if phase == "scout" else None
-        move = self.robot.move(self.q, solution, self.rng, planner_seed=planner_seed)
+        with self._timed("motion"):
+            move = self.robot.move(self.q, solution, self.rng, planner_seed=planner_seed)
         self._n_moves += 1
         if move is None:  # no collision-free path to any valid roll
             return record
@@ -243,11 +257,12 @@ class AcquisitionSession:
         key = (self._sample_key, tuple(np.round(direction, 9)), round(float(solution.roll_rad), 9))
         if self.noise_seed:  # seed 0 keeps the key (and so the images) of the recorded realisation
             key = (*key, self.noise_seed)
-        hit = self._cache.get(key) if self._cache is not None else None
-        if hit is None:
-            hit = self._image(solution, key)
-            if self._cache is not None:
-                self._cache[key] = hit
+        with self._timed("image"):
+            hit = self._cache.get(key) if self._cache is not None else None
+            if hit is None:
+                hit = self._image(solution, key)
+                if self._cache is not None:
+                    self._cache[key] = hit
         acquired, reprojection_px, failure = hit
         record.reprojection_px = reprojection_px
         if acquired is None:
@@ -303,9 +318,11 @@ class AcquisitionSession:
         if self.records:
             raise RuntimeError("scout() runs once, at the start of a session")
         key = self.scout_key()
-        stored = self._cache.get(key) if key is not None and self._cache is not None else None
+        with self._timed("restore"):
+            stored = self._cache.get(key) if key is not None and self._cache is not None else None
+            if stored is not None:
+                self._restore_scout(stored)
         if stored is not None:
-            self._restore_scout(stored)
             if progress is not None:
                 for rec in self.records:
                     progress(rec)
@@ -370,8 +387,10 @@ class AcquisitionSession:
                 self._scout_failed(len(directions), stopped=True)
         if not self.n_acquired:
             self._scout_failed(len(directions), stopped=False)
-        self._update_reconstruction(self.config.recon.iterations)
-        self._rescore()
+        with self._timed("reconstruct"):
+            self._update_reconstruction(self.config.recon.iterations)
+        with self._timed("rescore"):
+            self._rescore()
         self.dense = ScoreMap.from_coarse(self.coarse, sph.loop_nside, unreachable=sph.unreachable)
         for rec in self.records:
             self.dense.set_outcome(rec.dense_pixel, rec.outcome)
@@ -414,10 +433,13 @@ class AcquisitionSession:
         self.dense.set_outcome(pix, rec.outcome)
         quality = None
         if rec.outcome == Outcome.ACQUIRED:
-            self._update_reconstruction(self.config.recon.loop_iterations)
-            self._rescore()
+            with self._timed("reconstruct"):
+                self._update_reconstruction(self.config.recon.loop_iterations)
+            with self._timed("rescore"):
+                self._rescore()
             self.dense.disc_update(pix, rec.score, np.radians(self.config.sphere.r_deg))
-            quality = self.loop_quality()
+            with self._timed("quality"):
+                quality = self.loop_quality()
         return StepResult(rec.outcome, rec, quality)
 
     def _update_reconstruction(self, iterations: int) -> None:

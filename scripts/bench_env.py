@@ -31,6 +31,14 @@ first 100 steps to the end::
 
     nice python scripts/bench_env.py --config tiny --soak 10000 [--soak-every 500] [--json]
 
+``--breakdown STEPS``: where the time of a training step goes instead, one env and one torch
+thread on the pool (``--store`` read when given), whole episodes, resets included: ms per step of
+the IK, the motion plan, the image (served or simulated and calibrated), the scout's restore,
+the reconstruction update, the re-scoring, the reward's quality term and the rest, and the rate
+``--n-envs`` such workers would reach, with and without everything but the IK and motion plan::
+
+    python scripts/bench_env.py --config fast --breakdown 400 --store data/fast-pool
+
 Torch threads: the single env gets every core; each of ``--n-envs`` workers gets
 ``cores // n_envs`` (``agents.train.make_vec_env``), so the two figures use the same cores.
 """
@@ -126,6 +134,84 @@ def _pool_rate(config: str, samples: str, steps: int, n_envs: int, seed: int, st
     return rate
 
 
+PHASES = ("ik", "motion", "image", "restore", "reconstruct", "rescore", "quality")
+
+
+def _breakdown(config: str, samples: str, steps: int, store: str | None) -> dict:
+    """Where a training step's time goes: one env, one torch thread, whole episodes on
+    ``samples`` (random valid actions, resets included), ``AcquisitionSession.timings`` summed
+    over the episodes. Returns ms per env step of each phase, split into the part spent in
+    ``reset`` (amortised over the steps) and in ``step``; ``other`` is the rest of the wall time
+    (observation, reward, masks, the session's set-up, the disc update)."""
+    from collections import Counter
+
+    import gymnasium as gym
+
+    import ctgym  # noqa: F401
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    env = gym.make("ctgym/RoboticCT-v0", config=config, sample=samples, measurement_store=store)
+    rng = np.random.default_rng(0)
+    wall = {"reset": 0.0, "step": 0.0}
+    spent = {"reset": Counter(), "step": Counter()}
+    n, episodes, done = 0, 0, True
+    after_reset: Counter = Counter()  # the current session's timings at the end of its reset
+    while True:
+        session = env.unwrapped.session
+        if done and session is not None:  # the episode ends: its loop phases, before reset drops it
+            spent["step"].update(Counter(session.timings) - after_reset)
+        if done and n >= steps:
+            break
+        if done:
+            t0 = time.perf_counter()
+            env.reset(seed=episodes)
+            wall["reset"] += time.perf_counter() - t0
+            after_reset = Counter(env.unwrapped.session.timings)
+            spent["reset"].update(after_reset)
+            episodes += 1
+        mask = env.unwrapped.action_masks()
+        t0 = time.perf_counter()
+        _, _, terminated, truncated, _ = env.step(int(rng.choice(np.flatnonzero(mask))))
+        wall["step"] += time.perf_counter() - t0
+        done = terminated or truncated
+        n += 1
+    env.close()
+    torch.set_num_threads(threads)
+    rows = []
+    for phase in (*PHASES, "other"):
+        row = {"phase": phase}
+        for part in ("reset", "step"):
+            t = wall[part] - sum(spent[part].values()) if phase == "other" else spent[part][phase]
+            row[f"{part}_ms"] = 1e3 * t / n
+        row["total_ms"] = row["reset_ms"] + row["step_ms"]
+        rows.append(row)
+    total_ms = 1e3 * (wall["reset"] + wall["step"]) / n
+    robot_ms = sum(r["total_ms"] for r in rows if r["phase"] in ("ik", "motion"))
+    return {
+        "samples": samples,
+        "store": store,
+        "steps": n,
+        "episodes": episodes,
+        "ms_per_step": total_ms,
+        "robot_ms_per_step": robot_ms,
+        "phases": rows,
+    }
+
+
+def _print_breakdown(b: dict, n_envs: int) -> None:
+    print(f"{b['steps']} steps, {b['episodes']} episodes on {b['samples']} (store: {b['store']}), one torch thread")
+    print(f"{'phase':<12}{'reset ms':>10}{'step ms':>10}{'ms/step':>10}{'share':>8}")
+    for r in b["phases"]:
+        share = 100 * r["total_ms"] / b["ms_per_step"]
+        print(f"{r['phase']:<12}{r['reset_ms']:>10.1f}{r['step_ms']:>10.1f}{r['total_ms']:>10.1f}{share:>7.1f}%")
+    print(f"{'all':<12}{'':>10}{'':>10}{b['ms_per_step']:>10.1f}")
+    print(
+        f"{n_envs} workers at this rate: {n_envs * 1e3 / b['ms_per_step']:.1f} steps/s; with only the IK and the "
+        f"motion plan left: {n_envs * 1e3 / b['robot_ms_per_step']:.1f} steps/s"
+    )
+
+
 def _rss_mb() -> float:
     """Resident memory of this process now, MB (Linux ``/proc``)."""
     with open("/proc/self/statm") as fh:
@@ -200,6 +286,9 @@ def main() -> None:
     parser.add_argument("--store", default=None, help="measurement data set the pool figure reads (ctgym dataset)")
     parser.add_argument("--pool-steps", type=int, default=120, help="steps (all envs) of the pool figures; 0: skip")
 
+    parser.add_argument(
+        "--breakdown", type=int, default=0, metavar="STEPS", help="time per phase over STEPS pool steps instead"
+    )
     parser.add_argument("--soak", type=int, default=0, metavar="STEPS", help="memory soak of STEPS steps instead")
     parser.add_argument("--soak-every", type=int, default=500, help="soak: a table row every this many steps")
     parser.add_argument("--json", action="store_true")
@@ -214,6 +303,16 @@ def main() -> None:
             print(json.dumps(soak, allow_nan=False))
             return
         print(f"RSS growth from step 100 to step {soak['steps']}: {soak['rss_growth_pct']:+.1f} %")
+        return
+    if args.breakdown:
+        b = _breakdown(args.config, args.pool, args.breakdown, args.store)
+        b.update(config=args.config, n_envs=args.n_envs)
+        b["steps_per_s_n_envs"] = args.n_envs * 1e3 / b["ms_per_step"]
+        b["robot_only_steps_per_s_n_envs"] = args.n_envs * 1e3 / b["robot_ms_per_step"]
+        if args.json:
+            print(json.dumps(b, allow_nan=False))
+        else:
+            _print_breakdown(b, args.n_envs)
         return
     result = {"config": args.config, "cores": cores, "n_envs": args.n_envs}
     result.update(_single(args.config, args.sample, args.steps))

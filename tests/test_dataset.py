@@ -1,6 +1,7 @@
 """The measurement data set: an episode served from it equals one simulated live, figure for figure."""
 
 import json
+import time
 
 import numpy as np
 
@@ -67,10 +68,21 @@ def test_replayed_scout_gives_the_live_episode_of_any_seed(micro, tmp_path):
     build_dataset("tiny", "random:train:5", tmp_path / "ds", seed=3, progress=False, overrides=micro)
     served_env = RoboticCTEnv(config="tiny", sample="paper-1", overrides=micro, measurement_store=str(tmp_path / "ds"))
     live_env = RoboticCTEnv(config="tiny", sample="paper-1", overrides=micro)
-    served, live = _episode(served_env, seed=11), _episode(live_env, seed=11)
+    t0 = time.perf_counter()
+    served = _episode(served_env, seed=11)
+    served_s = time.perf_counter() - t0
+    live = _episode(live_env, seed=11)
     assert served_env.session.scout_replayed and not live_env.session.scout_replayed
     _assert_same(live, served)
     assert served_env.np_random.random() == live_env.np_random.random()
+
+    # the phase timings (scripts/bench_env.py --breakdown): the replay shows as "restore"; no
+    # phase is counted inside another, so together they fit in the episode's wall time
+    timings = served_env.session.timings
+    assert set(timings) == {"restore", "ik", "motion", "image", "reconstruct", "rescore", "quality"}
+    assert all(t > 0 for t in timings.values())
+    assert sum(timings.values()) < served_s
+    assert live_env.session.timings["restore"] < 0.1 * live_env.session.timings["image"]  # a miss only
 
 
 def test_scout_with_hardware_faults_is_never_replayed(micro, tmp_path):
