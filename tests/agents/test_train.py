@@ -1,6 +1,7 @@
 """`ctgym train`: the training YAML's errors, the output folder, save / load / predict, resume."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -39,7 +40,9 @@ def test_training_yaml_errors_are_named(micro_train_config, change, message):
 
 
 def test_builtin_training_yamls_load(tmp_path):
-    for name in ("maskable_ppo", "ppo", "dqn", "tiny_smoke"):
+    names = sorted(p.stem for p in Path("configs/train").glob("*.yaml"))
+    assert {"maskable_ppo", "maskable_ppo_2core", "ppo", "dqn", "tiny_smoke"} <= set(names)
+    for name in names:  # every shipped training YAML loads, by path and by name
         cfg = load_train_config(f"configs/train/{name}.yaml")
         assert load_train_config(name) == cfg
     assert load_train_config("ppo").algorithm == "ppo" and load_train_config("dqn").algorithm == "dqn"
