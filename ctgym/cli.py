@@ -202,7 +202,12 @@ def build_parser() -> argparse.ArgumentParser:
         default="inverse-power,whole-sphere,random",
         help="comma-separated policy specs, as --policy of run (default: inverse-power,whole-sphere,random)",
     )
-    p.add_argument("--samples", default=None, help="comma-separated sample names (default: paper-1,paper-2)")
+    p.add_argument(
+        "--samples",
+        default=None,
+        help="comma-separated sample names or sets, a set standing for its members, e.g. random:test:0-19 "
+        "(default: paper-1,paper-2)",
+    )
     p.add_argument("--seeds", type=int, default=1, help="episodes per policy and sample, seeds 0..N-1 (default: 1)")
     p.add_argument("--out", default="runs/benchmark", help="output folder; rerun with the same arguments to resume")
     p.add_argument(

@@ -9,9 +9,17 @@ from pathlib import Path
 from ctgym.benchmark.episode import TOUR, EpisodeTask
 from ctgym.benchmark.executors import execute
 from ctgym.benchmark.store import check_manifest, read_episode, write_csv, write_episode
-from ctgym.errors import ConfigError
+from ctgym.errors import ConfigError, SampleError
 
-__all__ = ["WHOLE_SPHERE_BUDGET", "metric_names", "parse_sweep", "plan", "run_benchmark"]
+__all__ = [
+    "MAX_SAMPLES",
+    "WHOLE_SPHERE_BUDGET",
+    "expand_samples",
+    "metric_names",
+    "parse_sweep",
+    "plan",
+    "run_benchmark",
+]
 
 WHOLE_SPHERE_BUDGET = "whole-sphere"
 """``budget`` value giving every policy the images the whole-sphere tour acquires (per sample and seed)."""
@@ -52,6 +60,30 @@ def sweep_policies(sweep: dict[str, list[float]]) -> list[str]:
     from ctgym.policies import parse_policy
 
     return [parse_policy(f"inverse-power:r={r:g}:s={s:g}").text for r in sweep["r"] for s in sweep["s"]]
+
+
+MAX_SAMPLES = 1000
+"""The most samples one benchmark takes, sets expanded (``random:train`` alone has 100,000)."""
+
+
+def expand_samples(samples: Sequence[str]) -> list[str]:
+    """The sample names with each set (``random:test``, ``random:test:0-19``) replaced by its
+    members, ``random:<split>:<i>`` in order (``ctgym.samples.sample_names``).
+
+    Raises:
+        SampleError: a malformed set, or more than ``MAX_SAMPLES`` samples in all.
+    """
+    from ctgym.samples import is_sample_set, sample_names
+
+    out = []
+    for s in samples:
+        out += sample_names(s, by_member=True) if is_sample_set(s) else [s]
+        if len(out) > MAX_SAMPLES:
+            raise SampleError(
+                f"the benchmark's samples come to more than {MAX_SAMPLES} with {s!r}; name a member range "
+                "such as 'random:test:0-19'"
+            )
+    return out
 
 
 def _validate(config, policies, samples, seeds, budget, metrics):
@@ -119,7 +151,7 @@ def run_benchmark(
     Args:
         config: config name or YAML path.
         policies: policy specs (``ctgym.policies``); replaced by the sweep's when ``sweep`` is given.
-        samples: sample names.
+        samples: sample names; a set (``random:test:0-19``) stands for its members (:func:`expand_samples`).
         seeds: episodes per (policy, sample), seeds ``0 .. seeds - 1``.
         budget: images per episode, scout included: an int, ``"whole-sphere"`` (what the
             whole-sphere tour acquires on that sample with that seed) or ``None`` (the config's).
@@ -134,7 +166,8 @@ def run_benchmark(
     out_dir = Path(out_dir)
     if sweep is not None:
         policies = sweep_policies(sweep)
-    cfg, specs, chash = _validate(config, list(policies), list(samples), seeds, budget, metrics)
+    samples = expand_samples(samples)
+    cfg, specs, chash = _validate(config, list(policies), samples, seeds, budget, metrics)
     manifest = {
         "config": str(config),
         "config_hash": chash,

@@ -87,12 +87,18 @@ def is_sample_set(spec) -> bool:
     return is_set
 
 
-def sample_names(spec) -> list[str]:
-    """The canonical names (``"random:<seed>"``) of a set's members; ``[spec]`` for one sample."""
+def sample_names(spec, *, by_member: bool = False) -> list[str]:
+    """The names of a set's members in order: canonical (``"random:<seed>"``), or with
+    ``by_member`` as members of their split (``"random:<split>:<i>"``, as a report reads best);
+    ``[spec]`` for one sample."""
     seeds = sample_seeds(spec)
     if seeds is None:
         return [str(spec)]
-    return [f"random:{s}" for s in seeds]
+    if not by_member:
+        return [f"random:{s}" for s in seeds]
+    split = next(name for name, r in SPLITS.items() if seeds.start in r)
+    first = seeds.start - SPLITS[split].start
+    return [f"random:{split}:{first + k}" for k in range(len(seeds))]
 
 
 def draw_sample(spec, rng: np.random.Generator) -> Sample:

@@ -11,8 +11,10 @@ import pytest
 
 import ctgym.benchmark.executors as executors
 from ctgym.benchmark import ray_available
+from ctgym.benchmark.core import expand_samples
 from ctgym.benchmark.store import TIMING_COLUMNS
 from ctgym.cli import main
+from ctgym.samples import SPLITS, get_sample, sample_names
 
 ARGS = ["--config", "tiny", "--policies", "inverse-power,random", "--samples", "paper-1", "--seeds", "1"]
 ARGS += ["--budget", "12", "--quiet"]
@@ -119,7 +121,24 @@ def test_bad_names_fail_at_once_listing_valid_ones(tmp_path, counted, capsys):
     assert "r=, s=" in capsys.readouterr().err
     assert main([*base, "--policies", "random", "--sweep", "r=5,10"]) == 2
     assert "s=LIST" in capsys.readouterr().err
+    assert main([*base, "--policies", "random", "--samples", "random:train"]) == 2  # 100,000 members
+    err = capsys.readouterr().err
+    assert "more than 1000" in err and "random:train" in err and "random:test:0-19" in err
+    assert main([*base, "--policies", "random", "--samples", "random:test:0-2,random:test:2"]) == 2
+    assert "named twice" in capsys.readouterr().err
+    assert main([*base, "--policies", "random", "--samples", "random:test:5-2"]) == 2
+    assert "5-2 is empty" in capsys.readouterr().err
     assert counted == [] and not out.exists()
+
+
+def test_sample_sets_stand_for_their_members_by_split_index():
+    names = expand_samples(["paper-1", "random:test:3-5", "random:val:0", "random:7"])
+    assert names == ["paper-1", "random:test:3", "random:test:4", "random:test:5", "random:val:0", "random:7"]
+    # a member name is the same sample as its canonical seed name
+    for member, canonical in zip(names[1:4], sample_names("random:test:3-5"), strict=True):
+        assert get_sample(member).key == get_sample(canonical).key
+    val = expand_samples(["random:val"])
+    assert len(val) == len(SPLITS["val"]) and val[0] == "random:val:0" and val[-1] == f"random:val:{len(val) - 1}"
 
 
 def test_whole_sphere_budget_gives_every_policy_the_tours_images(tmp_path):
