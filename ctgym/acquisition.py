@@ -57,6 +57,7 @@ from ctgym.samples import Sample
 from ctgym.sphere import Outcome, ScoreMap
 
 __all__ = [
+    "PHASES",
     "SCOUT_PROBE",
     "Acquired",
     "AcquisitionSession",
@@ -67,6 +68,10 @@ __all__ = [
 ]
 
 SCOUT_PROBE = 8  # the scout gives up when this many imaged poses in a row fail calibration from its start
+PHASES = ("ik", "motion", "image", "restore", "reconstruct", "rescore", "quality")
+"""The phases ``AcquisitionSession.timings`` times: the IK, the motion plan, the image (served or
+simulated and calibrated), the scout's restore from the cache, the reconstruction update, the
+re-scoring and the loop quality."""
 
 
 @dataclass
@@ -208,7 +213,7 @@ class AcquisitionSession:
         self._segment_regions = None
         self._n_moves = 0
         self.scout_replayed = False  # the scout scan was restored from the measurement cache
-        # Wall seconds spent per phase (PHASES), scout and loop together; read by scripts/bench_env.py.
+        # Wall seconds spent per phase of PHASES, scout and loop together; read by scripts/bench_env.py.
         self.timings: Counter[str] = Counter()
 
     @contextmanager

@@ -134,9 +134,6 @@ def _pool_rate(config: str, samples: str, steps: int, n_envs: int, seed: int, st
     return rate
 
 
-PHASES = ("ik", "motion", "image", "restore", "reconstruct", "rescore", "quality")
-
-
 def _breakdown(config: str, samples: str, steps: int, store: str | None) -> dict:
     """Where a training step's time goes: one env, one torch thread, whole episodes on
     ``samples`` (random valid actions, resets included), ``AcquisitionSession.timings`` summed
@@ -148,6 +145,7 @@ def _breakdown(config: str, samples: str, steps: int, store: str | None) -> dict
     import gymnasium as gym
 
     import ctgym  # noqa: F401
+    from ctgym.acquisition import PHASES
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)

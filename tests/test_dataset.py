@@ -5,6 +5,7 @@ import time
 
 import numpy as np
 
+from ctgym.acquisition import PHASES
 from ctgym.cli import main
 from ctgym.dataset import MeasurementStore, build_dataset
 from ctgym.envs.robotic_ct_v0 import RoboticCTEnv
@@ -79,7 +80,7 @@ def test_replayed_scout_gives_the_live_episode_of_any_seed(micro, tmp_path):
     # the phase timings (scripts/bench_env.py --breakdown): the replay shows as "restore"; no
     # phase is counted inside another, so together they fit in the episode's wall time
     timings = served_env.session.timings
-    assert set(timings) == {"restore", "ik", "motion", "image", "reconstruct", "rescore", "quality"}
+    assert set(timings) == {"restore", "ik", "motion", "image", "reconstruct", "rescore", "quality"} == set(PHASES)
     assert all(t > 0 for t in timings.values())
     assert sum(timings.values()) < served_s
     assert live_env.session.timings["restore"] < 0.1 * live_env.session.timings["image"]  # a miss only
