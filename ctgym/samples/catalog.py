@@ -89,14 +89,14 @@ def is_sample_set(spec) -> bool:
 
 def sample_names(spec, *, by_member: bool = False) -> list[str]:
     """The names of a set's members in order: canonical (``"random:<seed>"``), or with
-    ``by_member`` as members of their split (``"random:<split>:<i>"``, as a report reads best);
-    ``[spec]`` for one sample."""
+    ``by_member`` as members of their split (``"random:<split>:<i>"``, as a report reads best;
+    canonical for a seed in no split); ``[spec]`` for one sample."""
     seeds = sample_seeds(spec)
     if seeds is None:
         return [str(spec)]
-    if not by_member:
+    split = next((name for name, r in SPLITS.items() if seeds.start in r), None) if by_member else None
+    if split is None:
         return [f"random:{s}" for s in seeds]
-    split = next(name for name, r in SPLITS.items() if seeds.start in r)
     first = seeds.start - SPLITS[split].start
     return [f"random:{split}:{first + k}" for k in range(len(seeds))]
 

@@ -137,6 +137,7 @@ def test_sample_sets_stand_for_their_members_by_split_index():
     # a member name is the same sample as its canonical seed name
     for member, canonical in zip(names[1:4], sample_names("random:test:3-5"), strict=True):
         assert get_sample(member).key == get_sample(canonical).key
+    assert sample_names("random:5000000", by_member=True) == ["random:5000000"]  # a seed in no split
     val = expand_samples(["random:val"])
     assert len(val) == len(SPLITS["val"]) and val[0] == "random:val:0" and val[-1] == f"random:val:{len(val) - 1}"
 
