@@ -51,7 +51,7 @@ from ctgym.ct.score import l0_scores
 from ctgym.ct.segment import segment, segmentation_regions
 from ctgym.errors import CalibrationError, CtGymError, SampleError
 from ctgym.geometry import ConeBeamGeometry, VolumeGeometry
-from ctgym.metrics import quality_masks, reconstruction_quality
+from ctgym.metrics import QualityMasks, quality_masks, reconstruction_quality
 from ctgym.robot import RobotCell
 from ctgym.samples import Sample
 from ctgym.sphere import Outcome, ScoreMap
@@ -63,15 +63,16 @@ __all__ = [
     "AcquisitionSession",
     "FinalEvaluation",
     "PoseRecord",
+    "SampleReference",
     "ScoutState",
     "StepResult",
 ]
 
 SCOUT_PROBE = 8  # the scout gives up when this many imaged poses in a row fail calibration from its start
-PHASES = ("ik", "motion", "image", "restore", "reconstruct", "rescore", "quality")
-"""The phases ``AcquisitionSession.timings`` times: the IK, the motion plan, the image (served or
-simulated and calibrated), the scout's restore from the cache, the reconstruction update, the
-re-scoring and the loop quality."""
+PHASES = ("reference", "ik", "motion", "image", "restore", "reconstruct", "rescore", "quality")
+"""The phases ``AcquisitionSession.timings`` times: the sample's truth and masks (built or read),
+the IK, the motion plan, the image (served or simulated and calibrated), the scout's restore from
+the cache, the reconstruction update, the re-scoring and the loop quality."""
 
 
 @dataclass
@@ -138,6 +139,15 @@ class ScoutState(NamedTuple):
     segmentation: object
 
 
+class SampleReference(NamedTuple):
+    """What the quality figures of one sample compare against: a fixed function of the sample,
+    the grids and the physics, kept in the measurement cache under ``reference_key()``."""
+
+    truth_loop: torch.Tensor  # (nz, ny, nx) 1/mm, the ground truth on the loop grid
+    masks_loop: QualityMasks  # ctgym.metrics.quality_masks on the loop grid
+    masks_final: QualityMasks  # and on the final grid
+
+
 def _stable_seed(*parts) -> int:
     """A 64-bit seed that is a fixed function of ``parts`` (their ``repr``)."""
     return int.from_bytes(hashlib.sha256(repr(parts).encode()).digest()[:8], "little")
@@ -194,7 +204,12 @@ class AcquisitionSession:
         self.robot = robot if robot is not None else RobotCell(config)
         self.loop_vol: VolumeGeometry = config.recon.loop_geometry()
         self.final_vol: VolumeGeometry = config.recon.final_geometry()
-        _check_resolved(sample, self.loop_vol, self.final_vol)
+        self._cache = measurement_cache
+        self._sample_key = sample.key
+        # Wall seconds spent per phase of PHASES, scout and loop together; read by scripts/bench_env.py.
+        self.timings: Counter[str] = Counter()
+        with self._timed("reference"):
+            self.reference = self._sample_reference()
         self.noise_seed = int(config.physics.noise_seed if noise_seed is None else noise_seed)
         if self.noise_seed < 0:
             raise ValueError(f"noise_seed must be a non-negative integer, got {noise_seed!r}")
@@ -206,15 +221,10 @@ class AcquisitionSession:
         self._recon: IncrementalCG | None = None  # its solver state (method "cg")
         self.q = np.asarray(self.robot.home_q, dtype=np.float64)
         self.measurement_time_s = 0.0
-        self._cache = measurement_cache
-        self._sample_key = sample.key
-        self._truth_loop: torch.Tensor | None = None
         self.segmentation = None  # the latest Segmentation of the loop reconstruction
         self._segment_regions = None
         self._n_moves = 0
         self.scout_replayed = False  # the scout scan was restored from the measurement cache
-        # Wall seconds spent per phase of PHASES, scout and loop together; read by scripts/bench_env.py.
-        self.timings: Counter[str] = Counter()
 
     @contextmanager
     def _timed(self, phase: str):
@@ -504,12 +514,26 @@ class AcquisitionSession:
         return self._segment_regions
 
     # ------------------------------------------------------------------ quality
-    def _truth(self) -> torch.Tensor:
-        if self._truth_loop is None:
-            self._truth_loop = torch.as_tensor(
-                ground_truth_volume(self.sample, self.loop_vol, self.config.physics), device=self.device
-            )
-        return self._truth_loop
+    def reference_key(self) -> tuple:
+        """The cache key of this session's ``SampleReference``."""
+        return ("reference", self._sample_key, config_hash(self.config.recon, self.config.physics, self.config.device))
+
+    def _sample_reference(self) -> SampleReference:
+        """The sample's truth and masks, from the measurement cache or built (and cached).
+
+        Raises ``SampleError`` where the sample is not resolved on a grid (``_check_resolved``)."""
+        key = self.reference_key()
+        ref = self._cache.get(key) if self._cache is not None else None
+        if ref is None:
+            masks = [quality_masks(self.sample, g) for g in (self.loop_vol, self.final_vol)]
+            _check_resolved(self.sample, (self.loop_vol, self.final_vol), masks)
+            truth = ground_truth_volume(self.sample, self.loop_vol, self.config.physics)
+            ref = SampleReference(torch.as_tensor(truth, device=self.device), *masks)
+            if self._cache is not None:
+                self._cache[key] = ref
+            return ref
+        _check_resolved(self.sample, (self.loop_vol, self.final_vol), (ref.masks_loop, ref.masks_final))
+        return ref._replace(truth_loop=ref.truth_loop.to(self.device))
 
     def loop_quality(self) -> float:
         """The headline ``quality`` of ``ctgym.metrics`` for the loop reconstruction on the loop grid.
@@ -519,7 +543,8 @@ class AcquisitionSession:
         """
         if self.volume is None:
             return 0.0
-        q = reconstruction_quality(self.volume, self._truth(), self.sample, self.loop_vol)
+        ref = self.reference
+        q = reconstruction_quality(self.volume, ref.truth_loop, self.sample, self.loop_vol, masks=ref.masks_loop)
         if q["quality"] is None:
             raise CtGymError(f"loop quality of sample {self.sample.name!r}: {q['missing']['quality']}")
         return float(q["quality"])
@@ -546,19 +571,21 @@ class AcquisitionSession:
         """
         volume = self.final_reconstruction()
         truth = ground_truth_volume(self.sample, self.final_vol, self.config.physics)
-        metrics = reconstruction_quality(volume, truth, self.sample, self.final_vol, with_ssim=with_ssim)
+        metrics = reconstruction_quality(
+            volume, truth, self.sample, self.final_vol, with_ssim=with_ssim, masks=self.reference.masks_final
+        )
         return FinalEvaluation(volume, metrics)
 
 
-def _check_resolved(sample: Sample, *grids: VolumeGeometry) -> None:
+def _check_resolved(sample: Sample, grids, masks) -> None:
     """``SampleError`` if the sample's content is smaller than one voxel of a grid on every axis,
-    or leaves the quality figures' non-absorber region empty there (``ctgym.metrics``)."""
+    or leaves the quality figures' non-absorber region empty there (``masks``, one per grid)."""
     lo = np.min([p.shape.bounds()[0] for p in sample.parts if p.role == "sample"], axis=0)
     hi = np.max([p.shape.bounds()[1] for p in sample.parts if p.role == "sample"], axis=0)
     size = hi - lo
-    for grid in grids:
+    for grid, m in zip(grids, masks, strict=True):
         voxel = max(grid.voxel_size)
-        if np.all(size < voxel) or not quality_masks(sample, grid).region.any():
+        if np.all(size < voxel) or not m.region.any():
             raise SampleError(
                 f"sample {sample.name!r} is too small for the reconstruction grid: its content spans "
                 f"{size[0]:.3g} x {size[1]:.3g} x {size[2]:.3g} mm (x, y, z), under one voxel of the "

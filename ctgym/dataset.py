@@ -3,9 +3,9 @@
 An image is a fixed function of the sample and the pose: its noise and pose error are seeded by
 ``(sample key, direction, roll)``, the key ``AcquisitionSession`` caches measurements under. A
 ``MeasurementStore`` keeps those entries (the simulated, calibrated ``Acquired`` and its
-reprojection error), and each sample's scout scan (``ScoutState``, where it can be replayed), as
-files, one per key, under a folder per config (the hash of the sections an image depends on)
-and sample::
+reprojection error), each sample's scout scan (``ScoutState``, where it can be replayed) and its
+ground truth and quality masks (``SampleReference``), as files, one per key, under a folder per
+config (the hash of the sections an image depends on) and sample::
 
     DIR/<config hash>/<sample key>/<key hash>.pt
     DIR/<config hash>/<sample key>/built.json     the sample's build finished
@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ctgym.acquisition import ScoutState
+from ctgym.acquisition import SampleReference, ScoutState
 from ctgym.config import Config, config_hash, load_config
 
 __all__ = ["MeasurementStore", "SampleMeasurements", "build_dataset"]
@@ -62,6 +62,11 @@ class SampleMeasurements:
             found = entry["key"] == repr(key)  # False on a hash collision: not this pose
             if "scout" in entry:
                 value = entry["scout"]
+            elif "reference" in entry:
+                value = SampleReference(*entry["reference"])
+                for masks in value[1:]:
+                    for m in masks:
+                        m.setflags(write=False)  # as ctgym.metrics keeps them: shared, never written
             else:
                 value = (entry["acquired"], entry["reprojection_px"], entry["failure"])
         except (OSError, EOFError, RuntimeError, pickle.UnpicklingError, KeyError, TypeError):
@@ -78,6 +83,8 @@ class SampleMeasurements:
     def __setitem__(self, key, value) -> None:
         if isinstance(value, ScoutState):  # a scout scan's result, the pool's tensors on the CPU
             entry = {"key": repr(key), "scout": value._replace(items=[a.to("cpu") for a in value.items])}
+        elif isinstance(value, SampleReference):  # the sample's truth and masks (plain tuples on disk)
+            entry = {"key": repr(key), "reference": tuple(value._replace(truth_loop=value.truth_loop.cpu()))}
         else:
             acquired, reprojection_px, failure = value
             acquired = acquired.to("cpu") if acquired is not None else None

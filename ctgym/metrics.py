@@ -88,7 +88,10 @@ SUBVOXEL_MM = 0.5
 _MAX_REFINE = 8
 _SSIM_WIN = 7
 
-_MASKS = LRUCache(16)  # (sample.key, grid, margin, shell, erode) -> QualityMasks
+_MASKS = LRUCache(256, max_bytes=2 << 30, sizeof=lambda m: sum(a.nbytes for a in m))
+"""Masks kept: both grids of every sample of a 128-sample training pool, so an episode on a pool
+sample seen before does not rebuild them (about 0.7 MB a sample at ``fast``: at most about 90 MB
+on never-seen samples), or one paper-scale final grid (1.9 GB). Keyed by (sample.key, grid, margin, shell, erode)."""
 
 
 class QualityMasks(NamedTuple):
@@ -212,8 +215,24 @@ def gradient_profile(volume, start_mm, end_mm, vol_geom: VolumeGeometry) -> floa
     return float(np.mean(np.abs(np.diff(values))) / (length / (n - 1)))
 
 
-def reconstruction_quality(volume, truth, sample, vol_geom: VolumeGeometry, *, with_ssim: bool = False) -> dict:
+def _checked_masks(sample, vol_geom: VolumeGeometry, masks: QualityMasks | None) -> QualityMasks:
+    """``masks`` (or the sample's, built) after checking they fit the grid and hold a region."""
+    if masks is None:
+        masks = quality_masks(sample, vol_geom)
+    elif masks.region.shape != vol_geom.shape:
+        raise GeometryError(f"masks have shape {masks.region.shape}, the grid {vol_geom.shape}")
+    if not masks.region.any():
+        raise GeometryError(f"sample {sample.name!r} has no non-absorber region on the grid {vol_geom}")
+    return masks
+
+
+def reconstruction_quality(
+    volume, truth, sample, vol_geom: VolumeGeometry, *, with_ssim: bool = False, masks: QualityMasks | None = None
+) -> dict:
     """The figures of the module docstring for ``volume`` against ``truth``, both ``(nz, ny, nx)`` 1/mm.
+
+    ``masks`` are ``quality_masks(sample, vol_geom)`` where the caller has kept them (a
+    measurement data set does); built (or taken from the module's cache) when omitted.
 
     Returns ``{name: float | None}`` for every name of ``METRIC_NAMES`` (``ssim`` and
     ``ssim_all`` only with ``with_ssim``) and ``"missing"``: ``{name: reason}`` for each
@@ -223,9 +242,7 @@ def reconstruction_quality(volume, truth, sample, vol_geom: VolumeGeometry, *, w
     vol, gt = _numpy(volume), _numpy(truth)
     if vol.shape != gt.shape or vol.shape != vol_geom.shape:
         raise GeometryError(f"volume {vol.shape}, truth {gt.shape} and grid {vol_geom.shape} must have one shape")
-    masks = quality_masks(sample, vol_geom)
-    if not masks.region.any():
-        raise GeometryError(f"sample {sample.name!r} has no non-absorber region on the grid {vol_geom}")
+    masks = _checked_masks(sample, vol_geom, masks)
     bad = int(np.count_nonzero(~np.isfinite(vol)))
     if bad:
         reason = f"the reconstruction holds {bad} NaN or infinite voxel(s)"

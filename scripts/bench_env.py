@@ -33,9 +33,10 @@ first 100 steps to the end::
 
 ``--breakdown STEPS``: where the time of a training step goes instead, one env and one torch
 thread on the pool (``--store`` read when given), whole episodes, resets included: ms per step of
-the IK, the motion plan, the image (served or simulated and calibrated), the scout's restore,
-the reconstruction update, the re-scoring, the reward's quality term and the rest, and the rate
-``--n-envs`` such workers would reach, with and without everything but the IK and motion plan::
+the sample's truth and masks, the IK, the motion plan, the image (served or simulated and
+calibrated), the scout's restore, the reconstruction update, the re-scoring, the reward's quality
+term and the rest, and the rate ``--n-envs`` such workers would reach, with and without
+everything but the IK and motion plan::
 
     python scripts/bench_env.py --config fast --breakdown 400 --store data/fast-pool
 

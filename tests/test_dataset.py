@@ -4,9 +4,12 @@ import json
 import time
 
 import numpy as np
+import torch
 
-from ctgym.acquisition import PHASES
+from ctgym import metrics
+from ctgym.acquisition import PHASES, AcquisitionSession
 from ctgym.cli import main
+from ctgym.ct import ground_truth
 from ctgym.dataset import MeasurementStore, build_dataset
 from ctgym.envs.robotic_ct_v0 import RoboticCTEnv
 from ctgym.samples import get_sample
@@ -58,6 +61,26 @@ def test_served_episode_equals_live_one_and_build_resumes(micro, tmp_path):
     assert built["sample"] == "random:5" and built["episodes"] == 1
 
 
+def test_the_samples_truth_and_masks_are_served_from_the_data_set(micro, tmp_path):
+    """A process that never saw the sample (its in-memory caches empty) reads the ground truth and
+    the quality masks from the data set instead of building them; they are the built ones."""
+    build_dataset("tiny", "random:train:5", tmp_path / "ds", seed=3, progress=False, overrides=micro)
+    metrics._MASKS.clear()
+    ground_truth._TRUTH.clear()
+    env = RoboticCTEnv(config="tiny", sample="random:train:5", overrides=micro, measurement_store=str(tmp_path / "ds"))
+    env.reset(seed=3)
+    assert len(metrics._MASKS) == 0 and len(ground_truth._TRUTH) == 0  # nothing was built
+    served = env.session.reference
+    built = AcquisitionSession(env.config, get_sample("random:train:5"), np.random.default_rng(0)).reference
+    torch.testing.assert_close(served.truth_loop, built.truth_loop, rtol=0, atol=0)
+    for got, want in zip(served[1:], built[1:], strict=True):
+        for name in got._fields:
+            np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+            assert not getattr(got, name).flags.writeable  # shared like ctgym.metrics' own
+    assert served.masks_loop.shell.shape == env.session.loop_vol.shape
+    assert served.masks_final.shell.shape == env.session.final_vol.shape
+
+
 def test_dataset_cli_errors_exit_2(tmp_path):
     assert main(["dataset", "build", "--config", "nope", "--samples", "random:val:0", "--out", str(tmp_path)]) == 2
     assert main(["dataset", "build", "--config", "tiny", "--samples", "random:val:999", "--out", str(tmp_path)]) == 2
@@ -80,7 +103,8 @@ def test_replayed_scout_gives_the_live_episode_of_any_seed(micro, tmp_path):
     # the phase timings (scripts/bench_env.py --breakdown): the replay shows as "restore"; no
     # phase is counted inside another, so together they fit in the episode's wall time
     timings = served_env.session.timings
-    assert set(timings) == {"restore", "ik", "motion", "image", "reconstruct", "rescore", "quality"} == set(PHASES)
+    phases = {"reference", "restore", "ik", "motion", "image", "reconstruct", "rescore", "quality"}
+    assert set(timings) == phases == set(PHASES)
     assert all(t > 0 for t in timings.values())
     assert sum(timings.values()) < served_s
     assert live_env.session.timings["restore"] < 0.1 * live_env.session.timings["image"]  # a miss only

@@ -137,6 +137,25 @@ def test_shape_mismatch_is_rejected(case):
         reconstruction_quality(np.zeros((8, 8, 8)), truth, sample, GRID)
 
 
+def test_masks_given_by_the_caller_are_the_ones_used(case):
+    """``masks=`` (a data set's stored masks) gives the figures of the module's own masks; the
+    masks of another grid, or of the sample with its absorber cut away, are not ignored."""
+    sample, truth = case
+    rng = np.random.default_rng(0)
+    noisy = truth + 0.002 * rng.standard_normal(truth.shape)
+    m = quality_masks(sample, GRID)
+    assert reconstruction_quality(noisy, truth, sample, GRID, masks=m) == reconstruction_quality(
+        noisy, truth, sample, GRID
+    )
+    smaller = m._replace(region=m.region & ~m.shell)
+    assert reconstruction_quality(noisy, truth, sample, GRID, masks=smaller)["rmse"] != pytest.approx(
+        reconstruction_quality(noisy, truth, sample, GRID)["rmse"], rel=1e-9
+    )
+    coarse = quality_masks(sample, FAST.recon.loop_geometry())
+    with pytest.raises(GeometryError, match=r"masks have shape \(32, 32, 32\), the grid \(48, 48, 48\)"):
+        reconstruction_quality(noisy, truth, sample, GRID, masks=coarse)
+
+
 def _label_changes(sample, start, end, n=2001) -> int:
     labels = sample.labels_at(np.linspace(start, end, n))
     return int(np.count_nonzero(np.diff(labels.astype(int))))

@@ -14,9 +14,10 @@ from ctgym.samples.sample import Sample
 
 __all__ = ["ground_truth_volume"]
 
-_TRUTH = LRUCache(8)
-
 _TRUTH_CACHE_VOXELS = 1 << 21  # ground truths up to 8 MB are kept
+_TRUTH = LRUCache(256, max_bytes=64 << 20, sizeof=lambda t: t.numel() * t.element_size())
+"""(sample, grid, physics, device) -> volume: the loop truths (128 kB at ``fast``) of every sample
+of a 256-sample training pool, or eight of the largest kept."""
 
 
 def ground_truth_volume(
