@@ -86,6 +86,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
         f"RMSE {_figure(report['quality']['rmse'])} 1/mm, "
         f"streak {_figure(report['quality']['streak'])} 1/mm (absorbers excluded) -> {args.out}"
     )
+    if totals["segmented_voxels"] == 0:
+        print(
+            "note: the segmentation of the loop reconstruction stayed empty (no voxel above its threshold), so "
+            "every score was 0 and the poses were chosen as by a uniform policy; absorbers thinner than a loop "
+            "voxel (recon.extent_mm / recon.loop_shape) are not segmented"
+        )
     return 0
 
 

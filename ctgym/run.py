@@ -222,6 +222,9 @@ def _report(session, cfg, policy: dict, seed: int, quality: dict, loop_s: float,
             "move_time_s": float(sum(r.move_s for r in session.records)),
             "wall_time_s": total_s,
             "loop_wall_time_s": loop_s,
+            # voxels of the last segmentation: 0 means every score was 0 (the absorbers are not
+            # resolved on the loop grid), so score-based policies chose like uniform ones
+            "segmented_voxels": int(session.segmentation.n_voxels) if session.segmentation is not None else 0,
         },
         "quality": quality,
         "poses": poses,

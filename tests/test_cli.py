@@ -38,6 +38,17 @@ def test_bad_config_is_one_line_exit_2(capsys):
     assert len(err) == 1 and err[0].startswith("ctgym: error:") and "no-such-config" in err[0]
 
 
+def test_run_says_when_the_segmentation_stays_empty(tmp_path, capsys):
+    """paper-2's 1 mm plate is a sixth of a 6.25 mm voxel of tiny's loop grid: nothing is
+    segmented, every score is 0, and the summary says why the sampler chose like random."""
+    out = tmp_path / "ep"
+    assert main(["run", "--config", "tiny", "--sample", "paper-2", "--out", str(out), "--seed", "3", "--quiet"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["totals"]["segmented_voxels"] == 0
+    assert all(p["score"] in (0, None) for p in report["poses"])
+    assert "note: the segmentation of the loop reconstruction stayed empty" in capsys.readouterr().out
+
+
 def test_bad_sample_and_policy_are_one_line_exit_2(tmp_path, capsys):
     assert main(["run", "--config", "tiny", "--sample", "paper-9", "--out", str(tmp_path / "a")]) == 2
     assert "paper-9" in capsys.readouterr().err
@@ -65,6 +76,7 @@ def test_run_writes_every_output_and_refuses_to_overwrite(tmp_path, capsys):
     assert len((out / "joints.csv").read_text().strip().splitlines()) == n + 1
     assert np.load(out / "recon.npy").shape == (16, 16, 16)
     assert np.isfinite(report["quality"]["rmse"])
+    assert report["totals"]["segmented_voxels"] > 0 and "note:" not in capsys.readouterr().out
     for name in METRIC_NAMES:  # a figure or null with its reason
         value = report["quality"][name]
         assert (value is None) == (name in report["quality"]["missing"]), name
