@@ -122,6 +122,7 @@ class StepResult(NamedTuple):
     outcome: Outcome
     record: PoseRecord
     quality: float | None  # loop-reconstruction quality after the step (None if not acquired)
+    streak: float | None = None  # its streak figure, 1/mm (None if not acquired or not defined on the grid)
 
 
 class ScoutState(NamedTuple):
@@ -446,7 +447,7 @@ class AcquisitionSession:
             raise ValueError(f"pixel {pix} was already attempted")
         rec = self._attempt(self.dense.direction(pix), "loop", pix, pix)
         self.dense.set_outcome(pix, rec.outcome)
-        quality = None
+        quality = streak = None
         if rec.outcome == Outcome.ACQUIRED:
             with self._timed("reconstruct"):
                 self._update_reconstruction(self.config.recon.loop_iterations)
@@ -454,8 +455,9 @@ class AcquisitionSession:
                 self._rescore()
             self.dense.disc_update(pix, rec.score, np.radians(self.config.sphere.r_deg))
             with self._timed("quality"):
-                quality = self.loop_quality()
-        return StepResult(rec.outcome, rec, quality)
+                figures = self.loop_figures()
+            quality, streak = figures["quality"], figures["streak"]
+        return StepResult(rec.outcome, rec, quality, streak)
 
     def _update_reconstruction(self, iterations: int) -> None:
         """Warm-started iterations on the whole pool; CG carries its state, so each update only
@@ -543,11 +545,29 @@ class AcquisitionSession:
         """
         if self.volume is None:
             return 0.0
+        return self.loop_figures()["quality"]
+
+    def loop_figures(self) -> dict:
+        """The figures of ``ctgym.metrics`` (no SSIM) for the loop reconstruction on the loop grid.
+
+        ``quality`` is always a float; ``streak`` (1/mm) is ``None`` where the grid has no
+        interior or shell voxel. Raises ``CtGymError`` before the first image, or where the
+        quality cannot be computed (its reason).
+        """
+        if self.volume is None:
+            raise CtGymError("no loop reconstruction yet: run scout() first")
         ref = self.reference
         q = reconstruction_quality(self.volume, ref.truth_loop, self.sample, self.loop_vol, masks=ref.masks_loop)
         if q["quality"] is None:
             raise CtGymError(f"loop quality of sample {self.sample.name!r}: {q['missing']['quality']}")
-        return float(q["quality"])
+        return q
+
+    @property
+    def truth_rms(self) -> float:
+        """``RMS(truth)`` over the non-absorber sample region of the loop grid, 1/mm: the scale of
+        ``quality`` (``1 - RMSE / RMS(truth)``) and of the reward's streak term."""
+        ref = self.reference
+        return float(np.sqrt(np.mean(ref.truth_loop.double().cpu().numpy()[ref.masks_loop.region] ** 2)))
 
     def final_reconstruction(self, iterations: int | None = None) -> torch.Tensor:
         """Reconstruct the whole pool on the final grid with the full CG iterations."""

@@ -216,6 +216,9 @@ class AcquisitionConfig(_Section):
 class EnvConfig(_Section):
     reward: Literal["quality", "absorption", "final"] = "quality"
     motion_cost_per_s: float = Field(0.0, ge=0, le=1e6, description="reward cost per second of robot motion")
+    streak_weight: float = Field(
+        0.0, ge=0, le=1e6, description="weight of the reward's streak term (the loop streak figure's fall)"
+    )
     invalid_action: Literal["penalty", "raise"] = "penalty"
     invalid_penalty: float = Field(1.0, ge=0, le=1e6)
     max_invalid_in_row: int = Field(10, ge=1)

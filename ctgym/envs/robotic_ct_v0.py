@@ -28,6 +28,7 @@ _KEYWORD_OVERRIDES = {
     "budget": "acquisition.budget",
     "reward": "env.reward",
     "motion_cost_per_s": "env.motion_cost_per_s",
+    "streak_weight": "env.streak_weight",
     "invalid_action": "env.invalid_action",
     "invalid_penalty": "env.invalid_penalty",
     "max_invalid_in_row": "env.max_invalid_in_row",
@@ -87,8 +88,13 @@ class RoboticCTEnv(gym.Env):
     | ``"absorption"`` | ``-score / loop-image pixels`` of the new pose (its L0 absorption score) | the paper's objective; never positive |
     | ``"final"`` | 0, then at episode end the same ``quality`` of the final reconstruction on the final grid | sparse |
     Every reward adds the term ``"motion"``: ``-motion_cost_per_s`` times the seconds of robot
-    motion of the step. A failed pose (unreachable, hardware or calibration failure) earns no
-    quality or absorption term. The reward is the sum of ``info["reward_terms"]``.
+    motion of the step. With ``streak_weight`` > 0 every reward adds the term ``"streak"``:
+    ``-streak_weight (sigma_t - sigma_{t-1}) / RMS(truth)``, ``sigma`` the streak figure of
+    ``ctgym.metrics`` (RMS error in the interior and the shell around the absorbers, 1/mm) of the
+    loop reconstruction, ``RMS(truth)`` the scale of ``quality``, ``sigma_{-1} = 0``; it sums to
+    ``-streak_weight sigma / RMS(truth)`` after the last step, and is left out on grids where the
+    figure is not defined. A failed pose (unreachable, hardware or calibration failure) earns no
+    quality, absorption or streak term. The reward is the sum of ``info["reward_terms"]``.
 
     ## Episode end
     Terminated when the image pool reaches ``budget`` (scout included; the paper acquired
@@ -103,7 +109,7 @@ class RoboticCTEnv(gym.Env):
     | ``render_mode`` | ``None`` | ``"rgb_array"``: score map with acquired poses beside a slice of the reconstruction and, where MuJoCo has OpenGL (``MUJOCO_GL=egl`` or ``osmesa``), the robot at its current configuration |
     | ``overrides`` | ``None`` | dotted config overrides, e.g. ``{"physics.noise": False}`` |
     | ``measurement_store`` | ``None`` | a measurement data set folder (``ctgym dataset build``, ``ctgym.dataset``): stored images are served, others simulated and stored; episodes are unchanged |
-    | ``budget``, ``reward``, ``motion_cost_per_s``, ``invalid_action``, ``invalid_penalty``, ``max_invalid_in_row``, ``coarse_recon_obs``, ``scout_nside``, ``loop_nside``, ``r_deg``, ``s``, ``device`` | config | shorthands for those config keys |
+    | ``budget``, ``reward``, ``motion_cost_per_s``, ``streak_weight``, ``invalid_action``, ``invalid_penalty``, ``max_invalid_in_row``, ``coarse_recon_obs``, ``scout_nside``, ``loop_nside``, ``r_deg``, ``s``, ``device`` | config | shorthands for those config keys |
 
     ## Info
     ``outcome`` (name), ``pixel``, ``n_acquired``, ``measurement_time_s``, ``invalid_action``,
@@ -154,6 +160,7 @@ class RoboticCTEnv(gym.Env):
             self._store = MeasurementStore(measurement_store, self.config)
         self.session: AcquisitionSession | None = None
         self._quality = 0.0
+        self._streak = 0.0
         self._invalid_in_row = 0
         self._steps = 0
 
@@ -205,6 +212,7 @@ class RoboticCTEnv(gym.Env):
                 f"the {self.session.coarse.npix} scout directions"
             )
         self._quality = 0.0
+        self._streak = 0.0
         self._invalid_in_row = 0
         self._steps = 0
         obs, info = self._obs(), self._info(None, invalid=False, terms={})
@@ -238,6 +246,9 @@ class RoboticCTEnv(gym.Env):
         elif cfg.reward == "absorption" and result.record.score is not None:
             rows, cols = self.session.pool.items[-1].loop_image.shape
             terms["absorption"] = -result.record.score / (rows * cols)
+        if cfg.streak_weight > 0 and result.streak is not None:
+            terms["streak"] = -cfg.streak_weight * (result.streak - self._streak) / self.session.truth_rms
+            self._streak = result.streak
         terminated = self.session.n_acquired >= self.config.acquisition.budget or not self.action_masks().any()
         truncated = out_of_steps and not terminated
         if cfg.reward == "final" and (terminated or truncated):

@@ -123,6 +123,49 @@ def test_final_reward_is_zero_until_the_final_reconstructions_quality():
     assert reward == pytest.approx(q, abs=1e-6) and 0.1 < q < 1
 
 
+WEIGHT = 0.5  # streak_weight of the streak run
+FINE_LOOP = {"recon.loop_shape": 32}  # 3.1 mm loop voxels: tiny's 6.25 mm ones leave the shell empty
+
+
+def _streak_by_hand(session, volume) -> tuple[float, float]:
+    """The loop reconstruction's streak figure (RMS error over the interior plus over the shell,
+    1/mm) and RMS(truth) over the non-absorber region, computed here."""
+    grid = session.loop_vol
+    truth = ground_truth_volume(session.sample, grid, session.config.physics).double().numpy()
+    m = quality_masks(session.sample, grid)
+    diff = volume.double().numpy() - truth
+    streak = math.sqrt(np.mean(diff[m.interior] ** 2)) + math.sqrt(np.mean(diff[m.shell] ** 2))
+    return streak, math.sqrt(np.mean(truth[m.region] ** 2))
+
+
+def test_streak_term_is_minus_the_weighted_gain_of_the_loop_streak_figure():
+    env, steps = _episode(reward="quality", streak_weight=WEIGHT, overrides=FINE_LOOP)
+    previous, total = 0.0, 0.0
+    for reward, info, _, snap in steps:
+        terms = info["reward_terms"]
+        if info.get("outcome") != "acquired":
+            assert "streak" not in terms
+            continue
+        streak, rms = _streak_by_hand(env.session, snap["volume"])
+        assert terms["streak"] == pytest.approx(-WEIGHT * (streak - previous) / rms, rel=1e-9, abs=1e-12)
+        assert reward == pytest.approx(terms["quality"] + terms["streak"], abs=1e-12)
+        previous = streak
+        total += terms["streak"]
+    assert len(_acquired(steps)) >= 3 and previous > 0
+    assert total == pytest.approx(-WEIGHT * previous / rms, rel=1e-9)  # sums to minus the last figure
+    # the first acquired step carries the scout's streaks; later ones mostly remove some
+    assert _acquired(steps)[0][1]["reward_terms"]["streak"] < 0
+    assert any(st[1]["reward_terms"]["streak"] > 0 for st in _acquired(steps)[1:])
+
+
+def test_no_streak_term_without_a_weight_or_where_the_figure_is_undefined(quality_run):
+    _, steps = quality_run  # streak_weight 0
+    assert not any("streak" in info["reward_terms"] for _, info, _, _ in steps)
+    _, coarse = _episode(reward="quality", streak_weight=WEIGHT)  # tiny's 16^3 loop grid: no shell voxel
+    assert not any("streak" in info["reward_terms"] for _, info, _, _ in coarse)
+    assert len(_acquired(coarse)) >= 3
+
+
 def test_coarse_recon_obs_summarises_the_loop_reconstruction(quality_run):
     env, steps = quality_run
     assert env.observation_space["recon"].shape == RECON_SUMMARY_SHAPE
