@@ -123,3 +123,22 @@ def test_masked_policy_rolls_a_long_episode_at_large_action_spaces(nside):
         mask[rng.choice(valid, size=min(len(valid), npix // 60), replace=False)] = False
         steps += 1
     assert steps >= 50
+
+
+def test_the_shipped_agent_loads_and_chooses_valid_pixels_of_fast():
+    """``agents/pretrained/maskable_ppo_fast.zip`` (the README's model card) still loads with this
+    code and picks a valid pixel of fast's 768-pixel sphere under any mask, deterministically."""
+    from pathlib import Path
+
+    from ctgym.agents import load
+
+    agent = load(Path(__file__).parents[2] / "agents" / "pretrained" / "maskable_ppo_fast.zip")
+    assert agent.description["algorithm"] == "MaskablePPO" and agent.description["num_timesteps"] == 6144
+    space = observation_space(768)
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        mask = rng.uniform(size=768) < 0.3
+        obs = _obs(space, rng, mask)
+        action, _ = agent.predict(obs, deterministic=True)
+        again, _ = agent.predict(obs, deterministic=True)
+        assert mask[action] and action == again
