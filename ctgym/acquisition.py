@@ -38,6 +38,7 @@ import time
 from collections import Counter
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import NamedTuple
 
 import numpy as np
@@ -562,10 +563,11 @@ class AcquisitionSession:
             raise CtGymError(f"loop quality of sample {self.sample.name!r}: {q['missing']['quality']}")
         return q
 
-    @property
+    @cached_property
     def truth_rms(self) -> float:
         """``RMS(truth)`` over the non-absorber sample region of the loop grid, 1/mm: the scale of
-        ``quality`` (``1 - RMSE / RMS(truth)``) and of the reward's streak term."""
+        ``quality`` (``1 - RMSE / RMS(truth)``) and of the reward's streak term. Fixed for the
+        session (its ``reference`` is), so computed once, not at every step's reward."""
         ref = self.reference
         return float(np.sqrt(np.mean(ref.truth_loop.double().cpu().numpy()[ref.masks_loop.region] ** 2)))
 
