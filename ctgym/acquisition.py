@@ -51,7 +51,7 @@ from ctgym.ct.reconstruct import IncrementalCG, reconstruct
 from ctgym.ct.score import l0_scores
 from ctgym.ct.segment import segment, segmentation_regions
 from ctgym.errors import CalibrationError, CtGymError, SampleError
-from ctgym.geometry import ConeBeamGeometry, VolumeGeometry
+from ctgym.geometry import BEAM_AXIS, ConeBeamGeometry, VolumeGeometry
 from ctgym.metrics import QualityMasks, quality_masks, reconstruction_quality
 from ctgym.robot import RobotCell
 from ctgym.samples import Sample
@@ -240,6 +240,11 @@ class AcquisitionSession:
     @property
     def n_acquired(self) -> int:
         return len(self.pool.items)
+
+    def arm_direction(self) -> np.ndarray:
+        """``(3,)`` unit beam direction, in the sample frame, of the arm where it stands (joints ``q``)."""
+        rotation, _ = self.robot.sample_pose(self.q)  # sample -> lab
+        return rotation.T @ BEAM_AXIS
 
     def _attempt(self, direction: np.ndarray, phase: str, pixel: int, dense_pixel: int) -> PoseRecord:
         """Plan, move, image and calibrate one direction; append its record."""

@@ -224,6 +224,9 @@ class EnvConfig(_Section):
     max_invalid_in_row: int = Field(10, ge=1)
     max_episode_steps: int = Field(1000, ge=1)
     coarse_recon_obs: bool = Field(False, description="add a coarse reconstruction summary to the observation")
+    distance_obs: bool = Field(
+        False, description="add each pixel's angle from the arm's current viewing direction to the observation"
+    )
 
 
 class Config(_Section):

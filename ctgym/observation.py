@@ -12,6 +12,10 @@
 | ``budget_used`` | (1,) | images in the pool / budget, in [0, 1] |
 | ``time_used`` | (1,) | measurement time so far, hours (clipped at ``MAX_HOURS``) |
 | ``recon`` (optional) | (8, 8, 8) | the loop reconstruction average-pooled, / its maximum, clipped to [0, 1] |
+| ``distance`` (optional) | (npix,) | angle from the arm's viewing direction to the pixel centre, / pi, in [0, 1] |
+
+``distance`` (``env.distance_obs``) says where the arm stands, which the maps do not: the motion
+to a pixel, and so the reward's motion term, grows with it.
 
 Nothing undefined reaches an observation: unknown scores are 0 with ``score_known`` 0.
 """
@@ -24,15 +28,20 @@ from gymnasium import spaces
 
 from ctgym.sphere import OBSERVATION_MAP_KEYS as PIXEL_KEYS
 
-__all__ = ["PIXEL_KEYS", "RECON_SUMMARY_SHAPE", "build_observation", "observation_space"]
+__all__ = ["OPTIONAL_PIXEL_KEYS", "PIXEL_KEYS", "RECON_SUMMARY_SHAPE", "build_observation", "observation_space"]
+
+OPTIONAL_PIXEL_KEYS = ("distance",)
+"""Per-pixel maps an env adds on request, after ``PIXEL_KEYS``."""
 
 RECON_SUMMARY_SHAPE = (8, 8, 8)
 MAX_HOURS = 1000.0  # a finite bound for the time channel (gymnasium warns on infinite boxes)
 
 
-def observation_space(npix: int, with_recon: bool = False) -> spaces.Dict:
+def observation_space(npix: int, with_recon: bool = False, with_distance: bool = False) -> spaces.Dict:
     """The ``Dict`` space of ``build_observation`` for a dense sphere of ``npix`` pixels."""
     items = {k: spaces.Box(0.0, 1.0, (npix,), np.float32) for k in PIXEL_KEYS}
+    if with_distance:
+        items["distance"] = spaces.Box(0.0, 1.0, (npix,), np.float32)
     items["budget_used"] = spaces.Box(0.0, 1.0, (1,), np.float32)
     items["time_used"] = spaces.Box(0.0, MAX_HOURS, (1,), np.float32)
     if with_recon:
@@ -40,7 +49,9 @@ def observation_space(npix: int, with_recon: bool = False) -> spaces.Dict:
     return spaces.Dict(items)
 
 
-def build_observation(session, budget: int, with_recon: bool = False) -> dict[str, np.ndarray]:
+def build_observation(
+    session, budget: int, with_recon: bool = False, with_distance: bool = False
+) -> dict[str, np.ndarray]:
     """The observation of an ``AcquisitionSession`` after its scout scan."""
     obs = session.dense.observation()  # the per-pixel maps, float32 (npix,)
     obs.update(
@@ -51,6 +62,9 @@ def build_observation(session, budget: int, with_recon: bool = False) -> dict[st
     )
     if with_recon:
         obs["recon"] = _recon_summary(session.volume)
+    if with_distance:
+        cos = session.dense.directions() @ session.arm_direction()
+        obs["distance"] = (np.arccos(np.clip(cos, -1.0, 1.0)) / np.pi).astype(np.float32)
     return obs
 
 

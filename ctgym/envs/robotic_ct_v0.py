@@ -33,6 +33,7 @@ _KEYWORD_OVERRIDES = {
     "invalid_penalty": "env.invalid_penalty",
     "max_invalid_in_row": "env.max_invalid_in_row",
     "coarse_recon_obs": "env.coarse_recon_obs",
+    "distance_obs": "env.distance_obs",
     "scout_nside": "sphere.scout_nside",
     "loop_nside": "sphere.loop_nside",
     "r_deg": "sphere.r_deg",
@@ -76,8 +77,9 @@ class RoboticCTEnv(gym.Env):
     ## Observation space
     A ``Dict`` of float32 ``Box``es, see ``ctgym.observation``: ``score``, ``score_known``,
     ``attempted``, ``acquired``, ``failed``, ``unreachable``, ``action_mask`` over the dense
-    pixels, ``budget_used`` and ``time_used`` scalars, and ``recon`` (8^3) when
-    ``coarse_recon_obs`` is set. No NaN or sentinel ever appears: ``reset`` and ``step`` check
+    pixels, ``budget_used`` and ``time_used`` scalars, ``recon`` (8^3) when
+    ``coarse_recon_obs`` is set and ``distance`` (each pixel's angle from the arm's viewing
+    direction, / pi) when ``distance_obs`` is. No NaN or sentinel ever appears: ``reset`` and ``step`` check
     every float they return (observation, reward, info) and raise ``NonFiniteError`` naming the
     key rather than return a NaN or infinity.
 
@@ -109,7 +111,7 @@ class RoboticCTEnv(gym.Env):
     | ``render_mode`` | ``None`` | ``"rgb_array"``: score map with acquired poses beside a slice of the reconstruction and, where MuJoCo has OpenGL (``MUJOCO_GL=egl`` or ``osmesa``), the robot at its current configuration |
     | ``overrides`` | ``None`` | dotted config overrides, e.g. ``{"physics.noise": False}`` |
     | ``measurement_store`` | ``None`` | a measurement data set folder (``ctgym dataset build``, ``ctgym.dataset``): stored images are served, others simulated and stored; episodes are unchanged |
-    | ``budget``, ``reward``, ``motion_cost_per_s``, ``streak_weight``, ``invalid_action``, ``invalid_penalty``, ``max_invalid_in_row``, ``coarse_recon_obs``, ``scout_nside``, ``loop_nside``, ``r_deg``, ``s``, ``device`` | config | shorthands for those config keys |
+    | ``budget``, ``reward``, ``motion_cost_per_s``, ``streak_weight``, ``invalid_action``, ``invalid_penalty``, ``max_invalid_in_row``, ``coarse_recon_obs``, ``distance_obs``, ``scout_nside``, ``loop_nside``, ``r_deg``, ``s``, ``device`` | config | shorthands for those config keys |
 
     ## Info
     ``outcome`` (name), ``pixel``, ``n_acquired``, ``measurement_time_s``, ``invalid_action``,
@@ -150,7 +152,8 @@ class RoboticCTEnv(gym.Env):
         self._fixed_sample = None if is_sample_set(sample) else _resolve_sample(sample)
         npix = 12 * self.config.sphere.loop_nside**2
         self.action_space = spaces.Discrete(npix)
-        self.observation_space = observation_space(npix, self.config.env.coarse_recon_obs)
+        env_cfg = self.config.env
+        self.observation_space = observation_space(npix, env_cfg.coarse_recon_obs, env_cfg.distance_obs)
         self._robot: RobotCell | None = None
         self._caches: dict[tuple, dict] = {}  # (sample key, noise seed) -> measurement cache, newest last
         self._store = None
@@ -299,7 +302,10 @@ class RoboticCTEnv(gym.Env):
         return obs, reward, terminated, truncated, info
 
     def _obs(self) -> dict[str, np.ndarray]:
-        return build_observation(self.session, self.config.acquisition.budget, self.config.env.coarse_recon_obs)
+        env_cfg = self.config.env
+        return build_observation(
+            self.session, self.config.acquisition.budget, env_cfg.coarse_recon_obs, env_cfg.distance_obs
+        )
 
     def _info(self, result, *, invalid: bool, terms: dict) -> dict:
         s = self.session
