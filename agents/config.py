@@ -54,6 +54,12 @@ class PolicySection(_Section):
     channels: int = Field(32, ge=1, le=1024, description="hidden channels of the sphere convolutions")
     layers: int = Field(2, ge=1, le=16, description="sphere convolutions")
     net_arch: list[int] = Field(default_factory=lambda: [64, 64], description="hidden sizes of the heads")
+    head: Literal["pooled", "pixel"] = Field(
+        "pooled",
+        description="pooled: a dense layer from the pooled sphere features to every pixel's logit; pixel: each "
+        "pixel's logit from its own features and the pooled ones, by one MLP shared by all pixels "
+        "(ctgym.agents.pixel_head; maskable_ppo and ppo)",
+    )
 
 
 class EvalSection(_Section):
@@ -135,6 +141,8 @@ class TrainConfig(_Section):
             params_model.model_validate(self.hyperparameters)
         except ValidationError as exc:
             raise ValueError(_format(exc, params_model, "hyperparameters")) from None
+        if self.policy.head == "pixel" and self.algorithm == "dqn":
+            raise ValueError("policy.head = 'pixel' is a policy head of maskable_ppo and ppo, not of dqn")
         return self
 
     def params(self) -> dict[str, Any]:

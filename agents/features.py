@@ -16,7 +16,7 @@ import torch
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
-from ctgym.observation import PIXEL_KEYS
+from ctgym.observation import OPTIONAL_PIXEL_KEYS, PIXEL_KEYS
 
 __all__ = ["SphereConv", "SphereConvExtractor", "neighbour_table"]
 
@@ -57,22 +57,34 @@ class SphereConvExtractor(BaseFeaturesExtractor):
     def __init__(self, observation_space: gym.spaces.Dict, channels: int = 32, layers: int = 2):
         npix = observation_space["score"].shape[0]
         nside = hp.npix2nside(npix)
-        scalar_keys = [k for k in observation_space.spaces if k not in PIXEL_KEYS]
+        # the per-pixel maps the space has (the optional ones only when the env adds them, so
+        # agents trained without them keep their input channels)
+        pixel_keys = [k for k in (*PIXEL_KEYS, *OPTIONAL_PIXEL_KEYS) if k in observation_space.spaces]
+        scalar_keys = [k for k in observation_space.spaces if k not in pixel_keys]
         n_scalar = int(sum(np.prod(observation_space[k].shape) for k in scalar_keys))
         super().__init__(observation_space, features_dim=2 * channels + n_scalar)
         table = torch.as_tensor(neighbour_table(nside))
         convs = []
-        in_ch = len(PIXEL_KEYS)
+        in_ch = len(pixel_keys)
         for _ in range(layers):
             convs.append(SphereConv(table, in_ch, channels))
             in_ch = channels
         self.convs = nn.ModuleList(convs)
+        self.pixel_keys = pixel_keys
         self.scalar_keys = scalar_keys
 
-    def forward(self, observations: dict[str, torch.Tensor]) -> torch.Tensor:
-        x = torch.stack([observations[k] for k in PIXEL_KEYS], dim=1)  # (B, C, npix)
+    def pixel_features(self, observations: dict[str, torch.Tensor]) -> torch.Tensor:
+        """``(B, channels, npix)``: the last sphere convolution's features of every pixel."""
+        x = torch.stack([observations[k] for k in self.pixel_keys], dim=1)  # (B, C, npix)
         for conv in self.convs:
             x = torch.relu(conv(x))
+        return x
+
+    def global_features(self, x: torch.Tensor, observations: dict[str, torch.Tensor]) -> torch.Tensor:
+        """``(B, 2 channels + scalars)``: mean and max of ``pixel_features`` over the sphere, and the scalar inputs."""
         pooled = torch.cat([x.mean(dim=2), x.amax(dim=2)], dim=1)  # (B, 2 * channels)
         scalars = [observations[k].flatten(1) for k in self.scalar_keys]
         return torch.cat([pooled, *scalars], dim=1)
+
+    def forward(self, observations: dict[str, torch.Tensor]) -> torch.Tensor:
+        return self.global_features(self.pixel_features(observations), observations)

@@ -54,7 +54,10 @@ def saved_algorithm(path: str | Path) -> str:
             data = json.loads(zf.read("data"))
     except (OSError, KeyError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
         raise ConfigError(f"agent {str(path)!r} is not a model saved by ctgym train / SB3 ({exc})") from None
-    module = str(data.get("policy_class", {}).get("__module__", ""))
+    policy_class = data.get("policy_class", {})
+    module = str(policy_class.get("__module__", ""))
+    if module == "ctgym.agents.pixel_head" and policy_class.get("ctgym_algorithm") in ALGORITHM_CLASSES:
+        return str(policy_class["ctgym_algorithm"])
     if module.startswith("sb3_contrib.common.maskable"):
         return "maskable_ppo"
     if module.startswith("stable_baselines3.dqn"):

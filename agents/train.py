@@ -39,6 +39,7 @@ import yaml
 from ctgym.agents.config import TrainConfig, load_train_config
 from ctgym.agents.features import SphereConvExtractor
 from ctgym.agents.masked import MaskedModelProxy, algorithm_class, saved_algorithm
+from ctgym.agents.pixel_head import MaskablePixelPolicy, PixelPolicy, SpherePixelExtractor
 
 from ctgym.errors import ConfigError, CtGymError
 
@@ -212,15 +213,25 @@ def _write_atomic(path: Path, text: str) -> None:
 
 
 def build_model(cfg: TrainConfig, vec, tensorboard_log: str | None):
-    """The algorithm of ``cfg`` on ``vec``, with the sphere features extractor."""
+    """The algorithm of ``cfg`` on ``vec``, with the sphere features extractor and ``cfg.policy.head``."""
     cls = algorithm_class(cfg.algorithm)
-    policy_kwargs = {
-        "features_extractor_class": SphereConvExtractor,
-        "features_extractor_kwargs": {"channels": cfg.policy.channels, "layers": cfg.policy.layers},
-        "net_arch": list(cfg.policy.net_arch),
-    }
+    extractor = {"channels": cfg.policy.channels, "layers": cfg.policy.layers}
+    if cfg.policy.head == "pixel":
+        policy = MaskablePixelPolicy if cfg.algorithm == "maskable_ppo" else PixelPolicy
+        policy_kwargs = {
+            "features_extractor_class": SpherePixelExtractor,
+            "features_extractor_kwargs": extractor,
+            "head_arch": list(cfg.policy.net_arch),
+        }
+    else:
+        policy = "MultiInputPolicy"
+        policy_kwargs = {
+            "features_extractor_class": SphereConvExtractor,
+            "features_extractor_kwargs": extractor,
+            "net_arch": list(cfg.policy.net_arch),
+        }
     return cls(
-        "MultiInputPolicy",
+        policy,
         vec,
         seed=cfg.seed,
         device=cfg.device,

@@ -32,6 +32,7 @@ from ctgym.errors import ConfigError
         ({"env": {"val_samples": "paper-1"}}, "overlaps env.train_samples"),
         ({"env": {"train_samples": "random:val:0-3", "val_samples": "random:val"}}, "overlaps"),
         ({"algorithm": "ppo", "env": {"overrides": {"env.invalid_action": "raise"}}}, "invalid-action penalty"),
+        ({"policy": {"head": "dense"}}, "policy.head = 'dense'"),
     ],
 )
 def test_training_yaml_errors_are_named(micro_train_config, change, message):
@@ -55,9 +56,10 @@ def test_builtin_training_yamls_load(tmp_path):
     assert not (tmp_path / "run").exists()
 
 
-def test_train_save_load_predict_and_resume(micro_train_config, micro, tmp_path):
+@pytest.mark.parametrize("head", ["pooled", "pixel"])
+def test_train_save_load_predict_and_resume(head, micro_train_config, micro, tmp_path):
     out = tmp_path / "run"
-    cfg = micro_train_config()
+    cfg = micro_train_config(policy={"head": head})
     model = train(cfg, out, progress=False)
     assert model.num_timesteps == 16
     for rel in (

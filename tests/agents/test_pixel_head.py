@@ -1,0 +1,108 @@
+"""The pixel head: each pixel's logit from its own sphere features, so a per-pixel rule is learnable."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from ctgym.agents.config import load_train_config
+from ctgym.agents.pixel_head import MaskablePixelPolicy, PixelPolicy
+from ctgym.agents.train import build_model
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from ctgym.errors import ConfigError
+from ctgym.observation import observation_space
+
+NPIX = 48  # Nside 2
+
+
+class _Spaces(gym.Env):
+    """Only the env's spaces, to build models without simulating (never stepped)."""
+
+    def __init__(self, npix: int):
+        self.observation_space = observation_space(npix)
+        self.action_space = gym.spaces.Discrete(npix)
+
+
+def _model(algorithm: str, head: str, npix: int = NPIX, seed: int = 0):
+    cfg = load_train_config(
+        {
+            "algorithm": algorithm,
+            "seed": seed,
+            "policy": {"channels": 8, "layers": 1, "net_arch": [16], "head": head},
+            "hyperparameters": {"n_steps": 8, "batch_size": 8},
+        }
+    )
+    return build_model(cfg, DummyVecEnv([lambda: _Spaces(npix)]), None)
+
+
+def _greedy_batch(rng, n: int, npix: int = NPIX):
+    """Observations with every score known and about half the pixels valid, and the valid pixel
+    of lowest score in each: the greedy rule (the sampler's s -> inf limit)."""
+    space = observation_space(npix)
+    obs = {k: rng.uniform(0, 1, (n, *s.shape)).astype(np.float32) for k, s in space.spaces.items()}
+    obs["score_known"][:] = 1.0
+    masks = rng.uniform(size=(n, npix)) < 0.5
+    masks[np.arange(n), rng.integers(npix, size=n)] = True
+    obs["action_mask"] = masks.astype(np.float32)
+    best = np.where(masks, obs["score"], np.inf).argmin(axis=1)
+    return {k: torch.as_tensor(v) for k, v in obs.items()}, torch.as_tensor(best), masks
+
+
+def _imitation_accuracy(model, steps: int = 200) -> float:
+    """Fit the policy to the greedy rule by maximum likelihood (the masked log-probability of
+    ``evaluate_actions``, SB3's own path), then the held-out share of masked argmax choices that
+    are the greedy pixel."""
+    policy = model.policy
+    rng = np.random.default_rng(1)
+    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    for _ in range(steps):
+        obs, best, masks = _greedy_batch(rng, 64)
+        _, log_prob, _ = policy.evaluate_actions(obs, best, action_masks=masks)
+        opt.zero_grad()
+        (-log_prob.mean()).backward()
+        opt.step()
+    obs, best, masks = _greedy_batch(np.random.default_rng(2), 512)
+    with torch.no_grad():
+        dist = policy.get_distribution(obs, action_masks=masks)
+        chosen = dist.get_actions(deterministic=True)
+    return float((chosen == best).float().mean())
+
+
+def test_pixel_head_learns_the_lowest_score_rule_that_the_pooled_head_cannot():
+    """Pooled features keep no pixel's own score, so the pooled head stays at chance (1 in about
+    25 valid pixels; 0.03 measured); the pixel head reads it and follows the rule (0.83 measured
+    after the same 200 steps)."""
+    pixel = _imitation_accuracy(_model("maskable_ppo", "pixel"))
+    pooled = _imitation_accuracy(_model("maskable_ppo", "pooled"))
+    assert pixel > 0.7, pixel
+    assert pooled < 0.1, pooled
+
+
+@pytest.mark.parametrize(("algorithm", "cls"), [("maskable_ppo", MaskablePixelPolicy), ("ppo", PixelPolicy)])
+def test_pixel_policies_save_and_load_back_with_the_same_choices(algorithm, cls, tmp_path):
+    from ctgym.agents import load
+
+    model = _model(algorithm, "pixel", seed=3)
+    assert isinstance(model.policy, cls)
+    # the logits are per pixel: the action net has no weight of size npix
+    assert all(NPIX not in p.shape for p in model.policy.action_net.parameters())
+    model.save(tmp_path / "agent.zip")
+    agent = load(tmp_path / "agent.zip")
+    assert agent.description["algorithm"] == {"maskable_ppo": "MaskablePPO", "ppo": "PPO"}[algorithm]
+    assert isinstance(agent.model.policy, cls) and agent.model.policy.head_arch == [16]
+    obs, _, masks = _greedy_batch(np.random.default_rng(4), 16)
+    for i in range(16):
+        one = {k: v[i].numpy() for k, v in obs.items()}
+        obs_t, _ = model.policy.obs_to_tensor(one)
+        with torch.no_grad():
+            logits = model.policy.get_distribution(obs_t).distribution.logits.numpy()[0]
+        expected = int(np.flatnonzero(masks[i])[np.argmax(logits[masks[i]])])
+        action, _ = agent.predict(one, deterministic=True)
+        assert action == expected and masks[i][action]
+
+
+def test_dqn_has_no_pixel_head():
+    with pytest.raises(
+        ConfigError, match=r"policy\.head = 'pixel' is a policy head of maskable_ppo and ppo, not of dqn"
+    ):
+        load_train_config({"algorithm": "dqn", "policy": {"head": "pixel"}})
