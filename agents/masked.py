@@ -20,7 +20,10 @@ import torch
 
 from ctgym.errors import ConfigError
 
-__all__ = ["ALGORITHM_CLASSES", "MaskedAgent", "algorithm_class", "saved_algorithm"]
+__all__ = ["ALGORITHM_CLASSES", "MaskedAgent", "algorithm_class", "observation_overrides", "saved_algorithm"]
+
+OPTIONAL_OBSERVATIONS = {"recon": "env.coarse_recon_obs", "distance": "env.distance_obs"}
+"""The observation keys an env adds on request, and the config key that adds each."""
 
 ALGORITHM_CLASSES = {"maskable_ppo": "MaskablePPO", "ppo": "PPO", "dqn": "DQN"}
 """The SB3 class name of each ``TrainConfig.algorithm``."""
@@ -65,6 +68,22 @@ def saved_algorithm(path: str | Path) -> str:
     if module.startswith("stable_baselines3.common.policies"):
         return "ppo"
     raise ConfigError(f"agent {str(path)!r}: policy class from {module!r} is none of MaskablePPO, PPO, DQN")
+
+
+def observation_overrides(path: str | Path) -> dict[str, bool]:
+    """The env config overrides that give a saved agent the observation it was trained on
+    (``{"env.coarse_recon_obs": ..., "env.distance_obs": ...}``), read from its saved space.
+
+    Raises:
+        ConfigError: not a file SB3 saved.
+    """
+    from stable_baselines3.common.save_util import load_from_zip_file
+
+    p = _resolve(path)
+    saved_algorithm(p)  # a named error for a file SB3 did not save
+    data, _, _ = load_from_zip_file(p, load_data=True, device="cpu")
+    keys = set(getattr(data.get("observation_space"), "spaces", {}))
+    return {config_key: key in keys for key, config_key in OPTIONAL_OBSERVATIONS.items()}
 
 
 def _resolve(path: str | Path) -> Path:

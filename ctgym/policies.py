@@ -77,8 +77,13 @@ class PolicySpec:
         return self.name == "ppo"
 
     def overrides(self) -> dict:
-        """Config overrides the policy implies: the sampler's ``r`` is the session's disc radius."""
+        """Config overrides the policy implies: the sampler's ``r`` is the session's disc radius;
+        a trained agent gets the optional observation keys it was trained with."""
         out = {}
+        if self.name == "ppo":
+            from ctgym.agents.masked import observation_overrides
+
+            out.update(observation_overrides(self.path))
         if self.name == "inverse-power":
             if "r" in self.params:
                 out["sphere.r_deg"] = self.params["r"]

@@ -106,3 +106,21 @@ def test_dqn_has_no_pixel_head():
         ConfigError, match=r"policy\.head = 'pixel' is a policy head of maskable_ppo and ppo, not of dqn"
     ):
         load_train_config({"algorithm": "dqn", "policy": {"head": "pixel"}})
+
+
+@pytest.mark.parametrize("distance", [False, True])
+def test_an_agent_is_run_with_the_observation_it_was_trained_on(distance, tmp_path):
+    """``ppo:PATH`` in ``ctgym run`` and the benchmark sets the env's optional observation keys
+    from the agent's saved space, so an agent trained with the distance map gets it."""
+    from ctgym.agents.masked import MaskedAgent
+
+    from ctgym.policies import parse_policy
+
+    space = observation_space(NPIX, with_distance=distance)
+    env = _Spaces(NPIX)
+    env.observation_space = space
+    cfg = load_train_config({"policy": {"channels": 4, "layers": 1, "net_arch": [8], "head": "pixel"}})
+    build_model(cfg, DummyVecEnv([lambda: env]), None).save(tmp_path / "agent.zip")
+    spec = parse_policy(f"ppo:{tmp_path / 'agent.zip'}")
+    assert spec.overrides() == {"env.coarse_recon_obs": False, "env.distance_obs": distance}
+    assert ("distance" in MaskedAgent.load(tmp_path / "agent.zip").model.observation_space.spaces) == distance
