@@ -7,10 +7,11 @@ a step ``dq`` moves no point of the arm or the sample by more than ``sum_i |dq_i
 (chain offsets plus geom bounding radii, :meth:`MotionPlanner.joint_reach_m`). Steps are chosen
 so this bound stays below ``resolution_mm`` (default 10 mm, well under the thinnest collision
 body: the 10 mm stem, the 50 mm table top). If the segment is blocked, OMPL's RRTConnect plans
-with MuJoCo as the state-validity checker, bounded in time, seeded from the caller's generator
-(``ompl.util.RNG.setSeed``; same seed, same path, as long as the planner finishes inside its
-time budget), with OMPL's discrete motion checking set to the same Cartesian bound (through
-``||R||_2``); the simplified path is re-verified segment by segment with the check above.
+with MuJoCo as the state-validity checker, bounded by a number of collision checks
+(``MAX_PLAN_CHECKS``), not by seconds, and seeded from the caller's generator
+(``ompl.util.RNG.setSeed``; same seed, same path, however loaded the machine), with OMPL's
+discrete motion checking set to the same Cartesian bound (through ``||R||_2``); the simplified
+path is re-verified segment by segment with the check above.
 
 Timing. Each straight segment is time-parametrised by ruckig from rest to rest (the arm stops
 at every waypoint) with phase synchronisation, which keeps the motion on the straight segment
@@ -51,6 +52,10 @@ ACCELERATION_LIMITS = {
 JERK_LIMITS = np.array([7500.0, 3750.0, 5000.0, 6250.0, 7500.0, 10000.0, 10000.0])
 """rad/s^3, libfranka (used with either acceleration set)."""
 
+MAX_PLAN_CHECKS = 200_000
+"""Collision checks one RRTConnect query may make (about 5 s of checking on one shared 2-core
+CPU core; the longest query of two measured episodes made 33,470)."""
+
 
 @dataclass(frozen=True, eq=False)
 class MoveResult:
@@ -88,14 +93,19 @@ class MotionPlanner:
         scene: the compiled cell.
         limits: ``"moveit"`` or ``"hardware"`` accelerations.
         resolution_mm: largest Cartesian travel of any point between two collision checks.
-        plan_time_s: time budget of one OMPL query.
+        max_checks: budget of one OMPL query, in collision checks (not seconds: a time budget
+            would make the path depend on the machine's load).
     """
 
-    def __init__(self, scene: Scene, limits: str = "moveit", resolution_mm: float = 10.0, plan_time_s: float = 2.0):
+    def __init__(
+        self, scene: Scene, limits: str = "moveit", resolution_mm: float = 10.0, max_checks: int = MAX_PLAN_CHECKS
+    ):
         if limits not in ACCELERATION_LIMITS:
             raise RobotError(f"limits must be one of {sorted(ACCELERATION_LIMITS)}, got {limits!r}")
-        if resolution_mm <= 0 or plan_time_s <= 0:
-            raise RobotError(f"resolution_mm and plan_time_s must be > 0, got {resolution_mm}, {plan_time_s}")
+        if resolution_mm <= 0 or int(max_checks) != max_checks or max_checks < 1:
+            raise RobotError(
+                f"resolution_mm must be > 0 and max_checks a positive integer, got {resolution_mm}, {max_checks}"
+            )
         self.scene = scene
         self.model = scene.model
         self.data = mujoco.MjData(scene.model)
@@ -104,7 +114,7 @@ class MotionPlanner:
         self.max_acceleration = ACCELERATION_LIMITS[limits]
         self.max_jerk = JERK_LIMITS
         self.resolution_m = resolution_mm / 1000.0
-        self.plan_time_s = float(plan_time_s)
+        self.max_checks = int(max_checks)
         self.reach_m = self.joint_reach_m()
         self._otg = ruckig.Ruckig(7)
         self.stats = {"checks": 0, "ompl_queries": 0}
@@ -206,7 +216,10 @@ class MotionPlanner:
             goal[i] = float(q_to[i])
         setup.setStartAndGoalStates(start, goal)
         setup.setPlanner(og.RRTConnect(info))
-        solved = setup.solve(self.plan_time_s)
+        # The planner stops after a fixed number of collision checks, so a query gives the same
+        # path on a loaded machine as on a quiet one.
+        budget = self.stats["checks"] + self.max_checks
+        solved = setup.solve(ob.PlannerTerminationCondition(lambda: self.stats["checks"] >= budget))
         if not solved or not setup.haveExactSolutionPath():
             return None
         # Shorten with a fixed amount of work, not SimpleSetup.simplifySolution(time), whose

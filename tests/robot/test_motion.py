@@ -137,3 +137,28 @@ def test_stop_at_cuts_the_path_where_the_arm_is(cell):
 def test_bad_limits_name_raises(cell):
     with pytest.raises(RobotError, match="limits"):
         MotionPlanner(cell.scene, limits="fast")
+
+
+def test_a_query_is_bounded_by_collision_checks_not_seconds(cell, monkeypatch):
+    """A slow machine gets the same path: collision checks 1 ms slower each (this query's 4,315
+    then take over 4 s, past the 2 s the planner had when it was timed) change nothing; a budget
+    too small for the query fails it, on any machine."""
+    import time
+
+    planner = MotionPlanner(cell.scene)
+    path, _ = planner.plan(BLOCKED_FROM, BLOCKED_TO, seed=7)
+    used = planner.stats["checks"]
+    assert used > 2500  # enough checks that slowing each by 1 ms costs seconds
+
+    slow = MotionPlanner(cell.scene)
+    fast_valid = slow.valid
+    monkeypatch.setattr(slow, "valid", lambda q: time.sleep(0.001) or fast_valid(q))
+    t0 = time.perf_counter()
+    slowed, _ = slow.plan(BLOCKED_FROM, BLOCKED_TO, seed=7)
+    assert time.perf_counter() - t0 > 2.0
+    np.testing.assert_array_equal(slowed, path)
+
+    short = MotionPlanner(cell.scene, max_checks=50)
+    assert short.plan(BLOCKED_FROM, BLOCKED_TO, seed=7) is None
+    with pytest.raises(RobotError, match="max_checks a positive integer"):
+        MotionPlanner(cell.scene, max_checks=0)
