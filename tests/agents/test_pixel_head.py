@@ -124,3 +124,27 @@ def test_an_agent_is_run_with_the_observation_it_was_trained_on(distance, tmp_pa
     spec = parse_policy(f"ppo:{tmp_path / 'agent.zip'}")
     assert spec.overrides() == {"env.coarse_recon_obs": False, "env.distance_obs": distance}
     assert ("distance" in MaskedAgent.load(tmp_path / "agent.zip").model.observation_space.spaces) == distance
+
+
+def test_the_shipped_pixel_agent_loads_with_its_distance_map_and_chooses_valid_pixels():
+    """``agents/pretrained/maskable_ppo_scout2_pixel.zip`` (the README's second model card): the pixel
+    head, trained on fast's 768-pixel sphere with the distance map, which ``ppo:PATH`` switches on."""
+    from pathlib import Path
+
+    from ctgym.agents import load
+
+    from ctgym.policies import parse_policy
+
+    path = Path(__file__).parents[2] / "agents" / "pretrained" / "maskable_ppo_scout2_pixel.zip"
+    agent = load(path)
+    assert agent.description["algorithm"] == "MaskablePPO" and agent.description["num_timesteps"] == 8192
+    assert isinstance(agent.model.policy, MaskablePixelPolicy)
+    assert parse_policy(f"ppo:{path}").overrides() == {"env.coarse_recon_obs": False, "env.distance_obs": True}
+    space = observation_space(768, with_distance=True)
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        obs = {k: rng.uniform(0, 1, s.shape).astype(np.float32) for k, s in space.spaces.items()}
+        mask = rng.uniform(size=768) < 0.3
+        obs["action_mask"] = mask.astype(np.float32)
+        action, _ = agent.predict(obs, deterministic=True)
+        assert mask[action]
