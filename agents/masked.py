@@ -22,9 +22,6 @@ from ctgym.errors import ConfigError
 
 __all__ = ["ALGORITHM_CLASSES", "MaskedAgent", "algorithm_class", "observation_overrides", "saved_algorithm"]
 
-OPTIONAL_OBSERVATIONS = {"recon": "env.coarse_recon_obs", "distance": "env.distance_obs"}
-"""The observation keys an env adds on request, and the config key that adds each."""
-
 ALGORITHM_CLASSES = {"maskable_ppo": "MaskablePPO", "ppo": "PPO", "dqn": "DQN"}
 """The SB3 class name of each ``TrainConfig.algorithm``."""
 
@@ -79,11 +76,13 @@ def observation_overrides(path: str | Path) -> dict[str, bool]:
     """
     from stable_baselines3.common.save_util import load_from_zip_file
 
+    from ctgym.observation import OPTIONAL_KEYS
+
     p = _resolve(path)
     saved_algorithm(p)  # a named error for a file SB3 did not save
     data, _, _ = load_from_zip_file(p, load_data=True, device="cpu")
     keys = set(getattr(data.get("observation_space"), "spaces", {}))
-    return {config_key: key in keys for key, config_key in OPTIONAL_OBSERVATIONS.items()}
+    return {config_key: key in keys for key, config_key in OPTIONAL_KEYS.items()}
 
 
 def _resolve(path: str | Path) -> Path:

@@ -28,10 +28,19 @@ from gymnasium import spaces
 
 from ctgym.sphere import OBSERVATION_MAP_KEYS as PIXEL_KEYS
 
-__all__ = ["OPTIONAL_PIXEL_KEYS", "PIXEL_KEYS", "RECON_SUMMARY_SHAPE", "build_observation", "observation_space"]
+__all__ = [
+    "OPTIONAL_KEYS",
+    "OPTIONAL_PIXEL_KEYS",
+    "PIXEL_KEYS",
+    "RECON_SUMMARY_SHAPE",
+    "build_observation",
+    "observation_space",
+]
 
+OPTIONAL_KEYS = {"recon": "env.coarse_recon_obs", "distance": "env.distance_obs"}
+"""The keys an env adds to the observation on request, and the config key that adds each."""
 OPTIONAL_PIXEL_KEYS = ("distance",)
-"""Per-pixel maps an env adds on request, after ``PIXEL_KEYS``."""
+"""Those of ``OPTIONAL_KEYS`` that are per-pixel maps (after ``PIXEL_KEYS``)."""
 
 RECON_SUMMARY_SHAPE = (8, 8, 8)
 MAX_HOURS = 1000.0  # a finite bound for the time channel (gymnasium warns on infinite boxes)
