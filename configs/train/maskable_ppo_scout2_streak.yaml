@@ -1,5 +1,5 @@
-# MaskablePPO in the regime where the choice of poses matters most (README, "The training
-# regime"): the Nside-2 scout at budget 120, so the policy chooses about 82 of the 120 images,
+# MaskablePPO in the regime where the choice of poses matters most (docs/results/regime, the study of
+# scout sizes): the Nside-2 scout at budget 120, so the policy chooses about 82 of the 120 images,
 # with the reward's streak term (env.streak_weight), the figure the policies differ in there.
 # The same network and budget class as maskable_ppo_2core; two shared CPU cores, under an hour.
 # ctgym train --config configs/train/maskable_ppo_scout2_streak.yaml --out runs/train/maskable_ppo_scout2_streak

@@ -126,7 +126,7 @@ def test_masked_policy_rolls_a_long_episode_at_large_action_spaces(nside):
 
 
 def test_the_shipped_agent_loads_and_chooses_valid_pixels_of_fast():
-    """``agents/pretrained/maskable_ppo_fast.zip`` (the README's model card) still loads with this
+    """``agents/pretrained/maskable_ppo_fast.zip`` (its model card in docs/agents.md) still loads with this
     code and picks a valid pixel of fast's 768-pixel sphere under any mask, deterministically."""
     from pathlib import Path
 

@@ -127,7 +127,7 @@ def test_an_agent_is_run_with_the_observation_it_was_trained_on(distance, tmp_pa
 
 
 def test_the_shipped_pixel_agent_loads_with_its_distance_map_and_chooses_valid_pixels():
-    """``agents/pretrained/maskable_ppo_scout2_pixel.zip`` (the README's second model card): the pixel
+    """``agents/pretrained/maskable_ppo_scout2_pixel.zip`` (its model card in docs/agents.md): the pixel
     head, trained on fast's 768-pixel sphere with the distance map, which ``ppo:PATH`` switches on."""
     from pathlib import Path
 

@@ -1,6 +1,6 @@
 # docs/results/regime/fast-scout2.yaml with room for every reachable pose: an episode of
-# `--budget 1000` ends when no pixel of the Nside-8 loop sphere is left to try (README, "What more
-# images buy"). Only env.max_episode_steps differs (1000 instead of 200), which the figures of an
+# `--budget 1000` ends when no pixel of the Nside-8 loop sphere is left to try (docs/results/floor:
+# every pose against the sampler). Only env.max_episode_steps differs (1000 instead of 200), which the figures of an
 # episode do not depend on; the Nside 2 scout, the grids and the reconstruction are the regime's.
 name: fast-scout2-all
 device: cpu
