@@ -7,7 +7,7 @@ updates reconstruction, segmentation, scores and the disc around it (step III);
 ``final_reconstruction()`` reconstructs the whole pool at full quality. The Gymnasium
 environment, ``ctgym run`` and every baseline drive this same object.
 
-Each attempt goes: robot.solve -> robot.move (unreachable / hardware failure) -> the real pose
+Each attempt goes: robot.pose -> robot.move (unreachable / hardware failure) -> the real pose
 the arm reaches (pose error) -> physics.simulate at raw detector resolution -> calibration on
 the raw image (calibration failure) -> binned image and calibrated geometry into the pool.
 
@@ -22,11 +22,12 @@ A scout scan that acquires no image, or whose first ``SCOUT_PROBE`` imaged poses
 calibration, raises ``CtGymError`` naming how many poses failed and the most common reason.
 
 The scout scan is replayed where it can be: with no hardware faults (``robot.
-hardware_failure_prob`` 0) and its motion planner seeded by the scout pixel, not by the episode,
-the whole scan -- poses, images, reconstruction, scores -- is a fixed function of the sample,
-the noise seed and the config. Its result (``ScoutState``) is then kept in the measurement cache
-under ``scout_key()`` and restored by later sessions on the same sample, which advance the
-episode's generator as the scan's moves would have, so a replayed episode is the live one.
+hardware_failure_prob`` 0) and its motion planner seeded by the scout pixel (with the pose table,
+by the move's two configurations), not by the episode, the whole scan -- poses, images,
+reconstruction, scores -- is a fixed function of the sample, the noise seed and the config. Its
+result (``ScoutState``) is then kept in the measurement cache under ``scout_key()`` and restored
+by later sessions on the same sample, which advance the episode's generator as the scan's moves
+would have, so a replayed episode is the live one.
 """
 
 from __future__ import annotations
@@ -262,10 +263,11 @@ class AcquisitionSession:
         )
         self.records.append(record)
         with self._timed("ik"):
-            solution = self.robot.solve(direction, q_start=self.q)
+            solution = self.robot.pose(direction, self.q)
         if solution is None:
             return record
-        # The scout's planner is seeded by its pixel, so that the scan does not depend on the episode.
+        # The scout's planner is seeded by its pixel, so that the scan does not depend on the
+        # episode (a move to a pose-table entry is seeded by its two configurations instead).
         planner_seed = _stable_seed("scout", int(pixel)) if phase == "scout" else None
         with self._timed("motion"):
             move = self.robot.move(self.q, solution, self.rng, planner_seed=planner_seed)

@@ -66,6 +66,14 @@ def _cmd_reachability(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_robot_table(args: argparse.Namespace) -> int:
+    from ctgym.dataset import store_pose_table
+
+    summary = store_pose_table(args.config, Path(args.out) if args.out is not None else None)
+    print(json.dumps(summary, indent=2, allow_nan=False))
+    return 0
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from ctgym.run import run_episode
 
@@ -248,6 +256,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", default="runs/reachability", help="output folder")
     p.set_defaults(func=_cmd_reachability)
+
+    p = sub.add_parser(
+        "robot-table", help="build the arm's pose table (one IK solution per sphere pixel and roll) of a config"
+    )
+    p.add_argument("--config", default="fast", help="built-in config name or YAML path (default: fast)")
+    p.add_argument(
+        "--out",
+        default=None,
+        help="measurement data set folder to keep it in, where episodes reading the data set find it "
+        "(default: the cache, $CTGYM_CACHE/robot-table)",
+    )
+    p.set_defaults(func=_cmd_robot_table)
 
     p = sub.add_parser("train", help="train an SB3 agent (MaskablePPO, PPO or DQN) from a training YAML")
     p.add_argument("--config", required=True, help="training YAML path or built-in name (configs/train/*.yaml)")

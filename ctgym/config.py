@@ -157,6 +157,14 @@ class RobotConfig(_Section):
     hardware_failure_prob: float = Field(0.0, ge=0, le=1, description="probability a move fails")
     exposure_s: float = Field(1.0, ge=0, le=3600, description="exposure time per image, s")
     limits: Literal["hardware", "moveit"] = Field("moveit", description="Panda acceleration/jerk limits used")
+    # The arm's work as a lookup (ctgym.robot.table, docs/robot.md): an episode's poses come from
+    # a table of one IK solution per (scout or loop pixel, roll) and each move between two table
+    # entries is planned once; false: IK from the current configuration at every step.
+    pose_table: bool = Field(
+        True,
+        description="poses from the pose table (one IK solution per sphere pixel and roll, the roll nearest "
+        "the arm), moves between its entries planned once and kept; false: IK from the current configuration",
+    )
 
     @field_validator("isocentre_m")
     @classmethod

@@ -10,6 +10,7 @@ config (the hash of the sections an image depends on) and sample::
     DIR/ctgym-dataset.json                        the format version, written when DIR is first opened
     DIR/<config hash>/<sample key>/<key hash>.pt
     DIR/<config hash>/<sample key>/built.json     the sample's build finished
+    DIR/<config hash>/robot/                      the arm's pose table and its moves' plans (ctgym.robot.table)
 
 A folder whose entries were written by another format version (or by ctgym before versions,
 without ``ctgym-dataset.json``) is refused: its images or references are not the ones this
@@ -38,7 +39,15 @@ from ctgym.acquisition import SampleReference, ScoutState
 from ctgym.config import Config, config_hash, load_config
 from ctgym.errors import ConfigError
 
-__all__ = ["FORMAT_FILE", "FORMAT_VERSION", "MeasurementStore", "SampleMeasurements", "build_dataset", "check_format"]
+__all__ = [
+    "FORMAT_FILE",
+    "FORMAT_VERSION",
+    "MeasurementStore",
+    "SampleMeasurements",
+    "build_dataset",
+    "check_format",
+    "store_pose_table",
+]
 
 FORMAT_VERSION = 2
 """The data-set format: bumped whenever stored images or references change (2: scatter, metals
@@ -48,8 +57,9 @@ FORMAT_FILE = "ctgym-dataset.json"
 
 
 def _image_hash(cfg: Config) -> str:
-    """The config sections an image depends on."""
-    return config_hash(cfg.scanner, cfg.physics, cfg.robot, cfg.calibration, cfg.recon.loop_binning, cfg.device)
+    """The config sections an image depends on (not ``robot.pose_table``: an image is a function of the pose)."""
+    robot = cfg.robot.model_dump(mode="json", exclude={"pose_table"})
+    return config_hash(cfg.scanner, cfg.physics, robot, cfg.calibration, cfg.recon.loop_binning, cfg.device)
 
 
 class SampleMeasurements:
@@ -195,6 +205,8 @@ def build_dataset(
     cfg = load_config(config, overrides)
     store = MeasurementStore(out, cfg)
     names = sample_names(samples)
+    if cfg.robot.pose_table:
+        store_pose_table(cfg, out)
     env = RoboticCTEnv(config=cfg, sample=names[0], measurement_store=out)
     built = skipped = 0
     for name in tqdm(names, desc="dataset", unit="sample", disable=not progress):
@@ -216,3 +228,23 @@ def build_dataset(
         built += 1
     entries = sum(len(store.for_sample(get_sample(n).key)) for n in names)
     return {"samples": len(names), "built": built, "skipped": skipped, "entries": entries, "folder": str(store.folder)}
+
+
+def store_pose_table(config: str | Path | Config, out: str | Path | None = None) -> dict[str, Any]:
+    """Build (or read and check) the arm's pose table of ``config`` in the data set ``out``, where
+    episodes reading it find it (``None``: the cache; ``ctgym.robot.table``).
+
+    Returns the table's ``summary()`` and ``path``, ``file_bytes`` and ``seconds`` (to read or build).
+
+    Raises:
+        RobotError: ``out`` holds a table of this config built for another cell.
+    """
+    from ctgym.robot import RobotCell
+    from ctgym.robot.table import table_path
+
+    cfg = load_config(config)
+    folder = MeasurementStore(out, cfg).folder if out is not None else None
+    cell = RobotCell(cfg, data_folder=folder)
+    table = cell.pose_table()
+    path = table_path(cell, table.scout_nside, table.loop_nside, folder)
+    return {**table.summary(), "path": str(path), "file_bytes": path.stat().st_size, "seconds": cell.table_seconds}

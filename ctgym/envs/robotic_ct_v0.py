@@ -195,8 +195,8 @@ class RoboticCTEnv(gym.Env):
             sample = None if is_sample_set(spec) else _resolve_sample(spec)
         if sample is None:
             sample = draw_sample(spec, self.np_random)
-        if self._robot is None:
-            self._robot = RobotCell(self.config)
+        if self._robot is None:  # with a data set, the arm's pose table and plans are kept in it
+            self._robot = RobotCell(self.config, data_folder=self._store.folder if self._store is not None else None)
         if self.session is None or self.session.sample.key != sample.key:
             # view plans are keyed by the real poses, which follow the sample: another sample's
             # plans never hit again, and on a stream of new samples would fill the cache for nothing

@@ -35,7 +35,17 @@ import numpy as np
 from ctgym.config import Config, config_hash, load_config
 from ctgym.errors import RobotError
 
-__all__ = ["MAX_NSIDE", "ReachabilityMap", "cache_root", "reachability_map", "write_reachability"]
+__all__ = [
+    "MAX_NSIDE",
+    "ReachabilityMap",
+    "cache_root",
+    "map_over_cells",
+    "reachability_map",
+    "save_npz",
+    "worker_cell",
+    "worker_count",
+    "write_reachability",
+]
 
 MAX_NSIDE = 256  # 786,432 directions, each an IK solve; the loop sphere's bound too (sphere.loop_nside)
 _CACHE_READ_ERRORS = (OSError, EOFError, ValueError, KeyError, TypeError, zipfile.BadZipFile, RobotError)
@@ -81,17 +91,8 @@ class ReachabilityMap:
 
     def save(self, path: str | Path) -> Path:
         """Write an ``.npz`` atomically (temporary name, then rename)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp.npz", dir=path.parent)
-        os.close(fd)
-        try:
-            np.savez(tmp, nside=self.nside, reachable=self.reachable, roll_rad=self.roll_rad, q=self.q, key=self.key)
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-        return path
+        arrays = {"nside": self.nside, "reachable": self.reachable, "roll_rad": self.roll_rad, "q": self.q}
+        return save_npz(path, **arrays, key=self.key)
 
     @classmethod
     def load(cls, path: str | Path) -> ReachabilityMap:
@@ -112,8 +113,60 @@ def cache_root() -> Path:
     return Path(os.environ.get("CTGYM_CACHE", Path.home() / ".cache" / "ctgym"))
 
 
+def save_npz(path: str | Path, **arrays) -> Path:
+    """Write ``arrays`` to the ``.npz`` ``path`` atomically (temporary name, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp.npz", dir=path.parent)
+    os.close(fd)
+    try:
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
 # -- workers -------------------------------------------------------------------------------
 _WORKER_CELL = None
+
+
+def worker_cell():
+    """The :class:`ctgym.robot.RobotCell` a task of :func:`map_over_cells` runs on."""
+    assert _WORKER_CELL is not None, "called outside map_over_cells"
+    return _WORKER_CELL
+
+
+def worker_count(n_workers: int | None, n_tasks: int) -> int:
+    """Processes for ``n_tasks`` tasks: ``n_workers`` (default: the cores this process may use),
+    at most one per task, and 1 inside a daemonic worker (e.g. a vectorised env), which may not
+    start processes."""
+    if n_workers is None:
+        n_workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if mp.current_process().daemon:
+        return 1
+    return max(1, min(int(n_workers), int(n_tasks)))
+
+
+def map_over_cells(cell, func, tasks: list, n_workers: int) -> list:
+    """``[func(task) for task in tasks]``, each task on a copy of ``cell`` (:func:`worker_cell`):
+    here when ``n_workers`` is 1, else in ``n_workers`` processes with a cell each. ``func`` must
+    be a module-level function, and a task's result must not depend on the tasks before it."""
+    if n_workers <= 1:
+        global _WORKER_CELL
+        saved, _WORKER_CELL = _WORKER_CELL, cell
+        try:
+            return [func(t) for t in tasks]
+        finally:
+            _WORKER_CELL = saved
+    ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
+    with ctx.Pool(
+        n_workers,
+        initializer=_init_worker,
+        initargs=(cell.config.model_dump_json(), cell.scene.params.sample_radius_mm),
+    ) as pool:
+        return pool.map(func, tasks, chunksize=1)
 
 
 def _init_worker(config_json: str, sample_radius_mm: float) -> None:
@@ -126,8 +179,7 @@ def _init_worker(config_json: str, sample_radius_mm: float) -> None:
 def _solve_ring(args: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Solve every pixel of ring ``ring`` (0-based) of Nside ``nside``."""
     nside, ring = args
-    cell = _WORKER_CELL
-    assert cell is not None
+    cell = worker_cell()
     start, count = _ring_span(nside, ring)
     pix = np.arange(start, start + count)
     dirs = np.array(hp.pix2vec(nside, pix, nest=False)).T  # (count, 3)
@@ -161,23 +213,7 @@ def _compute(cell, nside: int, n_workers: int) -> tuple[np.ndarray, np.ndarray, 
     rolls = np.full(npix, np.nan)
     qs = np.full((npix, 7), np.nan)
     rings = sorted(range(4 * nside - 1), key=lambda r: -_ring_span(nside, r)[1])  # big rings first
-    tasks = [(nside, r) for r in rings]
-    if n_workers <= 1:
-        global _WORKER_CELL
-        saved, _WORKER_CELL = _WORKER_CELL, cell
-        try:
-            results = [_solve_ring(t) for t in tasks]
-        finally:
-            _WORKER_CELL = saved
-    else:
-        ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
-        with ctx.Pool(
-            n_workers,
-            initializer=_init_worker,
-            initargs=(cell.config.model_dump_json(), cell.scene.params.sample_radius_mm),
-        ) as pool:
-            results = pool.map(_solve_ring, tasks, chunksize=1)
-    for pix, r, roll, q in results:
+    for pix, r, roll, q in map_over_cells(cell, _solve_ring, [(nside, r) for r in rings], n_workers):
         reachable[pix], rolls[pix], qs[pix] = r, roll, q
     return reachable, rolls, qs
 
@@ -204,12 +240,7 @@ def reachability_map(
                 return cached
         except RobotError:
             pass  # empty, corrupt or stale: recompute and overwrite
-    if n_workers is None:
-        n_workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    n_workers = max(1, min(int(n_workers), 4 * nside - 1))
-    if mp.current_process().daemon:
-        n_workers = 1  # a daemonic worker (e.g. a vectorised env) may not start processes
-    reachable, rolls, qs = _compute(cell, nside, n_workers)
+    reachable, rolls, qs = _compute(cell, nside, worker_count(n_workers, 4 * nside - 1))
     result = ReachabilityMap(nside, reachable, rolls, qs, key)
     result.save(path)
     return result
