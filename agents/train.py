@@ -242,6 +242,16 @@ def build_model(cfg: TrainConfig, vec, tensorboard_log: str | None):
     )
 
 
+def _build_pose_table(cfg: TrainConfig) -> None:
+    """Read or build the env's pose table (``ctgym.robot.table``) once here, where the workers
+    (which may not start processes of their own) find it, instead of in every worker."""
+    from ctgym.dataset import store_pose_table
+
+    env_config = cfg.env_config()
+    if env_config.robot.pose_table:
+        store_pose_table(env_config, cfg.env.measurement_store)
+
+
 def train(
     config: str | Path | TrainConfig | dict,
     out: str | Path,
@@ -285,6 +295,7 @@ def train(
             "ctgym train writes TensorBoard logs and needs the tensorboard package: pip install 'ctgym[train]'"
         )
     _prepare_out(out, cfg, force=force, resume=resume)
+    _build_pose_table(cfg)
     vec = VecMonitor(
         make_vec_env(
             cfg.n_envs,

@@ -179,6 +179,10 @@ def run_benchmark(
         "sweep": sweep,
     }
     check_manifest(out_dir, manifest)
+    if cfg.robot.pose_table:  # the arm's pose table, read or built once here rather than in every worker
+        from ctgym.dataset import store_pose_table
+
+        store_pose_table(cfg)
 
     bar = _bar(progress)
     ran = skipped = 0

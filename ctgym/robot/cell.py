@@ -117,17 +117,17 @@ class RobotCell:
     def pose(self, direction, q_from) -> PoseSolution | None:
         """The pose an episode moves to for ``direction`` from the configuration ``q_from``.
 
-        With the pose table: among the direction's valid table rolls the one nearest ``q_from``
-        in slowest-joint travel time (``None`` if the table has none); a direction the table
-        does not hold, and every direction with ``robot.pose_table: false``, is solved live
-        (:meth:`solve` from ``q_from``).
+        With the pose table: among the direction's valid table rolls the one with the shortest
+        straight move from ``q_from`` in time (``PoseTable.rolls_by_time``; ``None`` if the table
+        has none); a direction the table does not hold, and every direction with
+        ``robot.pose_table: false``, is solved live (:meth:`solve` from ``q_from``).
         """
         q_from = self._as_q(q_from, "q_from")
         table = self.table
         d = table.direction_index(direction) if table is not None else None
         if d is None:
             return self.solve(direction, q_start=q_from)
-        rolls = table.rolls_by_distance(d, q_from)
+        rolls = table.rolls_by_time(d, q_from, self.planner)
         return table.solution(d, rolls[0]) if rolls else None
 
     # -- poses ------------------------------------------------------------------------------
@@ -229,7 +229,7 @@ class RobotCell:
 
     def _table_move(self, q_from: np.ndarray, d: int, r: int) -> PlannedMove | None:
         """The plan from ``q_from`` to table entry ``(d, r)`` or, if blocked, to the row's other
-        valid rolls, nearest first; kept when ``q_from`` is a table configuration or home."""
+        valid rolls, quickest first; kept when ``q_from`` is a table configuration or home."""
         table, plans = self._table, self._plans
         q_to = table.q[d, r]
         keep = table.entry_of(q_from) is not None or np.array_equal(q_from, HOME_Q)
@@ -238,7 +238,7 @@ class RobotCell:
             return None if hit == BLOCKED else hit
         seed = pair_seed(q_from, q_to)
         planned = None
-        for roll in [r, *(k for k in table.rolls_by_distance(d, q_from) if k != r)]:
+        for roll in [r, *(k for k in table.rolls_by_time(d, q_from, self.planner) if k != r)]:
             found = self.planner.plan(q_from, table.q[d, roll], seed)
             if found is not None:
                 path = found[0].copy()

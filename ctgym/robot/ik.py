@@ -52,7 +52,6 @@ __all__ = [
     "PoseCheck",
     "PoseSolution",
     "PoseSolver",
-    "slowest_joint_s",
 ]
 
 POSITION_TOL_MM = 0.1
@@ -106,12 +105,6 @@ class PoseCheck:
             and not self.contacts
             and not self.beam_intruders
         )
-
-
-def slowest_joint_s(q, q_ref) -> float | np.ndarray:
-    """Seconds the slowest joint takes from ``q_ref`` to ``q`` at its velocity limit; ``q``
-    ``(..., 7)`` gives ``(...)``. How close two configurations are: a pose is chosen by it."""
-    return np.max(np.abs(np.asarray(q, dtype=float) - np.asarray(q_ref, dtype=float)) / _VMAX, axis=-1)
 
 
 def _rot_angle(r_a: np.ndarray, r_b: np.ndarray) -> float:
@@ -271,7 +264,7 @@ class PoseSolver:
         best_cost = np.inf
         q_ref = None if q_start is None else np.asarray(q_start, dtype=float)
         for k, sol in enumerate(self.solutions(direction, q_start, rolls=rolls)):
-            cost = 0.0 if q_ref is None else float(slowest_joint_s(sol.q, q_ref))
+            cost = 0.0 if q_ref is None else float(np.max(np.abs(sol.q - q_ref) / _VMAX))
             if cost < best_cost:
                 best, best_cost = sol, cost
             if k + 1 >= max_solutions:

@@ -248,6 +248,10 @@ class MotionPlanner:
             raise RobotError(f"ruckig could not time the segment {list(q_a)} -> {list(q_b)}: {result}")
         return traj
 
+    def segment_duration(self, q_a, q_b) -> float:
+        """Seconds of the straight move from ``q_a`` to ``q_b``, rest to rest (collisions not checked)."""
+        return float(self.segment_trajectory(q_a, q_b).duration)
+
     def duration(self, path) -> float:
         """Seconds to follow ``path`` ``(K, 7)``, stopping at every waypoint."""
         return float(sum(self.segment_trajectory(a, b).duration for a, b in itertools.pairwise(path)))

@@ -7,10 +7,12 @@ direction at each of the ``robot.n_rolls`` rolls (``q`` NaN where the roll has n
 once per cell: ring by ring (as the reachability map), each roll warm-started from the same
 roll's solution at the ring's previous pixel, the first pixel of a ring from the fixed seeds, so
 the table does not depend on the number of workers. With ``robot.pose_table`` (the default)
-:meth:`ctgym.robot.RobotCell.pose` picks, among a table direction's valid rolls, the one
-nearest the arm's configuration in slowest-joint travel time (the measure ``RobotCell.solve``
-uses), and the arm always stops at a table configuration unless a hardware failure stops it
-mid-path.
+:meth:`ctgym.robot.RobotCell.pose` picks, among a table direction's valid rolls, the one the
+arm reaches quickest from where it stands: the shortest straight move in time (ruckig with the
+motion model's limits, which is what almost every move is; the slowest-joint travel time at the
+velocity limits, what ``RobotCell.solve`` ranks by, ignores the accelerations that set the time
+of these short moves, and measured longer episodes, ``docs/robot.md``). The arm always stops at
+a table configuration unless a hardware failure stops it mid-path.
 
 A move between two table configurations (the home configuration counts as one) is then a
 fixed function of the pair: its planner seed is :func:`pair_seed` of the two configurations,
@@ -25,7 +27,8 @@ Where a table is kept: in a measurement data set, ``<data set>/<config hash>/rob
 cell (another ``RobotCell.cache_key()``: model, solver, seeds, library or code versions) is
 refused with a message naming both keys, not rebuilt behind the data set's back. Without a data
 set the table is cached under ``$CTGYM_CACHE/robot-table`` with its key in the file name (a
-stale one is simply not found) and plans live in memory only.
+stale one is simply not found; a new data set copies the cache's table where it has one) and
+plans live in memory only.
 """
 
 from __future__ import annotations
@@ -45,7 +48,7 @@ from ctgym.cache import LRUCache
 from ctgym.config import config_hash
 from ctgym.errors import RobotError
 from ctgym.geometry import rotation_from_direction
-from ctgym.robot.ik import PoseSolution, slowest_joint_s
+from ctgym.robot.ik import PoseSolution
 from ctgym.robot.reachability import (
     _check_nside,
     _ring_span,
@@ -68,6 +71,7 @@ __all__ = [
 ]
 
 _TABLE_VERSION = 1  # bump when the table's construction changes what it holds
+_PLAN_VERSION = 2  # bump when a pair's plan changes (2: a blocked roll's alternatives quickest first)
 ROBOT_FOLDER = "robot"
 """The folder of a data set's config folder that holds its pose table and plans."""
 PLAN_CACHE = 20_000
@@ -168,11 +172,11 @@ class PoseTable:
         """``(direction row, roll index)`` of a table configuration (exactly equal), else ``None``."""
         return self._entries.get(np.asarray(q, dtype=np.float64).tobytes())
 
-    def rolls_by_distance(self, d: int, q_from) -> list[int]:
-        """The valid rolls of row ``d``, nearest to ``q_from`` first (slowest-joint travel time;
-        ties to the lower roll index)."""
+    def rolls_by_time(self, d: int, q_from, planner) -> list[int]:
+        """The valid rolls of row ``d``, quickest first: by the duration of the straight move from
+        ``q_from`` (``planner.segment_duration``, s; ties to the lower roll index)."""
         rolls = np.flatnonzero(self.valid[d])
-        cost = slowest_joint_s(self.q[d, rolls], q_from)
+        cost = [planner.segment_duration(q_from, self.q[d, r]) for r in rolls]
         return [int(r) for r in rolls[np.argsort(cost, kind="stable")]]
 
     def solution(self, d: int, r: int) -> PoseSolution:
@@ -292,9 +296,21 @@ def load_pose_table(
                 "seed table or MuJoCo/mink version made it. Delete the file (the next episode rebuilds it) or "
                 "rebuild it with `ctgym robot-table --config CONFIG --out DATASET`"
             )
-    table = build_pose_table(cell, scout_nside, loop_nside, n_workers)
+    table = _cached(cell, scout_nside, loop_nside, key) if data_folder is not None else None
+    if table is None:
+        table = build_pose_table(cell, scout_nside, loop_nside, n_workers)
     table.save(path)
     return table, time.perf_counter() - t0
+
+
+def _cached(cell, scout_nside: int, loop_nside: int, key: str) -> PoseTable | None:
+    """The cache's table of this key, if it has one (a new data set takes it rather than solving again)."""
+    path = table_path(cell, scout_nside, loop_nside, None)
+    try:
+        table = PoseTable.load(path) if path.is_file() else None
+    except RobotError:
+        return None
+    return table if table is not None and table.key == key else None
 
 
 # -- plans ---------------------------------------------------------------------------------
@@ -330,13 +346,13 @@ class PlanCache:
     """The plans of one table's moves: an LRU in memory, backed by a folder where there is one.
 
     Args:
-        key: the table's key (a plan belongs to one table).
+        key: the table's key (a plan belongs to one table and one version of the planning rule).
         folder: where plans are written and read (``<data folder>/robot/plans``), or ``None``.
         maxsize: plans kept in memory.
     """
 
     def __init__(self, key: str, folder: str | Path | None = None, maxsize: int = PLAN_CACHE):
-        self.key = key
+        self.key = f"{key}/plans-v{_PLAN_VERSION}"
         self.folder = Path(folder) if folder is not None else None
         self._memory = LRUCache(maxsize=maxsize)
         self.stats = {"memory": 0, "disk": 0, "planned": 0}
@@ -365,7 +381,7 @@ class PlanCache:
         self._memory.put(name, plan)
         if self.folder is None:
             return
-        entry = {"table_key": self.key, "q_from": list(map(float, q_from)), "q_to": list(map(float, q_to))}
+        entry = {"plan_key": self.key, "q_from": list(map(float, q_from)), "q_to": list(map(float, q_to))}
         if plan == BLOCKED:
             entry["blocked"] = True
         else:
@@ -384,7 +400,7 @@ class PlanCache:
             entry = json.loads(path.read_text())
             # floats round-trip through JSON exactly, so the stored pair is compared bit for bit
             same = (
-                entry["table_key"] == self.key
+                entry["plan_key"] == self.key
                 and np.array_equal(entry["q_from"], q_from)
                 and np.array_equal(entry["q_to"], q_to)
             )

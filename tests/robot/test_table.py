@@ -100,13 +100,16 @@ def test_table_does_not_depend_on_the_number_of_workers(tiny_cell, table, tmp_pa
     assert two.key == table.key
 
 
-def test_pose_picks_the_valid_roll_nearest_the_arm(tiny_cell, table, tmp_path):
+def test_pose_picks_the_valid_roll_the_arm_reaches_quickest(tiny_cell, table, tmp_path):
     cell = _cell_with(table, tiny_cell, tmp_path)
     d = int(np.argmax(table.valid.sum(axis=1)))
     rolls = np.flatnonzero(table.valid[d])
+    assert len(rolls) >= 2
     for r in rolls:
         near = table.q[d, r] + 0.01  # next to this roll's configuration
         assert cell.pose(table.directions[d], near).roll_rad == table.rolls[r]
+    times = [cell.planner.segment_duration(HOME_Q, table.q[d, r]) for r in rolls]
+    assert cell.pose(table.directions[d], HOME_Q).roll_rad == table.rolls[rolls[int(np.argmin(times))]]
     assert cell.pose([0.6, 0.0, 0.8], HOME_Q) is not None  # off the table: solved live
 
 
@@ -128,6 +131,8 @@ def test_a_table_of_another_key_is_refused_naming_both(tiny_cell, table, tmp_pat
     assert main(["robot-table", "--config", "tiny", "--out", str(ds)]) == 2
     err_line = capsys.readouterr().err.strip()
     assert err_line.startswith("ctgym: error: the pose table") and "f" * 16 in err_line and "\n" not in err_line
+    assert main(["robot-table", "--config", "nope", "--out", str(tmp_path / "other")]) == 2
+    assert "nope" in capsys.readouterr().err and not (tmp_path / "other").exists()
 
 
 def test_kept_plans_are_the_live_planners_and_collision_free(tiny_cell, table, tmp_path):
@@ -147,8 +152,9 @@ def test_kept_plans_are_the_live_planners_and_collision_free(tiny_cell, table, t
         assert table.entry_of(q_from) is not None or np.array_equal(q_from, HOME_Q)
         d, r = table.entry_of(q_to)
         seed = pair_seed(q_from, q_to)
+        quickest = table.rolls_by_time(d, q_from, fresh.planner)
         if entry.get("blocked"):
-            assert all(fresh.planner.plan(q_from, table.q[d, k], seed) is None for k in table.rolls_by_distance(d, q_from))
+            assert all(fresh.planner.plan(q_from, table.q[d, k], seed) is None for k in quickest)
             continue
         path = np.array(entry["path"])
         live = fresh.planner.plan(q_from, table.q[d, entry["roll"]], seed)
@@ -158,8 +164,7 @@ def test_kept_plans_are_the_live_planners_and_collision_free(tiny_cell, table, t
         np.testing.assert_array_equal(path[0], q_from)
         np.testing.assert_array_equal(path[-1], table.q[d, entry["roll"]])
         assert fresh.planner.path_clear(path)
-        nearer = table.rolls_by_distance(d, q_from)
-        for k in nearer[: nearer.index(entry["roll"])]:  # rolls tried before it were blocked
+        for k in quickest[: quickest.index(entry["roll"])]:  # rolls tried before it were blocked
             if k != r:
                 assert fresh.planner.plan(q_from, table.q[d, k], seed) is None
 

@@ -1,0 +1,167 @@
+"""The pose table against IK from the current configuration: the sampler's episodes, paired by sample.
+
+Usage::
+
+    PYTHONPATH=$PWD python scripts/bench_robot_table.py [--config fast] [--samples random:test:0-7]
+        [--seed 0] [--store DIR] [--json]
+
+On each sample the sampler (``inverse-power``, the config's budget, policy seed ``--seed``)
+plays three episodes through the environment:
+
+* ``ik``: ``robot.pose_table: false``, IK from the current configuration at every attempt (the
+  arm before the table);
+* ``table``: the pose table, its moves planned live on their first use and kept (what a run on
+  samples never seen before pays);
+* ``repeat``: the same episode again on the table: every move the first one met is served from
+  the kept plans and the scout scan is restored, as on a training pool read from a data set.
+
+All three read one measurement data set (``--store``, default a temporary folder; images do not
+depend on ``robot.pose_table``), so each image is simulated once; the pose table is read from the
+cache or built first, and its time is reported apart. No final reconstruction is computed.
+
+Figures per episode: ``measurement_time_s`` (motion plus exposures), ``reachable_fraction``
+(attempted poses that were reachable, over attempted; scout included), and ms per attempted pose
+of the ``ik`` and ``motion`` phases of ``AcquisitionSession.timings`` (the poses of a restored
+scout scan are not attempted again and not counted). The table gives the mean of each arm and the
+paired difference (table minus IK, and the ratio of measurement times) with 95 % Student-t
+intervals over the samples. Wall times depend on what else runs on the machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from ctgym.benchmark.report import interval
+from ctgym.config import load_config
+from ctgym.dataset import store_pose_table
+from ctgym.envs.robotic_ct_v0 import RoboticCTEnv
+from ctgym.policies import build_policy, parse_policy
+from ctgym.samples import sample_names
+from ctgym.sphere import Outcome
+
+ARMS = ("ik", "table", "repeat")
+FIGURES = ("measurement_time_s", "reachable_fraction", "ik_ms_per_pose", "motion_ms_per_pose")
+
+
+def _play(env: RoboticCTEnv, config, seed: int) -> dict:
+    """One sampler episode on ``env``'s fixed sample: the figures of the module docstring."""
+    policy = build_policy(parse_policy("inverse-power"), config=config, seed=seed)
+    t0 = time.perf_counter()
+    obs, _ = env.reset(seed=seed)
+    session = env.session
+    done = session.n_acquired >= config.acquisition.budget
+    while not done:
+        action, _ = policy.predict(obs, deterministic=False)
+        obs, _, terminated, truncated, _ = env.step(int(action))
+        done = terminated or truncated
+    records = session.records
+    timed = [r for r in records if not (session.scout_replayed and r.phase == "scout")]
+    reachable = sum(1 for r in records if r.outcome != Outcome.UNREACHABLE)
+    plans = session.robot.plans.stats if session.robot.plans is not None else {}
+    return {
+        "measurement_time_s": float(session.measurement_time_s),
+        "reachable_fraction": reachable / len(records),
+        "ik_ms_per_pose": 1e3 * session.timings["ik"] / len(timed),
+        "motion_ms_per_pose": 1e3 * session.timings["motion"] / len(timed),
+        "attempted": len(records),
+        "acquired": session.n_acquired,
+        "timed_poses": len(timed),
+        "scout_replayed": bool(session.scout_replayed),
+        "plans": dict(plans),
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def run(config: str, samples: str, seed: int, store: Path) -> dict:
+    base = load_config(config)
+    t0 = time.perf_counter()
+    table = store_pose_table(base, store)  # read from the cache or built, then kept in the data set
+    table["seconds_here"] = time.perf_counter() - t0
+    configs = {"ik": load_config(config, {"robot.pose_table": False}), "table": base}
+    rows = []
+    for name in sample_names(samples):
+        row = {"sample": name}
+        for arm in ("ik", "table"):
+            env = RoboticCTEnv(config=configs[arm], sample=name, measurement_store=str(store))
+            row[arm] = _play(env, configs[arm], seed)
+            if arm == "table":
+                row["repeat"] = _play(env, configs[arm], seed)  # the same env: its plans in memory
+        rows.append(row)
+        print(f"{name}: " + ", ".join(f"{a} {row[a]['wall_s']:.0f} s" for a in ARMS), file=sys.stderr)
+    return {"config": base.name, "samples": samples, "seed": seed, "table": table, "rows": rows}
+
+
+def summarise(result: dict) -> dict:
+    """Mean [95 % interval] of each arm's figures and of the paired differences and ratio."""
+    rows = result["rows"]
+    out: dict = {}
+    for fig in FIGURES:
+        vals = {a: np.array([r[a][fig] for r in rows]) for a in ARMS}
+        out[fig] = {a: interval(v) for a, v in vals.items()}
+        out[fig]["table - ik"] = interval(vals["table"] - vals["ik"])
+        out[fig]["repeat - ik"] = interval(vals["repeat"] - vals["ik"])
+    times = {a: np.array([r[a]["measurement_time_s"] for r in rows]) for a in ARMS}
+    out["measurement_time_ratio"] = interval(times["table"] / times["ik"])
+    return out
+
+
+def _cell(mean_half) -> str:
+    mean, half = mean_half
+    return f"{mean:.4g}" if half is None else f"{mean:.4g} [{mean - half:.4g}, {mean + half:.4g}]"
+
+
+def table_text(result: dict, summary: dict) -> str:
+    n = len(result["rows"])
+    t = result["table"]
+    lines = [
+        f"{result['config']}, {n} samples ({result['samples']}), sampler seed {result['seed']}; "
+        f"mean [95 % interval], paired by sample",
+        "",
+        "| figure | IK from the current q | table, first visit | table, repeat visit | table - IK | repeat - IK |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for fig in FIGURES:
+        s = summary[fig]
+        cells = [_cell(s[k]) for k in ("ik", "table", "repeat", "table - ik", "repeat - ik")]
+        lines.append(f"| {fig} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        f"measurement time, table / IK: {_cell(summary['measurement_time_ratio'])}",
+        f"pose table: {t['directions']} directions x {t['rolls']} rolls, {t['valid_entries']} valid entries, "
+        f"{t['file_bytes'] / 1e6:.2f} MB, read or built in {t['seconds']:.1f} s; loop sphere reachable "
+        f"{100 * t['loop_reachable_fraction']:.1f} %",
+    ]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--config", default="fast")
+    ap.add_argument("--samples", default="random:test:0-7", help="sample set or name (default: random:test:0-7)")
+    ap.add_argument("--seed", type=int, default=0, help="the sampler's seed and the episodes' (default: 0)")
+    ap.add_argument("--store", default=None, help="measurement data set folder (default: a temporary one)")
+    ap.add_argument("--json", action="store_true", help="print the rows and the summary as JSON")
+    args = ap.parse_args()
+    if args.store is not None:
+        result = run(args.config, args.samples, args.seed, Path(args.store))
+    else:
+        with tempfile.TemporaryDirectory(prefix="bench-robot-table-") as tmp:
+            result = run(args.config, args.samples, args.seed, Path(tmp))
+    summary = summarise(result)
+    if args.json:
+        print(json.dumps({**result, "summary": summary}, indent=2, allow_nan=False))
+    else:
+        print(table_text(result, summary))
+
+
+if __name__ == "__main__":
+    main()
