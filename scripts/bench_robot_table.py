@@ -19,6 +19,11 @@ All three read one measurement data set (``--store``, default a temporary folder
 depend on ``robot.pose_table``), so each image is simulated once; the pose table is read from the
 cache or built first, and its time is reported apart. No final reconstruction is computed.
 
+``--sequences N`` adds the arm alone, without images or episodes: from home the scout scan
+(every scout pixel in order, as ``AcquisitionSession`` attempts them) and after it ``N`` random
+sequences of 35 loop pixels (seed 1), with and without the table; motion seconds of the scan and
+of each sequence, paired.
+
 Figures per episode: ``measurement_time_s`` (motion plus exposures), ``reachable_fraction``
 (attempted poses that were reachable, over attempted; scout included), and ms per attempted pose
 of the ``ik`` and ``motion`` phases of ``AcquisitionSession.timings`` (the poses of a restored
@@ -79,6 +84,47 @@ def _play(env: RoboticCTEnv, config, seed: int) -> dict:
         "plans": dict(plans),
         "wall_s": time.perf_counter() - t0,
     }
+
+
+def _arm_alone(cell, sequences: list[np.ndarray]) -> tuple[float, list[float]]:
+    """Motion seconds of the scout scan from home, and of each loop-pixel sequence after it."""
+    from ctgym.acquisition import _stable_seed
+    from ctgym.sphere import ScoreMap
+
+    sph = cell.config.sphere
+    rng = np.random.default_rng(0)
+
+    def visit(q, directions, seeds):
+        total = 0.0
+        for direction, seed in zip(directions, seeds, strict=True):
+            pose = cell.pose(direction, q)
+            move = cell.move(q, pose, rng, planner_seed=seed) if pose is not None else None
+            if move is not None:
+                total, q = total + move.motion_s, np.asarray(move.path[-1])
+        return total, q
+
+    coarse = ScoreMap(sph.scout_nside).directions()
+    scout_s, q = visit(cell.home_q, coarse, [_stable_seed("scout", p) for p in range(len(coarse))])
+    dense = ScoreMap(sph.loop_nside)
+    loops = [visit(q, dense.direction(seq), [None] * len(seq))[0] for seq in sequences]
+    return scout_s, loops
+
+
+def arm_alone(config: str, n: int) -> dict:
+    """``--sequences``: the scout scan's and ``n`` loop sequences' motion, IK against the table."""
+    from ctgym.robot import RobotCell
+
+    base = load_config(config)
+    rng = np.random.default_rng(1)
+    npix = 12 * base.sphere.loop_nside**2
+    sequences = [rng.choice(npix, 35, replace=False) for _ in range(n)]
+    out = {}
+    for arm, cfg in (("ik", load_config(config, {"robot.pose_table": False})), ("table", base)):
+        scout_s, loops = _arm_alone(RobotCell(cfg), sequences)
+        out[arm] = {"scout_motion_s": scout_s, "loop_motion_s": loops}
+    diffs = np.array(out["table"]["loop_motion_s"]) - np.array(out["ik"]["loop_motion_s"])
+    out["loop_table_minus_ik"] = interval(diffs)
+    return out
 
 
 def run(config: str, samples: str, seed: int, store: Path) -> dict:
@@ -150,17 +196,32 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0, help="the sampler's seed and the episodes' (default: 0)")
     ap.add_argument("--store", default=None, help="measurement data set folder (default: a temporary one)")
     ap.add_argument("--json", action="store_true", help="print the rows and the summary as JSON")
+    ap.add_argument("--sequences", type=int, default=0, help="also the arm alone on N loop sequences (default: 0)")
+    ap.add_argument("--skip-episodes", action="store_true", help="only the arm alone (with --sequences)")
     args = ap.parse_args()
-    if args.store is not None:
-        result = run(args.config, args.samples, args.seed, Path(args.store))
-    else:
-        with tempfile.TemporaryDirectory(prefix="bench-robot-table-") as tmp:
-            result = run(args.config, args.samples, args.seed, Path(tmp))
-    summary = summarise(result)
+    out: dict = {}
+    if args.sequences:
+        out["arm_alone"] = arm_alone(args.config, args.sequences)
+    if not args.skip_episodes:
+        if args.store is not None:
+            result = run(args.config, args.samples, args.seed, Path(args.store))
+        else:
+            with tempfile.TemporaryDirectory(prefix="bench-robot-table-") as tmp:
+                result = run(args.config, args.samples, args.seed, Path(tmp))
+        out.update(result, summary=summarise(result))
     if args.json:
-        print(json.dumps({**result, "summary": summary}, indent=2, allow_nan=False))
-    else:
-        print(table_text(result, summary))
+        print(json.dumps(out, indent=2, allow_nan=False))
+        return
+    if "arm_alone" in out:
+        a = out["arm_alone"]
+        print(
+            f"arm alone: scout scan motion {a['ik']['scout_motion_s']:.2f} s with IK, "
+            f"{a['table']['scout_motion_s']:.2f} s with the table; {args.sequences} loop sequences of 35 pixels "
+            f"{np.mean(a['ik']['loop_motion_s']):.2f} s and {np.mean(a['table']['loop_motion_s']):.2f} s, "
+            f"table - IK {_cell(a['loop_table_minus_ik'])} s\n"
+        )
+    if "rows" in out:
+        print(table_text(out, out["summary"]))
 
 
 if __name__ == "__main__":
