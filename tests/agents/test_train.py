@@ -10,6 +10,7 @@ from ctgym.agents import load, load_train_config, train
 from ctgym.cli import main
 from ctgym.envs.robotic_ct_v0 import RoboticCTEnv
 from ctgym.errors import ConfigError
+from ctgym.robot.table import ROBOT_FOLDER
 
 
 @pytest.mark.parametrize(
@@ -117,5 +118,6 @@ def test_training_and_validation_envs_read_the_measurement_store(micro_train_con
     cfg = micro_train_config(env={"measurement_store": str(store)}, checkpoint={"freq": 0})
     train(cfg, tmp_path / "run", progress=False)
     (config_folder,) = [p for p in store.iterdir() if p.is_dir()]
-    samples = sorted(p.name for p in config_folder.iterdir() if p.is_dir())
+    samples = sorted(p.name for p in config_folder.iterdir() if p.is_dir() and p.name != ROBOT_FOLDER)
     assert len(samples) == 2, samples  # paper-1 (training) and random:val member 0 (validation)
+    assert (config_folder / ROBOT_FOLDER).is_dir()  # and the arm's pose table, built before the workers
