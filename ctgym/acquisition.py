@@ -370,6 +370,9 @@ class AcquisitionSession:
         if cfg.robot.hardware_failure_prob > 0:
             return None
         parts = (cfg.scanner, cfg.physics, cfg.robot, cfg.calibration, cfg.recon, cfg.sphere, cfg.device)
+        if cfg.robot.pose_table:  # the scan's poses and moves: the table's and its plans' (their key)
+            self.robot.pose_table()
+            parts = (*parts, self.robot.plans.key)
         return ("scout", self._sample_key, self.noise_seed, config_hash(*parts))
 
     def _scout_state(self) -> ScoutState:
