@@ -128,6 +128,11 @@ class StepResult(NamedTuple):
     quality_ref: float | None = None  # the same two against the reference reconstruction x_ref
     streak_ref: float | None = None
 
+    def figures(self) -> dict:
+        """The loop figures this step computed, by name (``{}`` where it made no update)."""
+        names = ("quality", "streak", "quality_ref", "streak_ref")
+        return {name: getattr(self, name) for name in names if getattr(self, name) is not None}
+
 
 class ScoutState(NamedTuple):
     """Everything a finished scout scan leaves in a session (see the module docstring)."""
@@ -235,6 +240,7 @@ class AcquisitionSession:
         self._segment_regions = None
         self._n_moves = 0
         self.scout_replayed = False  # the scout scan was restored from the measurement cache
+        self._pending: list[PoseRecord] = []  # acquired loop poses awaiting update()
 
     @contextmanager
     def _timed(self, phase: str):
@@ -450,8 +456,9 @@ class AcquisitionSession:
         raise CtGymError(msg)
 
     # ------------------------------------------------------------------ loop (III)
-    def step(self, dense_pixel: int) -> StepResult:
-        """Attempt one dense pixel and run the update of step III if it was acquired."""
+    def step(self, dense_pixel: int, *, update: bool = True) -> StepResult:
+        """Attempt one dense pixel; if it was acquired, run the update of step III (``update``)
+        or leave it pending for the next :meth:`update` (the figures are then ``None``)."""
         if self.dense is None:
             raise RuntimeError("call scout() before step()")
         pix = int(dense_pixel)
@@ -461,18 +468,37 @@ class AcquisitionSession:
             raise ValueError(f"pixel {pix} was already attempted")
         rec = self._attempt(self.dense.direction(pix), "loop", pix, pix)
         self.dense.set_outcome(pix, rec.outcome)
-        quality = streak = quality_ref = streak_ref = None
+        figures = {}
         if rec.outcome == Outcome.ACQUIRED:
-            with self._timed("reconstruct"):
-                self._update_reconstruction(self.config.recon.loop_iterations)
-            with self._timed("rescore"):
-                self._rescore()
-            self.dense.disc_update(pix, rec.score, np.radians(self.config.sphere.r_deg))
-            with self._timed("quality"):
-                figures = self.loop_figures()
-            quality, streak = figures["quality"], figures["streak"]
-            quality_ref, streak_ref = figures["quality_ref"], figures["streak_ref"]
-        return StepResult(rec.outcome, rec, quality, streak, quality_ref, streak_ref)
+            self._pending.append(rec)
+            if update:
+                figures = self.update()
+        return StepResult(
+            rec.outcome, rec, *(figures.get(k) for k in ("quality", "streak", "quality_ref", "streak_ref"))
+        )
+
+    @property
+    def n_pending(self) -> int:
+        """Acquired loop images not yet in the loop reconstruction and the scores."""
+        return len(self._pending)
+
+    def update(self) -> dict:
+        """Step III for the images acquired since the last update: the loop reconstruction's
+        ``recon.loop_iterations`` warm-started iterations over the whole pool, the re-scoring, each
+        pending pose's disc update (in the order acquired), and the loop figures
+        (:meth:`loop_figures`). ``{}`` when nothing is pending."""
+        if not self._pending:
+            return {}
+        with self._timed("reconstruct"):
+            self._update_reconstruction(self.config.recon.loop_iterations)
+        with self._timed("rescore"):
+            self._rescore()
+        r_rad = np.radians(self.config.sphere.r_deg)
+        for rec in self._pending:
+            self.dense.disc_update(rec.pixel, rec.score, r_rad)
+        self._pending = []
+        with self._timed("quality"):
+            return self.loop_figures()
 
     def _update_reconstruction(self, iterations: int) -> None:
         """Warm-started iterations on the whole pool; CG carries its state, so each update only

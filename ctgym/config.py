@@ -245,6 +245,22 @@ class EnvConfig(_Section):
     distance_obs: bool = Field(
         False, description="add each pixel's angle from the arm's current viewing direction to the observation"
     )
+    update_every: int = Field(
+        1,
+        ge=1,
+        le=10_000,
+        description="acquisitions between two updates of the loop reconstruction, scores and reward (and one at "
+        "the episode's end); 1 is the paper's loop",
+    )
+
+    @model_validator(mode="after")
+    def _absorption_needs_every_update(self) -> EnvConfig:
+        if self.reward == "absorption" and self.update_every > 1:
+            raise ValueError(
+                f"env.reward 'absorption' needs env.update_every 1 (a pose's score is known only after its "
+                f"update), got update_every {self.update_every}; use reward 'quality' or 'final' with update_every > 1"
+            )
+        return self
 
 
 class Config(_Section):

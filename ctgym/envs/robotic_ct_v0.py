@@ -35,6 +35,7 @@ _KEYWORD_OVERRIDES = {
     "max_invalid_in_row": "env.max_invalid_in_row",
     "coarse_recon_obs": "env.coarse_recon_obs",
     "distance_obs": "env.distance_obs",
+    "update_every": "env.update_every",
     "scout_nside": "sphere.scout_nside",
     "loop_nside": "sphere.loop_nside",
     "r_deg": "sphere.r_deg",
@@ -100,6 +101,16 @@ class RoboticCTEnv(gym.Env):
     figure is not defined. A failed pose (unreachable, hardware or calibration failure) earns no
     quality, absorption or streak term. The reward is the sum of ``info["reward_terms"]``.
 
+    ## Updates (``update_every``)
+    With ``update_every=K`` (config ``env.update_every``, default 1, the paper's loop) the loop
+    reconstruction, the re-scoring, the disc updates and the quality and streak terms are
+    computed once every ``K`` acquisitions and at the episode's end, not after each. Between
+    updates the observation holds the last update's scores (the new poses are marked attempted
+    and acquired, their scores unknown), the quality and streak terms are absent, and an update
+    earns the gains since the last one, so the terms sum as with ``K = 1``. An update runs the
+    config's ``recon.loop_iterations`` once over the whole pool, however many images are new.
+    ``reward="absorption"`` needs ``K = 1`` (a pose's score is known only after its update).
+
     ## Episode end
     Terminated when the image pool reaches ``budget`` (scout included; the paper acquired
     about 760) or no valid pixel remains. Truncated after the config's ``env.max_episode_steps``
@@ -113,11 +124,11 @@ class RoboticCTEnv(gym.Env):
     | ``render_mode`` | ``None`` | ``"rgb_array"``: score map with acquired poses beside a slice of the reconstruction and, where MuJoCo has OpenGL (``MUJOCO_GL=egl`` or ``osmesa``), the robot at its current configuration |
     | ``overrides`` | ``None`` | dotted config overrides, e.g. ``{"physics.noise": False}`` |
     | ``measurement_store`` | ``None`` | a measurement data set folder (``ctgym dataset build``, ``ctgym.dataset``): stored images are served, others simulated and stored; episodes are unchanged |
-    | ``budget``, ``reward``, ``reward_reference``, ``motion_cost_per_s``, ``streak_weight``, ``invalid_action``, ``invalid_penalty``, ``max_invalid_in_row``, ``coarse_recon_obs``, ``distance_obs``, ``scout_nside``, ``loop_nside``, ``r_deg``, ``s``, ``device`` | config | shorthands for those config keys |
+    | ``budget``, ``reward``, ``reward_reference``, ``motion_cost_per_s``, ``streak_weight``, ``invalid_action``, ``invalid_penalty``, ``max_invalid_in_row``, ``coarse_recon_obs``, ``distance_obs``, ``update_every``, ``scout_nside``, ``loop_nside``, ``r_deg``, ``s``, ``device`` | config | shorthands for those config keys |
 
     ## Info
     ``outcome`` (name), ``pixel``, ``n_acquired``, ``measurement_time_s``, ``invalid_action``,
-    ``reward_terms``, ``quality`` and ``quality_ref`` (after an acquisition), ``action_mask``.
+    ``reward_terms``, ``quality`` and ``quality_ref`` (after an update), ``action_mask``.
 
     Pickling keeps the configuration and measurement caches; an unpickled environment must be
     ``reset`` before ``step``.
@@ -239,32 +250,46 @@ class RoboticCTEnv(gym.Env):
             self._invalid_in_row += 1
             terms = {"invalid": -cfg.invalid_penalty}
             truncated = self._invalid_in_row >= cfg.max_invalid_in_row or out_of_steps
-            return self._checked(
-                self._obs(), -cfg.invalid_penalty, False, truncated, self._info(None, invalid=True, terms=terms)
-            )
+            if truncated and self.session.n_pending:  # the episode's end updates what is pending
+                terms.update(self._figure_terms(self.session.update()))
+            if truncated and cfg.reward == "final":
+                terms["final"] = self.final_quality()
+            reward = float(sum(terms.values()))
+            return self._checked(self._obs(), reward, False, truncated, self._info(None, invalid=True, terms=terms))
         self._invalid_in_row = 0
-        result = self.session.step(pixel)
+        result = self.session.step(pixel, update=cfg.update_every == 1)
         terms: dict[str, float] = {"motion": -cfg.motion_cost_per_s * result.record.move_s}
+        if cfg.reward == "absorption" and result.record.score is not None:
+            rows, cols = self.session.pool.items[-1].loop_image.shape
+            terms["absorption"] = -result.record.score / (rows * cols)
+        terminated = self.session.n_acquired >= self.config.acquisition.budget or not self.action_masks().any()
+        truncated = out_of_steps and not terminated
+        figures = result.figures()
+        if self.session.n_pending >= cfg.update_every or (self.session.n_pending and (terminated or truncated)):
+            figures = self.session.update()
+        terms.update(self._figure_terms(figures))
+        if cfg.reward == "final" and (terminated or truncated):
+            terms["final"] = self.final_quality()
+        reward = float(sum(terms.values()))
+        info = self._info(result, figures, invalid=False, terms=terms)
+        return self._checked(self._obs(), reward, terminated, truncated, info)
+
+    def _figure_terms(self, figures: dict) -> dict[str, float]:
+        """The quality and streak terms of an update's loop ``figures`` (``{}`` between updates):
+        each the gain since the last update, so that they sum to the last update's figure."""
+        cfg = self.config.env
         ideal = cfg.reward_reference == "ideal"
-        quality = result.quality_ref if ideal else result.quality
-        streak = result.streak_ref if ideal else result.streak
+        quality = figures.get("quality_ref" if ideal else "quality")
+        streak = figures.get("streak_ref" if ideal else "streak")
+        terms = {}
         if cfg.reward == "quality" and quality is not None:
             terms["quality"] = quality - self._quality
             self._quality = quality
-        elif cfg.reward == "absorption" and result.record.score is not None:
-            rows, cols = self.session.pool.items[-1].loop_image.shape
-            terms["absorption"] = -result.record.score / (rows * cols)
         if cfg.streak_weight > 0 and streak is not None:
             scale = self.session.reference_rms if ideal else self.session.truth_rms
             terms["streak"] = -cfg.streak_weight * (streak - self._streak) / scale
             self._streak = streak
-        terminated = self.session.n_acquired >= self.config.acquisition.budget or not self.action_masks().any()
-        truncated = out_of_steps and not terminated
-        if cfg.reward == "final" and (terminated or truncated):
-            terms["final"] = self.final_quality()
-        reward = float(sum(terms.values()))
-        info = self._info(result, invalid=False, terms=terms)
-        return self._checked(self._obs(), reward, terminated, truncated, info)
+        return terms
 
     def action_masks(self) -> np.ndarray:
         """``(npix,)`` bool, True where the pixel is a valid action (sb3-contrib's MaskablePPO reads this)."""
@@ -315,7 +340,7 @@ class RoboticCTEnv(gym.Env):
             self.session, self.config.acquisition.budget, env_cfg.coarse_recon_obs, env_cfg.distance_obs
         )
 
-    def _info(self, result, *, invalid: bool, terms: dict) -> dict:
+    def _info(self, result, figures: dict | None = None, *, invalid: bool, terms: dict) -> dict:
         s = self.session
         info = {
             "n_acquired": s.n_acquired,
@@ -327,10 +352,9 @@ class RoboticCTEnv(gym.Env):
         if result is not None:
             info["outcome"] = Outcome(result.outcome).name.lower()
             info["pixel"] = result.record.pixel
-            if result.quality is not None:
-                info["quality"] = result.quality
-            if result.quality_ref is not None:
-                info["quality_ref"] = result.quality_ref
+            for name in ("quality", "quality_ref"):
+                if (figures or {}).get(name) is not None:
+                    info[name] = figures[name]
         return info
 
     def __getstate__(self):
