@@ -1,6 +1,8 @@
 """``env.update_every``: the loop's update every K acquisitions and at the episode's end, the
 reward terms then, and nothing else changed."""
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -43,11 +45,11 @@ def test_updates_come_every_k_acquisitions_and_at_the_end(micro, k):
 
 
 def test_the_terms_sum_to_the_last_update_and_the_scores_wait_for_it(micro):
-    env, steps = _episode(micro, 3)
+    _, steps = _episode(micro, 3)
     quality_terms = [info["reward_terms"].get("quality", 0.0) for _, info, _ in steps]
     # the first update's gain starts from 0, so the terms telescope to the last update's figure
     assert sum(quality_terms) == pytest.approx(steps[-1][1]["quality_ref"], abs=1e-9)
-    for (_, prev_info, prev), (_, info, obs) in zip(steps, steps[1:], strict=False):
+    for (_, _, prev), (_, info, obs) in itertools.pairwise(steps):
         if "quality_ref" not in info and info["outcome"] == "acquired":
             assert np.array_equal(obs["score"], prev["score"])  # no re-scoring between updates
             assert obs["attempted"].sum() == prev["attempted"].sum() + 1
@@ -67,5 +69,5 @@ def test_k_changes_the_loop_not_the_pool(micro):
 def test_update_every_is_range_checked_and_refused_with_the_absorption_reward():
     with pytest.raises(ConfigError, match="update_every"):
         load_config("tiny", {"env.update_every": 0})
-    with pytest.raises(ConfigError, match="absorption.*update_every 1"):
+    with pytest.raises(ConfigError, match=r"absorption.*update_every 1"):
         load_config("tiny", {"env.update_every": 2, "env.reward": "absorption"})
