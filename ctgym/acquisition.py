@@ -48,7 +48,7 @@ from ctgym.calibration import calibrated_or_commanded
 from ctgym.config import Config, config_hash, torch_device
 from ctgym.ct.physics import bin_measurement, ground_truth_volume, simulate
 from ctgym.ct.reconstruct import IncrementalCG, reconstruct
-from ctgym.ct.score import l0_scores
+from ctgym.ct.score import l0_counts, l0_scores
 from ctgym.ct.segment import segment, segmentation_regions
 from ctgym.errors import CalibrationError, CtGymError, SampleError
 from ctgym.geometry import BEAM_AXIS, ConeBeamGeometry, VolumeGeometry
@@ -534,8 +534,12 @@ class AcquisitionSession:
             n_thresholds=sph.segment_thresholds,
             regions=self._regions(),
         )
-        _, _, geom = self.pool.stack("loop")
-        scores = l0_scores(seg.volume, self.loop_vol, geom)
+        if self._recon is not None and self._recon.n_views == self.n_acquired:
+            # the solver's projectors hold every pool view planned already (sparse matrices on the CPU)
+            scores = l0_counts(self._recon.project(seg.volume), seg.volume, self.loop_vol)
+        else:
+            _, _, geom = self.pool.stack("loop")
+            scores = l0_scores(seg.volume, self.loop_vol, geom)
         for rec in self.records:
             if rec.pool_index is not None:
                 rec.score = float(scores[rec.pool_index])

@@ -62,6 +62,21 @@ def test_step_rescores_and_updates_the_disc(robot, sample):
         s.step(48)
 
 
+def test_rescoring_through_the_solvers_projectors_gives_the_planned_scores(robot, sample):
+    """The re-scoring projects the segmentation with the loop solver's projectors (planned
+    once, as the pool grew); the scores are those of a fresh plan of the pool's geometries."""
+    from ctgym.ct.score import l0_scores
+
+    s = _session(robot, sample, seed=2)
+    for pix in np.flatnonzero(~s.dense.attempted & ~s.dense.prior_unreachable)[:6]:
+        s.step(int(pix))
+    _, _, geom = s.pool.stack("loop")
+    planned = l0_scores(s.segmentation.volume, s.loop_vol, geom)
+    recorded = [r.score for r in s.records if r.pool_index is not None]
+    assert planned.max() > 0 and len(recorded) == s.n_acquired == geom.n_views
+    assert np.array_equal(planned, np.array(recorded))
+
+
 def test_measurement_time_is_moves_plus_exposures(robot, sample):
     s = _session(robot, sample, seed=2)
     expect = sum(r.move_s + r.exposure_s for r in s.records)

@@ -293,6 +293,14 @@ class IncrementalCG:
             out._keep_matrix(out._groups[-1])
         return out
 
+    def project(self, volume: torch.Tensor) -> torch.Tensor:
+        """``A volume`` over every view so far, in the order added, by the groups' projectors
+        (their kept matrices or grids: nothing is planned again): ``(nz, ny, nx)`` ->
+        ``(V, rows, cols)`` float32."""
+        if not self._groups:
+            raise GeometryError("no views to project: add_views first")
+        return torch.cat([grp.op.forward(volume) for grp in self._groups])
+
     def solve(self, iterations: int, *, tol: float = 1e-6, callback: Callback | None = None) -> torch.Tensor:
         """Run at most ``iterations`` CG iterations from the current ``x``; returns the live ``x``.
 

@@ -21,7 +21,7 @@ from ctgym.ct.projector import forward_project
 from ctgym.errors import GeometryError
 from ctgym.geometry import ConeBeamGeometry, VolumeGeometry
 
-__all__ = ["L0_RELATIVE_TOLERANCE", "l0_scores"]
+__all__ = ["L0_RELATIVE_TOLERANCE", "l0_counts", "l0_scores"]
 
 L0_RELATIVE_TOLERANCE = 1e-5
 """A pixel counts when its line integral exceeds this fraction of the integral through one voxel
@@ -61,12 +61,19 @@ def l0_scores(segmented, vol_geom: VolumeGeometry, geom: ConeBeamGeometry, *, cr
         raise GeometryError(f"geom must be a ConeBeamGeometry, got {type(geom).__name__}")
     if tuple(volume.shape) != vol_geom.shape:
         raise GeometryError(f"segmented has shape {tuple(volume.shape)}, vol_geom {vol_geom.shape}")
-    top = float(volume.detach().abs().max()) if volume.numel() else 0.0
-    if top == 0.0:
-        return np.zeros(geom.n_views, dtype=np.int64)
-    tol = L0_RELATIVE_TOLERANCE * top * min(vol_geom.voxel_size)
     volume = volume.detach()
-    if crop:
-        volume, vol_geom = _crop_symmetric(volume, vol_geom)
-    proj = forward_project(volume, vol_geom, geom)  # (V, rows, cols)
-    return (proj.abs() > tol).sum(dim=(1, 2)).cpu().numpy().astype(np.int64)
+    if not volume.numel() or float(volume.abs().max()) == 0.0:
+        return np.zeros(geom.n_views, dtype=np.int64)
+    cropped, cropped_geom = _crop_symmetric(volume, vol_geom) if crop else (volume, vol_geom)
+    return l0_counts(forward_project(cropped, cropped_geom, geom), volume, vol_geom)
+
+
+def l0_counts(projection: torch.Tensor, segmented: torch.Tensor, vol_geom: VolumeGeometry) -> np.ndarray:
+    """L0 scores from a projection already made: ``projection`` ``(V, rows, cols)``, the line
+    integrals of ``segmented`` (``(nz, ny, nx)`` on ``vol_geom``) by any projector of the poses
+    (the loop solver's, which has its matrices planned, or :func:`l0_scores`'); ``(V,)`` int64."""
+    top = float(segmented.detach().abs().max()) if segmented.numel() else 0.0
+    if top == 0.0:
+        return np.zeros(projection.shape[0], dtype=np.int64)
+    tol = L0_RELATIVE_TOLERANCE * top * min(vol_geom.voxel_size)
+    return (projection.abs() > tol).sum(dim=(1, 2)).cpu().numpy().astype(np.int64)
