@@ -44,6 +44,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from ctgym.cache import LRUCache
 from ctgym.calibration import calibrated_or_commanded
 from ctgym.config import Config, config_hash, torch_device
 from ctgym.ct.physics import bin_measurement, ground_truth_volume, simulate
@@ -61,6 +62,7 @@ from ctgym.sphere import Outcome, ScoreMap
 __all__ = [
     "PHASES",
     "SCOUT_PROBE",
+    "SCOUT_PROJECTORS",
     "Acquired",
     "AcquisitionSession",
     "FinalEvaluation",
@@ -70,6 +72,11 @@ __all__ = [
     "StepResult",
 ]
 
+SCOUT_PROJECTOR_BYTES = 512 << 20
+"""Bound on ``SCOUT_PROJECTORS``: about four samples' scout matrices at ``fast``."""
+SCOUT_PROJECTORS = LRUCache(max_bytes=SCOUT_PROJECTOR_BYTES, sizeof=lambda ops: sum(op.kept_bytes() for op in ops))
+"""The loop solver's projectors (with their sparse matrices) of the stored scout scans restored in
+this process, by scout key and device: a reset on a sample seen before reuses them."""
 SCOUT_PROBE = 8  # the scout gives up when this many imaged poses in a row fail calibration from its start
 PHASES = ("reference", "ik", "motion", "image", "restore", "reconstruct", "rescore", "quality")
 """The phases ``AcquisitionSession.timings`` times: the sample's truth and masks (built or read),
@@ -357,7 +364,7 @@ class AcquisitionSession:
         with self._timed("restore"):
             stored = self._cache.get(key) if key is not None and self._cache is not None else None
             if stored is not None:
-                self._restore_scout(stored)
+                self._restore_scout(stored, key)
         if stored is not None:
             if progress is not None:
                 for rec in self.records:
@@ -390,8 +397,10 @@ class AcquisitionSession:
             segmentation=self.segmentation,
         )
 
-    def _restore_scout(self, state: ScoutState) -> None:
-        """Continue from a stored scout scan as if it had just run (the episode's generator too)."""
+    def _restore_scout(self, state: ScoutState, key: tuple) -> None:
+        """Continue from a stored scout scan as if it had just run (the episode's generator too).
+        The loop solver's projectors of a scan restored before in this process are reused
+        (``SCOUT_PROJECTORS``), so its matrices are not built again."""
         self.records = copy.deepcopy(state.records)
         self.pool.items = [a.to(self.device) for a in state.items]
         self.q = np.array(state.q, dtype=np.float64)
@@ -400,7 +409,13 @@ class AcquisitionSession:
         self.robot.skip_move_draws(self.rng, state.n_moves)
         rc = self.config.recon
         if state.recon is not None:
-            self._recon = IncrementalCG.from_state(state.recon, self.loop_vol, self.device, tikhonov=rc.tikhonov)
+            ops_key = (key, str(self.device))
+            ops = SCOUT_PROJECTORS.get(ops_key)
+            self._recon = IncrementalCG.from_state(
+                state.recon, self.loop_vol, self.device, tikhonov=rc.tikhonov, projectors=ops
+            )
+            if ops is None:
+                SCOUT_PROJECTORS.put(ops_key, self._recon.projectors())
             self.volume = self._recon.x.clone()
         else:
             self.volume = state.volume.to(self.device).clone()

@@ -77,6 +77,28 @@ def test_rescoring_through_the_solvers_projectors_gives_the_planned_scores(robot
     assert np.array_equal(planned, np.array(recorded))
 
 
+def test_a_restored_scout_reuses_the_projectors_of_the_last_restore_and_changes_nothing(robot, sample):
+    from ctgym.acquisition import SCOUT_PROJECTORS
+
+    cache: dict = {}
+    _session(robot, sample, cache=cache)  # the live scan, stored
+    SCOUT_PROJECTORS.clear()
+    first = _session(robot, sample, cache=cache)  # restored: plans and keeps the projectors
+    second = _session(robot, sample, cache=cache)  # restored: reuses them
+    assert first.scout_replayed and second.scout_replayed
+    ops = second._recon.projectors()
+    assert ops and all(a is b for a, b in zip(ops, first._recon.projectors(), strict=True))
+    SCOUT_PROJECTORS.clear()
+    fresh = _session(robot, sample, cache=cache)  # restored with projectors planned anew
+    assert not any(a is b for a, b in zip(ops, fresh._recon.projectors(), strict=True))
+    pixels = np.flatnonzero(~second.dense.attempted & ~second.dense.prior_unreachable)[:4]
+    for s in (second, fresh):
+        for pix in pixels:
+            s.step(int(pix))
+    assert torch.equal(second.volume, fresh.volume)
+    assert [r.score for r in second.records] == [r.score for r in fresh.records]
+
+
 def test_measurement_time_is_moves_plus_exposures(robot, sample):
     s = _session(robot, sample, seed=2)
     expect = sum(r.move_s + r.exposure_s for r in s.records)

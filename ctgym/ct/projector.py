@@ -256,6 +256,12 @@ class Projector:
         self._grids = [[self._grid(c) for c in plan] for plan in self._plans]
         return True
 
+    def kept_bytes(self) -> int:
+        """Memory this projector keeps between calls: its matrices, else its sampling grids, bytes."""
+        if self.matrix_kept:
+            return self.matrix_bytes()
+        return self.grid_bytes() if self.grids_kept else 0
+
     def matrix_bytes(self) -> int:
         """Memory ``A`` and ``A^T`` take as CSR matrices, bytes; before :meth:`keep_matrix`, an
         upper bound (four bilinear weights of 4 + 4 bytes per (slice, ray) point, twice)."""

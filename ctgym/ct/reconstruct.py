@@ -277,21 +277,35 @@ class IncrementalCG:
         }
 
     @classmethod
-    def from_state(cls, state: dict, vol_geom: VolumeGeometry, device, **kwargs) -> IncrementalCG:
-        """The solver of a :meth:`state` snapshot, its projectors planned anew (``kwargs`` as the
-        constructor's: ``tikhonov``, ``group_views``, ``keep_matrices``). Continues exactly
-        where the snapshot's solver was."""
+    def from_state(
+        cls, state: dict, vol_geom: VolumeGeometry, device, *, projectors: list[Projector] | None = None, **kwargs
+    ) -> IncrementalCG:
+        """The solver of a :meth:`state` snapshot (``kwargs`` as the constructor's: ``tikhonov``,
+        ``group_views``, ``keep_matrices``). Continues exactly where the snapshot's solver was.
+
+        ``projectors``: the groups' projectors of an earlier restore of the same snapshot
+        (:meth:`projectors`), shared, not copied (a group's projector is never changed once
+        built); without, they are planned anew, their matrices built within the bounds."""
         out = cls(vol_geom, device, **kwargs)
         out.x, out._g, out._ref = (state[k].to(out.device).clone() for k in ("x", "g", "ref"))
         out._scale_sum = float(state["scale_sum"])
         out._zero_start = bool(state["zero_start"])
-        for geom, r, w, sealed in state["groups"]:
+        if projectors is not None and len(projectors) != len(state["groups"]):
+            raise GeometryError(f"{len(projectors)} projectors for a state of {len(state['groups'])} groups")
+        for i, (geom, r, w, sealed) in enumerate(state["groups"]):
             r = r.to(out.device).clone()
+            if projectors is not None:
+                out._groups.append(_Group(projectors[i], r, None if w is None else w.to(out.device), sealed))
+                continue
             keep = not out._takes_matrix(geom.n_views) and out._grid_budget()
             op = _projector(r, vol_geom, geom, None, check=False, keep=keep)
             out._groups.append(_Group(op, r, None if w is None else w.to(out.device), sealed))
             out._keep_matrix(out._groups[-1])
         return out
+
+    def projectors(self) -> list[Projector]:
+        """The groups' projectors, in order (for :meth:`from_state` of the same snapshot)."""
+        return [grp.op for grp in self._groups]
 
     def project(self, volume: torch.Tensor) -> torch.Tensor:
         """``A volume`` over every view so far, in the order added, by the groups' projectors
