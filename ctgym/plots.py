@@ -1,5 +1,6 @@
-"""Figures: the Mollweide score map with the acquired poses, orthogonal slices, and the
-benchmark's figures (trajectories side by side, slices with their line profiles, the sweep grid).
+"""Figures: the Mollweide score map with the acquired poses, orthogonal slices, the picture of
+an episode, and the benchmark's figures (trajectories side by side, slices with their line
+profiles, the sweep grid, the paired changes against the sampler).
 
 Matplotlib runs on its Agg backend; nothing here opens a window.
 """
@@ -19,8 +20,10 @@ import torch
 from ctgym.sphere import Outcome
 
 __all__ = [
+    "episode_figure",
     "episode_frame",
     "mollweide_image",
+    "paired_changes_figure",
     "profiles_figure",
     "slices_figure",
     "sweep_figure",
@@ -93,28 +96,49 @@ def slices_figure(volume, path: Path, title: str = "") -> None:
     _save(fig, path)
 
 
-def episode_frame(session, robot_view: np.ndarray | None = None) -> np.ndarray:
-    """``(H, W, 3)`` uint8: the score map with acquired poses beside a slice of the loop
-    reconstruction, and ``robot_view`` ``(h, w, 3)`` uint8 (the cell, rendered) beside them if given."""
+def _episode_figure(session, robot_view=None, volume=None, note: str = ""):
+    """The score map with acquired poses beside the YZ slice of ``volume`` (default the loop
+    reconstruction) and ``robot_view`` ``(h, w, 3)`` uint8 (the cell, rendered) if given;
+    ``note`` a line under the panels."""
     ratios = [2, 1] + ([1.3] if robot_view is not None else [])
     fig, axes = plt.subplots(
         1, len(ratios), figsize=(8 + 3.5 * (robot_view is not None), 3.2), gridspec_kw={"width_ratios": ratios}
     )
     ax_map, ax_slice = axes[0], axes[1]
-    _draw_map(ax_map, session, f"{session.n_acquired} images")
-    if session.volume is not None:
-        vol = session.volume.detach().cpu().numpy()
+    _draw_map(ax_map, session, f"{session.n_acquired} images acquired (red), unreachable (x)")
+    final = volume is not None
+    volume = volume if final else session.volume
+    if volume is not None:
+        vol = volume.detach().cpu().numpy() if isinstance(volume, torch.Tensor) else np.asarray(volume)
         ax_slice.imshow(vol[:, :, vol.shape[2] // 2], cmap="gray", origin="lower")
-    ax_slice.set_title("loop reconstruction, YZ", fontsize=9)
+    ax_slice.set_title(f"{'final' if final else 'loop'} reconstruction, YZ", fontsize=9)
     ax_slice.axis("off")
     if robot_view is not None:
         axes[2].imshow(robot_view)
         axes[2].set_title("robot", fontsize=9)
         axes[2].axis("off")
+    if note:
+        import textwrap
+
+        fig.text(0.5, -0.07, textwrap.fill(note, 140), ha="center", va="top", fontsize=7)
+    return fig
+
+
+def episode_frame(session, robot_view: np.ndarray | None = None) -> np.ndarray:
+    """``(H, W, 3)`` uint8: the score map with acquired poses beside a slice of the loop
+    reconstruction, and ``robot_view`` ``(h, w, 3)`` uint8 (the cell, rendered) beside them if given."""
+    fig = _episode_figure(session, robot_view)
     fig.canvas.draw()
     frame = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
     plt.close(fig)
     return frame
+
+
+def episode_figure(session, volume, path: Path, robot_view: np.ndarray | None = None, note: str = "") -> None:
+    """The picture of a finished episode: the score map with the acquired poses, the YZ slice of
+    the final reconstruction ``volume`` ``(nz, ny, nx)``, the arm ``robot_view`` where it was
+    rendered, and ``note`` (why it was not) under them."""
+    _save(_episode_figure(session, robot_view, volume, note), path)
 
 
 # ---------------------------------------------------------------------- benchmark figures
@@ -243,5 +267,34 @@ def profiles_figure(volumes, sample, vol_geom, path: Path) -> None:
             ax_plot.legend(fontsize=7)
         else:
             ax_plot.set_title("the sample defines no line profiles", fontsize=8)
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def paired_changes_figure(changes: dict, path: Path, title: str = "") -> None:
+    """Per figure a panel: each policy's mean paired change against the reference (%) with its
+    95 % interval as an error bar (none where only one sample pairs), and the zero line.
+    ``changes[figure][policy] = (mean, half width or None)``, fractions (0.1 is +10 %); figures
+    without a policy are left out."""
+    panels = [(name, by_policy) for name, by_policy in changes.items() if by_policy]
+    policies = list(dict.fromkeys(p for _, by_policy in panels for p in by_policy))
+    cols = min(len(panels), 3)
+    rows = -(-len(panels) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, (0.5 + 0.32 * len(policies)) * rows + 0.8), squeeze=False)
+    for ax in axes.flat[len(panels) :]:
+        ax.axis("off")
+    for ax, (name, by_policy) in zip(axes.flat, panels, strict=False):
+        y = [policies.index(p) for p in by_policy]
+        means = [100 * m for m, _ in by_policy.values()]
+        halves = [np.nan if h is None else 100 * h for _, h in by_policy.values()]
+        ax.axvline(0.0, color="0.4", lw=0.8)
+        ax.errorbar(means, y, xerr=halves, fmt="o", ms=4, capsize=3, color="tab:blue")
+        ax.set_yticks(range(len(policies)), policies, fontsize=7)
+        ax.set_ylim(len(policies) - 0.5, -0.5)
+        ax.set_title(name, fontsize=8)
+        ax.set_xlabel("change (%)", fontsize=7)
+        ax.tick_params(axis="x", labelsize=7)
+    if title:
+        fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     _save(fig, path)

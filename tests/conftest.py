@@ -1,5 +1,10 @@
 """Settings shared by the whole test suite."""
 
+import base64
+import re
+from html.parser import HTMLParser
+from pathlib import Path
+
 import pytest
 
 # tiny with an 8^3 loop grid, one CG iteration, few IK tries and a 14-image budget (about 9 steps
@@ -19,3 +24,85 @@ MICRO = {
 def micro():
     """The MICRO env overrides."""
     return dict(MICRO)
+
+
+class _Page(HTMLParser):
+    """The tables (rows of cell texts), images ``(alt, src)``, headings ``(level, text)`` and
+    any other ``src``/``href`` of an HTML page."""
+
+    def __init__(self):
+        super().__init__()
+        self.tables, self.images, self.headings, self.links = [], [], [], []
+        self._cell = self._heading = None
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        if tag == "table":
+            self.tables.append([])
+        elif tag == "tr":
+            self.tables[-1].append([])
+        elif tag in ("td", "th"):
+            self._cell = []
+        elif re.fullmatch(r"h[1-6]", tag):
+            self._heading = (int(tag[1]), [])
+        if tag == "img":
+            self.images.append((a.get("alt"), a.get("src")))
+        else:
+            self.links += [a[k] for k in ("src", "href") if k in a]
+
+    def handle_endtag(self, tag):
+        if tag in ("td", "th"):
+            self.tables[-1][-1].append("".join(self._cell))
+            self._cell = None
+        elif re.fullmatch(r"h[1-6]", tag):
+            self.headings.append((self._heading[0], "".join(self._heading[1])))
+            self._heading = None
+
+    def handle_data(self, data):
+        for part in (self._cell, self._heading and self._heading[1]):
+            if part is not None:
+                part.append(data)
+
+
+def _markdown_parts(text: str):
+    """The tables (rows of cell texts, backticks dropped), images ``(alt, path)`` and headings
+    ``(level, text)`` of a Markdown report as ctgym writes it."""
+    tables, images, headings, in_table = [], [], [], False
+    for line in text.splitlines():
+        if line.startswith("|"):
+            if not in_table:
+                tables.append([])
+                in_table = True
+            if not set(line) <= set("|-"):  # not the separator row
+                tables[-1].append([c.replace("`", "") for c in line[2:-2].split(" | ")])
+            continue
+        in_table = False
+        if m := re.fullmatch(r"!\[(.*)\]\((.*)\)", line):
+            images.append(m.groups())
+        elif m := re.fullmatch(r"(#+) (.*)", line):
+            headings.append((len(m[1]), m[2].replace("`", "")))
+    return tables, images, headings
+
+
+@pytest.fixture
+def html_matches_markdown():
+    """``check(md_path, html_path)``: the HTML page holds every table, heading and figure of the
+    Markdown one, in order, each figure an embedded PNG with the bytes of the Markdown's file,
+    and refers to no other file. Returns the parsed page."""
+
+    def check(md_path: Path, html_path: Path) -> _Page:
+        tables, images, headings = _markdown_parts(md_path.read_text())
+        page = _Page()
+        page.feed(html_path.read_text())
+        page.close()
+        assert page.tables == tables
+        assert page.headings == headings
+        assert [alt for alt, _ in page.images] == [alt for alt, _ in images]
+        for (_, src), (_, path) in zip(page.images, images, strict=True):
+            assert src.startswith("data:image/png;base64,"), src[:40]
+            data = base64.b64decode(src.split(",", 1)[1], validate=True)
+            assert data.startswith(b"\x89PNG\r\n\x1a\n") and data == (md_path.parent / path).read_bytes()
+        assert page.links == []
+        return page
+
+    return check

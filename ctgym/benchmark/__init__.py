@@ -2,7 +2,8 @@
 
 ``run_benchmark`` plans the (policy, sample, seed) episodes, runs the ones not yet finished
 (``executors``: local processes or Ray tasks, one episode each), keeps every finished episode on
-disk (``store``) and writes ``results.csv``, ``report.md`` and the figures (``report``).
+disk (``store``) and writes ``results.csv``, ``report.md``, ``report.html`` (the same tables and
+figures, self-contained) and the figures (``report``).
 """
 
 from ctgym.benchmark.core import WHOLE_SPHERE_BUDGET, metric_names, parse_sweep, run_benchmark

@@ -1,9 +1,13 @@
-"""``report.md`` and the figures of a benchmark, from its episode records.
+"""``report.md``, ``report.html`` and the figures of a benchmark, from its episode records.
 
 Per policy and sample: the mean over seeds and its 95 % interval (Student's t over the seeds;
 none with one seed). Per sample, the paper's table: rows the figures (the line profiles' gradient
 magnitude first), columns the trajectories, every column but the whole sphere's with its
-percentage over the whole sphere.
+percentage over the whole sphere. Over several samples, each policy's change against the sampler,
+paired by sample, as a table and as a figure with its intervals.
+
+The report is built once as blocks (``ctgym.document``) and written as Markdown and as one
+self-contained HTML page, so the two hold the same tables and figures.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ctgym.benchmark.store import read_volume, write_atomic
+from ctgym.document import Block, Bullets, Figure, Heading, Paragraph, Table, to_html, to_markdown
 
 __all__ = ["interval", "write_report"]
 
@@ -53,9 +58,13 @@ def _first_named(policies: Sequence[str], name: str) -> str | None:
     return next((p for p in policies if parse_policy(p).name == name), None)
 
 
-def _paper_table(policies, by, sample, metrics) -> list[str]:
+def _header(policies) -> tuple[str, ...]:
+    return ("figure", *(f"`{p}`" for p in policies))
+
+
+def _paper_table(policies, by, sample, metrics) -> Table:
     reference = _first_named(policies, "whole-sphere")
-    lines = ["| figure | " + " | ".join(f"`{p}`" for p in policies) + " |", "|---" * (len(policies) + 1) + "|"]
+    rows = []
     for m in metrics:
         cells = []
         ref = _values(by.get((reference, sample), []), m) if reference else []
@@ -66,8 +75,8 @@ def _paper_table(policies, by, sample, metrics) -> list[str]:
             if p != reference and ref and vals and np.mean(ref) != 0:
                 cell += f" ({(np.mean(vals) / np.mean(ref) - 1) * 100:+.1f} %)"
             cells.append(cell)
-        lines.append(f"| {m} | " + " | ".join(cells) + " |")
-    return lines
+        rows.append((m, *cells))
+    return Table(_header(policies), tuple(rows))
 
 
 def _per_sample(by, policy, samples, figure) -> dict[str, float]:
@@ -86,45 +95,76 @@ def _per_sample(by, policy, samples, figure) -> dict[str, float]:
     return out
 
 
-def _samples_table(policies, by, samples, metrics) -> list[str]:
+def _sampler_reference(policies) -> str:
+    """The policy the samples table pairs against: the paper's sampler, else the whole sphere, else the first."""
+    return _first_named(policies, "inverse-power") or _first_named(policies, "whole-sphere") or policies[0]
+
+
+def _paired_change(by, policy, reference, samples, figure) -> tuple[float, float | None] | None:
+    """``policy``'s change against ``reference`` on ``figure``, paired by sample: ``(mean,
+    half width of the 95 % interval)`` of each sample's ratio of means minus 1 (fractions; the
+    half width ``None`` with one sample), or ``None`` where no sample pairs."""
+    ref = _per_sample(by, reference, samples, figure)
+    mine = _per_sample(by, policy, samples, figure)
+    paired = [mine[s] / ref[s] - 1 for s in mine if s in ref and ref[s] != 0]
+    return interval(paired) if paired else None
+
+
+def _paired_changes(policies, by, samples, metrics) -> dict[str, dict[str, tuple[float, float | None]]]:
+    """``{figure: {policy: (mean, half width)}}``: every policy's change but the reference's on
+    each figure of the samples table (fractions, 0.1 is +10 %), as :func:`_paired_change`."""
+    reference = _sampler_reference(policies)
+    out: dict[str, dict[str, tuple[float, float | None]]] = {}
+    for m in [*metrics, "measurement_time_min", "episode_return"]:
+        out[m] = {}
+        for p in policies:
+            change = _paired_change(by, p, reference, samples, m) if p != reference else None
+            if change is not None:
+                out[m][p] = change
+    return out
+
+
+def _samples_table(policies, by, samples, metrics, changes=None) -> list[Block]:
     """Figures over the samples: each sample counts once (its mean over seeds); beside each
     policy's mean, its change against the paper's sampler, paired by sample, with the 95 %
-    interval over the samples."""
-    reference = _first_named(policies, "inverse-power") or _first_named(policies, "whole-sphere") or policies[0]
-    lines = [
-        f"Each sample's mean over its seeds counts once; `[low, high]` is the 95 % interval over the "
-        f"{len(samples)} samples. The change (in parentheses) is against `{reference}`, paired by sample: "
-        "the mean of each sample's ratio minus 1, with its interval. `rmse_ref`'s ratio is that of the "
-        "headline's error `1 - quality_ref` (one RMS(x_ref) divides both on a sample).",
-        "",
-        "| figure | " + " | ".join(f"`{p}`" for p in policies) + " |",
-        "|---" * (len(policies) + 1) + "|",
-    ]
-    for m in [*metrics, "measurement_time_min", "episode_return"]:
-        ref = _per_sample(by, reference, samples, m)
+    interval over the samples (``changes``: :func:`_paired_changes`, computed if not given)."""
+    reference = _sampler_reference(policies)
+    changes = _paired_changes(policies, by, samples, metrics) if changes is None else changes
+    rows = []
+    for m, by_policy in changes.items():
         cells = []
         for p in policies:
-            mine = _per_sample(by, p, samples, m)
-            cell = _cell(list(mine.values()), len(samples))
-            paired = [mine[s] / ref[s] - 1 for s in mine if s in ref and ref[s] != 0]
-            if p != reference and paired:
-                mean, half = interval(paired)
+            cell = _cell(list(_per_sample(by, p, samples, m).values()), len(samples))
+            if p in by_policy:
+                mean, half = by_policy[p]
                 cell += (
                     f" ({mean * 100:+.1f} %"
                     + ("" if half is None else f" [{(mean - half) * 100:+.1f}, {(mean + half) * 100:+.1f}]")
                     + ")"
                 )
             cells.append(cell)
-        lines.append(f"| {m} | " + " | ".join(cells) + " |")
-    return lines
+        rows.append((m, *cells))
+    intro = Paragraph(
+        f"Each sample's mean over its seeds counts once; `[low, high]` is the 95 % interval over the "
+        f"{len(samples)} samples. The change (in parentheses) is against `{reference}`, paired by sample: "
+        "the mean of each sample's ratio minus 1, with its interval. `rmse_ref`'s ratio is that of the "
+        "headline's error `1 - quality_ref` (one RMS(x_ref) divides both on a sample)."
+    )
+    return [intro, Table(_header(policies), tuple(rows))]
 
 
-def _episodes_table(policies, samples, by) -> list[str]:
-    lines = [
-        "| policy | sample | episodes | budget | images acquired | failures (unreachable / hardware / calibration) "
-        "| measurement time, min | compute time, s |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
+def _episodes_table(policies, samples, by) -> Table:
+    header = (
+        "policy",
+        "sample",
+        "episodes",
+        "budget",
+        "images acquired",
+        "failures (unreachable / hardware / calibration)",
+        "measurement time, min",
+        "compute time, s",
+    )
+    rows = []
     for p in policies:
         for s in samples:
             recs = by.get((p, s), [])
@@ -133,19 +173,26 @@ def _episodes_table(policies, samples, by) -> list[str]:
             budgets = sorted({r["budget"] for r in recs})
             budget = str(budgets[0]) if len(budgets) == 1 else f"{budgets[0]}-{budgets[-1]}"
             fails = " / ".join(_num(np.mean([r[k] for r in recs])) for k in _FAILURES)
-            lines.append(
-                f"| `{p}` | {s} | {len(recs)} | {budget} | {_cell([r['n_acquired'] for r in recs], len(recs))} "
-                f"| {fails} | {_cell([r['measurement_time_s'] / 60 for r in recs], len(recs))} "
-                f"| {_num(np.mean([r['compute_time_s'] for r in recs]))} |"
+            rows.append(
+                (
+                    f"`{p}`",
+                    s,
+                    str(len(recs)),
+                    budget,
+                    _cell([r["n_acquired"] for r in recs], len(recs)),
+                    fails,
+                    _cell([r["measurement_time_s"] / 60 for r in recs], len(recs)),
+                    _num(np.mean([r["compute_time_s"] for r in recs])),
+                )
             )
-    return lines
+    return Table(header, tuple(rows))
 
 
 _FAILURES = ("failures_unreachable", "failures_hardware", "failures_calibration")
 
 
 def write_report(out_dir: Path, records: list[dict], tasks, manifest: dict, metrics: Sequence[str]) -> None:
-    """Write ``report.md`` and ``figures/`` for the records (in CSV order) of a benchmark."""
+    """Write ``report.md``, ``report.html`` and ``figures/`` for the records (in CSV order) of a benchmark."""
     from ctgym import plots
     from ctgym.config import load_config
     from ctgym.samples import get_sample
@@ -164,30 +211,39 @@ def write_report(out_dir: Path, records: list[dict], tasks, manifest: dict, metr
     budget_text = {None: "the config's acquisition budget", "whole-sphere": "what the whole-sphere tour acquires"}.get(
         budget, f"{budget} images"
     )
-    lines = [
-        "# ctgym benchmark",
-        "",
-        f"Config `{manifest['config']}` (hash {manifest['config_hash']}), samples {', '.join(samples)}, "
-        f"{manifest['seeds']} seed(s) per policy and sample, budget: {budget_text} (scout scan included; "
-        "every row's budget is in the episodes table and `results.csv`).",
-        "",
-        "Figures are means over seeds with their 95 % interval `[low, high]` (Student's t; none with one seed).",
-        "",
-        "## Episodes",
-        "",
-        *_episodes_table(policies, samples, by),
+    blocks: list[Block] = [
+        Heading("ctgym benchmark", 1),
+        Paragraph(
+            f"Config `{manifest['config']}` (hash {manifest['config_hash']}), samples {', '.join(samples)}, "
+            f"{manifest['seeds']} seed(s) per policy and sample, budget: {budget_text} (scout scan included; "
+            "every row's budget is in the episodes table and `results.csv`)."
+        ),
+        Paragraph(
+            "Figures are means over seeds with their 95 % interval `[low, high]` (Student's t; none with one seed)."
+        ),
+        Heading("Episodes"),
+        _episodes_table(policies, samples, by),
     ]
     if len(samples) > 1:
-        lines += ["", "## Over the samples", "", *_samples_table(policies, by, samples, metrics)]
+        changes = _paired_changes(policies, by, samples, metrics)
+        blocks += [Heading("Over the samples"), *_samples_table(policies, by, samples, metrics, changes)]
+        if any(changes.values()):
+            reference = _sampler_reference(policies)
+            plots.paired_changes_figure(
+                changes,
+                figures / "paired_changes.png",
+                title=f"change against {reference}, paired by sample, over {len(samples)} samples",
+            )
+            blocks.append(Figure(f"changes against {reference}, paired by sample", "figures/paired_changes.png"))
     cfg = load_config(manifest["config"])
     vol_geom = cfg.recon.final_geometry()
     for s in samples:
-        lines += ["", f"## {s}", "", *_paper_table(policies, by, s, metrics), ""]
+        blocks += [Heading(s), _paper_table(policies, by, s, metrics)]
         entries = [(p, first[(p, s)][0]["trajectory"]) for p in policies if (p, s) in first]
         if entries:
             name = f"trajectories_{_slug(s)}.png"
             plots.trajectories_figure(entries, figures / name, title=f"{s}: acquired poses (seed {_seed(first, s)})")
-            lines.append(f"![trajectories on {s}](figures/{name})")
+            blocks.append(Figure(f"trajectories on {s}", f"figures/{name}"))
         volumes = []
         for p in policies:
             if (p, s) in first:
@@ -197,17 +253,18 @@ def write_report(out_dir: Path, records: list[dict], tasks, manifest: dict, metr
         if volumes:
             name = f"profiles_{_slug(s)}.png"
             plots.profiles_figure(volumes, get_sample(s), vol_geom, figures / name)
-            lines += ["", f"![slices and line profiles on {s}](figures/{name})"]
+            blocks.append(Figure(f"slices and line profiles on {s}", f"figures/{name}"))
     if manifest.get("sweep"):
-        lines += ["", *_sweep_section(manifest["sweep"], policies, by, samples[0], metrics, figures, first)]
+        blocks += _sweep_section(manifest["sweep"], policies, by, samples[0], metrics, figures, first)
     missing = [
-        f"- `{r['policy']}`, {r['sample']}, seed {r['seed']}: {m}: {why}"
+        f"`{r['policy']}`, {r['sample']}, seed {r['seed']}: {m}: {why}"
         for r in records
         for m, why in sorted(r.get("metrics_missing", {}).items())
     ]
     if missing:
-        lines += ["", "## Figures that could not be computed", "", *missing]
-    write_atomic(out_dir / "report.md", "\n".join(lines) + "\n")
+        blocks += [Heading("Figures that could not be computed"), Bullets(tuple(missing))]
+    write_atomic(out_dir / "report.md", to_markdown(blocks))
+    write_atomic(out_dir / "report.html", to_html(blocks, out_dir, title=f"ctgym benchmark: {manifest['config']}"))
 
 
 def _seed(first, sample) -> int:
@@ -220,7 +277,7 @@ def _slug(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9=.-]+", "_", text)
 
 
-def _sweep_section(sweep, policies, by, sample, metrics, figures, first) -> list[str]:
+def _sweep_section(sweep, policies, by, sample, metrics, figures, first) -> list[Block]:
     from ctgym import plots
 
     rs, ss = sweep["r"], sweep["s"]
@@ -230,13 +287,12 @@ def _sweep_section(sweep, policies, by, sample, metrics, figures, first) -> list
             grid[(r, s)] = first[(p, sample)][0]["trajectory"]
     name = "sweep.png"
     plots.sweep_figure(grid, rs, ss, figures / name, title=f"{sample}: inverse-power sampler, rows r (deg), columns s")
-    lines = [
-        f"## Hyperparameter sweep on {sample}",
-        "",
-        "| r (deg) | s | " + " | ".join(metrics) + " |",
-        "|---|---" + "|---" * len(metrics) + "|",
-    ]
+    rows = []
     for p, (r, s) in zip(policies, [(r, s) for r in rs for s in ss], strict=True):
         recs = by.get((p, sample), [])
-        lines.append(f"| {r:g} | {s:g} | " + " | ".join(_cell(_values(recs, m), len(recs)) for m in metrics) + " |")
-    return [*lines, "", f"![sweep](figures/{name})"]
+        rows.append((f"{r:g}", f"{s:g}", *(_cell(_values(recs, m), len(recs)) for m in metrics)))
+    return [
+        Heading(f"Hyperparameter sweep on {sample}"),
+        Table(("r (deg)", "s", *metrics), tuple(rows)),
+        Figure("sweep", f"figures/{name}"),
+    ]

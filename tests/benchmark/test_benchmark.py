@@ -1,11 +1,13 @@
-"""``ctgym benchmark`` end to end on ``tiny``: CSV and report parsed back, resume, equal budgets,
-bad names, and the Ray executor against the local one."""
+"""``ctgym benchmark`` end to end on ``tiny``: CSV and report parsed back (Markdown and HTML),
+resume, equal budgets, bad names, and the Ray executor against the local one."""
 
 from __future__ import annotations
 
 import csv
 import json
 import os
+import shutil
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -16,6 +18,7 @@ from ctgym.benchmark import ray_available
 from ctgym.benchmark.core import expand_samples
 from ctgym.benchmark.store import TIMING_COLUMNS
 from ctgym.cli import main
+from ctgym.document import to_markdown
 from ctgym.samples import SPLITS, get_sample, sample_names
 
 ARGS = ["--config", "tiny", "--policies", "inverse-power,random", "--samples", "paper-1", "--seeds", "1"]
@@ -55,7 +58,7 @@ def local_run(tmp_path_factory):
     return out
 
 
-def test_benchmark_writes_csv_report_and_figures(local_run):
+def test_benchmark_writes_csv_report_and_figures(local_run, html_matches_markdown):
     rows = _rows(local_run / "results.csv")
     assert [(r["policy"], r["sample"], r["seed"]) for r in rows] == [
         ("inverse-power", "paper-1", "0"),
@@ -79,7 +82,33 @@ def test_benchmark_writes_csv_report_and_figures(local_run):
     for path in local_run.rglob("*.json"):
         _strict(path.read_text())
     assert {p.name for p in (local_run / "figures").iterdir()} == {"trajectories_paper-1.png", "profiles_paper-1.png"}
+    page = html_matches_markdown(local_run / "report.md", local_run / "report.html")
+    assert [alt for alt, _ in page.images] == ["trajectories on paper-1", "slices and line profiles on paper-1"]
+    assert len(page.tables) == 2  # the episodes and paper-1's
     assert not [p for p in local_run.rglob(".*")]  # no temporary left
+
+
+_BROWSERS = ("chromium", "chromium-browser", "google-chrome")
+
+
+def test_report_html_renders_in_headless_chromium(local_run, tmp_path):
+    """The first screen of report.html in headless Chromium: a 1280 x 900 picture that is not
+    blank. With CTGYM_DOCS_SCREENSHOT=1 it is kept as docs/images/report.png."""
+    browser = next((shutil.which(b) for b in _BROWSERS if shutil.which(b)), None)
+    if browser is None:
+        pytest.skip(f"no headless Chromium on PATH (looked for {', '.join(_BROWSERS)})")
+    shot = tmp_path / "report.png"
+    argv = [browser, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars", "--window-size=1280,900"]
+    argv += [f"--screenshot={shot}", (local_run / "report.html").as_uri()]
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=180, check=False)
+    assert proc.returncode == 0 and shot.is_file(), proc.stderr[-2000:]
+    from matplotlib.image import imread
+
+    picture = imread(shot)
+    assert picture.shape[:2] == (900, 1280)
+    assert picture[..., :3].std() > 0.05  # text and tables, not an empty page
+    if os.environ.get("CTGYM_DOCS_SCREENSHOT") == "1":
+        shutil.copy(shot, Path(__file__).resolve().parents[2] / "docs" / "images" / "report.png")
 
 
 def test_resume_skips_finished_episodes(local_run, counted, capsys):
@@ -248,7 +277,7 @@ def test_samples_table_pairs_each_sample_against_the_sampler():
         ("random", "a"): [rec(1.1, 1.0)],
         ("random", "b"): [rec(1.6, 3.0), rec(2.0, 3.0)],  # mean 1.8: -10 %
     }
-    lines = _samples_table(["inverse-power", "random"], by, ["a", "b"], ["rmse"])
+    lines = to_markdown(_samples_table(["inverse-power", "random"], by, ["a", "b"], ["rmse"])).splitlines()
     rows = {line.split(" | ")[0]: line for line in lines if line.startswith("| ")}
     # sampler: 1.5 over the samples; random: 1.45; paired ratios +10 % and -10 %: mean 0, and a
     # 95 % half width of t(0.975, 1) * sd / sqrt(2) = 12.706 * 0.1414 / 1.414 = 127.1 %
@@ -277,7 +306,7 @@ def test_samples_table_pairs_against_the_sampler_wherever_it_is_listed(policies)
     by = {(sampler, "a"): [rec(1.0)], (sampler, "b"): [rec(2.0)]}
     by.update({(others[0], "a"): [rec(1.2)], (others[0], "b"): [rec(2.4)]})  # +20 % on both
     by.update({(others[1], "a"): [rec(0.9)], (others[1], "b"): [rec(1.8)]})  # -10 % on both
-    lines = _samples_table(policies, by, ["a", "b"], ["rmse"])
+    lines = to_markdown(_samples_table(policies, by, ["a", "b"], ["rmse"])).splitlines()
     assert f"against `{sampler}`" in lines[0]
     (row,) = [line for line in lines if line.startswith("| rmse |")]
     cells = dict(zip(policies, row.strip("| ").split(" | ")[1:], strict=True))
@@ -286,9 +315,10 @@ def test_samples_table_pairs_against_the_sampler_wherever_it_is_listed(policies)
     assert cells[others[1]].endswith("(-10.0 % [-10.0, -10.0])")
 
 
-def test_max_absorption_benchmarks_against_the_sampler_listed_last(tmp_path):
+def test_max_absorption_benchmarks_against_the_sampler_listed_last(tmp_path, html_matches_markdown):
     """The inverted sampler runs through the benchmark on a sample set, its rows record the
-    class that played, and the report pairs every policy against the sampler listed last."""
+    class that played, and the report pairs every policy against the sampler listed last, in
+    its table and in the figure of the paired changes."""
     out = tmp_path / "worst"
     args = ["benchmark", "--config", "tiny", "--policies", "random,max-absorption,inverse-power", "--seeds", "1"]
     args += ["--samples", "random:test:0-1", "--budget", "11", "--workers", "1", "--quiet", "--out", str(out)]
@@ -305,6 +335,9 @@ def test_max_absorption_benchmarks_against_the_sampler_listed_last(tmp_path):
     (row,) = [line for line in section.splitlines() if line.startswith("| rmse |")]
     random_cell, worst_cell, sampler_cell = row.strip("| ").split(" | ")[1:]
     assert "%" in random_cell and "%" in worst_cell and "%" not in sampler_cell
+    assert "![changes against inverse-power, paired by sample](figures/paired_changes.png)" in section
+    page = html_matches_markdown(out / "report.md", out / "report.html")
+    assert "changes against inverse-power, paired by sample" in [alt for alt, _ in page.images]
 
 
 def test_tasks_that_differ_after_a_dot_keep_their_own_files(tmp_path):
