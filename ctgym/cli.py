@@ -67,7 +67,7 @@ def _cmd_reachability(args: argparse.Namespace) -> int:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from ctgym.run import run_episode
+    from ctgym.run import figure_text, run_episode
 
     report = run_episode(
         config=args.config,
@@ -78,15 +78,18 @@ def _cmd_run(args: argparse.Namespace) -> int:
         force=args.force,
         budget=args.budget,
         progress=not args.quiet,
+        render=args.render,
     )
     totals = report["totals"]
     print(
         f"acquired {totals['acquired']} images ({totals['attempted']} poses attempted) in "
         f"{totals['measurement_time_s'] / 60:.1f} min of measurement time; "
-        f"quality_ref {_figure(report['quality']['quality_ref'])} (against the ideal-data reference), "
-        f"RMSE {_figure(report['quality']['rmse'])} 1/mm, "
-        f"streak {_figure(report['quality']['streak'])} 1/mm (absorbers excluded) -> {args.out}"
+        f"quality_ref {figure_text(report['quality']['quality_ref'])} (against the ideal-data reference), "
+        f"RMSE {figure_text(report['quality']['rmse'])} 1/mm, "
+        f"streak {figure_text(report['quality']['streak'])} 1/mm (absorbers excluded) -> {args.out}"
     )
+    if report.get("render", {}).get("why"):
+        print(f"note: episode.png has no arm panel: {report['render']['why']}")
     if totals["segmented_voxels"] == 0:
         print(
             "note: the segmentation of the loop reconstruction stayed empty (no voxel above its threshold), so "
@@ -94,11 +97,6 @@ def _cmd_run(args: argparse.Namespace) -> int:
             "voxel (recon.extent_mm / recon.loop_shape) are not segmented"
         )
     return 0
-
-
-def _figure(value) -> str:
-    """A quality figure for the console: 4 significant digits, or n/a where it is missing."""
-    return "n/a" if value is None else f"{value:.4g}"
 
 
 def _names(text: str) -> list[str]:
@@ -140,7 +138,8 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     )
     print(
         f"{summary['episodes']} episodes ({summary['ran']} run, {summary['skipped']} already finished) "
-        f"in {summary['wall_s']:.0f} s -> {Path(args.out) / 'results.csv'}, {Path(args.out) / 'report.md'}"
+        f"in {summary['wall_s']:.0f} s -> {Path(args.out) / 'results.csv'}, {Path(args.out) / 'report.md'}, "
+        f"{Path(args.out) / 'report.html'}"
     )
     return 0
 
@@ -173,11 +172,24 @@ def _cmd_dataset_build(args: argparse.Namespace) -> int:
     return 0
 
 
+def _version() -> str:
+    """The installed distribution's version, else (run from a checkout) ``ctgym.__version__``."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("ctgym")
+    except PackageNotFoundError:
+        import ctgym
+
+        return ctgym.__version__
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="ctgym",
         description="Robotic X-ray CT pose selection: simulate acquisitions, run policies, benchmark.",
     )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     p = sub.add_parser("samples", help="list the built-in samples (or materials)")
@@ -200,6 +212,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--force", action="store_true", help="overwrite an existing output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--render",
+        action="store_true",
+        help="also save episode.png: score map, final reconstruction and the arm (the arm needs MUJOCO_GL=egl "
+        "or osmesa)",
+    )
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("benchmark", help="compare policies over samples and seeds on equal terms")

@@ -15,6 +15,8 @@ and an existing ``out_dir`` is replaced only with ``force`` and only if it is a 
 | ``geometry.npy`` | ASTRA ``cone_vec`` rows ``(V, 12)`` of the acquired views (calibrated, mm, sample frame) |
 | ``joints.csv`` | the joint configuration of every acquired pose, for replay on a real arm |
 | ``scores.fits`` | the dense score map (healpy; ``UNSEEN`` where no score is known) |
+| ``episode.md``, ``episode.html`` | the report's tables (totals, quality, poses) and figures; the HTML one self-contained file, its figures embedded |
+| ``episode.png`` | with ``render``: the score map with the acquired poses, the YZ slice of the final reconstruction and the arm at its final configuration, rendered once at the end (where MuJoCo has OpenGL, ``MUJOCO_GL=egl`` or ``osmesa``; otherwise the panel is left out, and the figure and ``report.json``'s ``render`` say why) |
 """
 
 from __future__ import annotations
@@ -32,10 +34,11 @@ from pathlib import Path
 import healpy as hp
 import numpy as np
 
-from ctgym.errors import ConfigError
+from ctgym.document import Block, Figure, Heading, Paragraph, Table, to_html, to_markdown
+from ctgym.errors import ConfigError, RobotError
 from ctgym.sphere import Outcome
 
-__all__ = ["run_episode"]
+__all__ = ["figure_text", "run_episode"]
 
 
 def _progress_bar(enabled: bool, total: int):
@@ -56,8 +59,10 @@ def run_episode(
     force: bool = False,
     budget: int | None = None,
     progress: bool = True,
+    render: bool = False,
 ) -> dict:
-    """Run one episode through the environment with a baseline policy; write its outputs.
+    """Run one episode through the environment with a baseline policy; write its outputs
+    (``render``: ``episode.png`` too).
 
     Returns the report written to ``report.json``.
     """
@@ -90,10 +95,23 @@ def run_episode(
 
     volume, quality = session.evaluate_final(with_ssim=True)
     report = _report(session, cfg, played, seed, quality, loop_s, time.perf_counter() - t0)
+    arm_view = None
+    if render:
+        arm_view, why = _arm_view(session)
+        report["render"] = {"arm_panel": arm_view is not None, "why": why}
 
     with _sigterm_as_exit():
-        _write_outputs(out_dir, force, session, report, volume, played["name"])
+        _write_outputs(out_dir, force, session, report, volume, played["name"], arm_view)
     return report
+
+
+def _arm_view(session) -> tuple[np.ndarray | None, str | None]:
+    """``(image (h, w, 3) uint8, None)`` of the arm at its final configuration, or ``(None,
+    why)`` where MuJoCo cannot render (no OpenGL backend)."""
+    try:
+        return session.robot.render(session.q, width=480, height=360), None
+    except RobotError as exc:
+        return None, str(exc)
 
 
 def check_out_dir(out_dir, force: bool) -> Path:
@@ -150,9 +168,10 @@ def _sigterm_as_exit():
         signal.signal(signal.SIGTERM, previous)
 
 
-def _write_outputs(out_dir: Path, force: bool, session, report: dict, volume, policy_name: str) -> None:
-    """Write every output into a hidden sibling folder, then rename it to ``out_dir``."""
-    from ctgym.plots import slices_figure, trajectory_figure
+def _write_outputs(out_dir: Path, force: bool, session, report: dict, volume, policy_name: str, arm_view) -> None:
+    """Write every output into a hidden sibling folder, then rename it to ``out_dir``
+    (``episode.png`` where ``report`` has a ``render`` entry, with ``arm_view`` if rendered)."""
+    from ctgym.plots import episode_figure, slices_figure, trajectory_figure
 
     check_out_dir(out_dir, force)  # again: the episode took a while
     out_dir.parent.mkdir(parents=True, exist_ok=True)  # mkdir applies the umask
@@ -175,6 +194,13 @@ def _write_outputs(out_dir: Path, force: bool, session, report: dict, volume, po
         slices_figure(
             volume, tmp / "slices.png", title=f"{session.sample.name}, {policy_name}, {session.n_acquired} images"
         )
+        if "render" in report:
+            why = report["render"]["why"]
+            episode_figure(session, volume, tmp / "episode.png", arm_view, note=f"arm not shown: {why}" if why else "")
+        blocks = _episode_blocks(report)
+        (tmp / "episode.md").write_text(to_markdown(blocks))
+        title = f"ctgym run: {report['sample']}, {report['policy']['name']}"
+        (tmp / "episode.html").write_text(to_html(blocks, tmp, title=title))
         if out_dir.exists():
             old = out_dir.with_name(f".{out_dir.name}.old.{secrets.token_hex(4)}")
             out_dir.rename(old)
@@ -229,6 +255,77 @@ def _report(session, cfg, policy: dict, seed: int, quality: dict, loop_s: float,
         "quality": quality,
         "poses": poses,
     }
+
+
+def figure_text(value) -> str:
+    """A quality figure as text: 4 significant digits, or n/a where it is missing."""
+    return "n/a" if value is None else f"{value:.4g}"
+
+
+def _episode_blocks(report: dict) -> list[Block]:
+    """The episode's report (what ``report.json`` holds) as document blocks: its totals, quality
+    and poses as tables, its figures (``episode.png`` where it was rendered)."""
+    totals, quality, policy = report["totals"], report["quality"], report["policy"]
+    params = ", ".join(f"{k}={v}" for k, v in policy["params"].items())
+    outcomes = totals["outcomes"]
+    blocks: list[Block] = [
+        Heading(f"ctgym run: {report['sample']}, `{policy['name']}`", 1),
+        Paragraph(
+            f"Config `{report['config']}`, sample {report['sample']}, policy `{policy['name']}` "
+            f"(`{policy['class']}`{', ' + params if params else ''}), seed {report['seed']}."
+        ),
+        Heading("Figures"),
+    ]
+    if "render" in report:
+        blocks.append(Figure("the episode: score map, final reconstruction, arm", "episode.png"))
+        if report["render"]["why"]:
+            blocks.append(Paragraph(f"The arm is not shown: {report['render']['why']}"))
+    blocks += [
+        Figure("Mollweide map of the dense sphere coloured by score, acquired poses marked", "trajectory.png"),
+        Figure("three orthogonal slices of the final reconstruction", "slices.png"),
+        Heading("Totals"),
+        Table(
+            ("quantity", "value"),
+            (
+                ("poses attempted", str(totals["attempted"])),
+                ("images acquired", str(totals["acquired"])),
+                *((f"outcome: {name}", str(n)) for name, n in outcomes.items() if name != "acquired"),
+                ("measurement time, min", figure_text(totals["measurement_time_s"] / 60)),
+                ("move time, s", figure_text(totals["move_time_s"])),
+                ("wall time, s", figure_text(totals["wall_time_s"])),
+                ("loop wall time, s", figure_text(totals["loop_wall_time_s"])),
+                ("segmented voxels (last loop segmentation)", str(totals["segmented_voxels"])),
+            ),
+        ),
+        Heading("Quality of the final reconstruction"),
+        Table(
+            ("figure", "value"),
+            tuple(
+                (
+                    name,
+                    figure_text(value) if value is not None else f"n/a: {quality['missing'].get(name, 'not computed')}",
+                )
+                for name, value in quality.items()
+                if name != "missing"
+            ),
+        ),
+    ]
+    rows = tuple(
+        (
+            str(i),
+            p["phase"],
+            str(p["pixel"]),
+            p["outcome"],
+            figure_text(p["roll_deg"]),
+            figure_text(p["score"]),
+            figure_text(p["move_s"]),
+            figure_text(p["exposure_s"]),
+            figure_text(p["reprojection_px"]),
+        )
+        for i, p in enumerate(report["poses"])
+    )
+    header = ("#", "phase", "pixel", "outcome", "roll, deg", "score", "move, s", "exposure, s", "reprojection, px")
+    return [*blocks, Heading("Poses"), Table(header, rows)]
 
 
 def _write_joints(session, path: Path) -> None:

@@ -1,6 +1,9 @@
-"""The ctgym command: help, samples, errors as one line with exit code 2, and ``run``."""
+"""The ctgym command: help, version, samples, errors as one line with exit code 2, and ``run``."""
 
 import json
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -20,6 +23,26 @@ def test_help_lists_subcommands(capsys):
     out = capsys.readouterr().out
     for cmd in ("samples", "run", "reachability"):
         assert cmd in out
+
+
+def test_version_prints_the_package_version(capsys, monkeypatch):
+    import importlib.metadata
+
+    import ctgym
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    assert capsys.readouterr().out.strip() == f"ctgym {importlib.metadata.version('ctgym')}"
+    assert importlib.metadata.version("ctgym") == ctgym.__version__  # pyproject.toml and the package agree
+
+    def not_installed(name):
+        raise importlib.metadata.PackageNotFoundError(name)
+
+    monkeypatch.setattr(importlib.metadata, "version", not_installed)  # run from a checkout
+    with pytest.raises(SystemExit):
+        main(["--version"])
+    assert capsys.readouterr().out.strip() == f"ctgym {ctgym.__version__}"
 
 
 def test_samples_and_materials(capsys):
@@ -57,7 +80,7 @@ def test_bad_sample_and_policy_are_one_line_exit_2(tmp_path, capsys):
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
 
-def test_run_writes_every_output_and_refuses_to_overwrite(tmp_path, capsys):
+def test_run_writes_every_output_and_refuses_to_overwrite(tmp_path, capsys, monkeypatch, html_matches_markdown):
     out = tmp_path / "ep"
     assert main(["run", "--config", "tiny", "--sample", "paper-1", "--out", str(out), "--seed", "3", "--quiet"]) == 0
     names = {p.name for p in out.iterdir()}
@@ -69,7 +92,15 @@ def test_run_writes_every_output_and_refuses_to_overwrite(tmp_path, capsys):
         "geometry.npy",
         "joints.csv",
         "scores.fits",
+        "episode.md",
+        "episode.html",
     } <= names
+    assert "episode.png" not in names and "render" not in json.loads((out / "report.json").read_text())
+    page = html_matches_markdown(out / "episode.md", out / "episode.html")
+    assert [alt for alt, _ in page.images] == [
+        "Mollweide map of the dense sphere coloured by score, acquired poses marked",
+        "three orthogonal slices of the final reconstruction",
+    ]
     report = json.loads((out / "report.json").read_text(), parse_constant=_no_constant)  # strict JSON
     n = report["totals"]["acquired"]
     assert n == np.load(out / "geometry.npy").shape[0] and np.load(out / "geometry.npy").shape[1] == 12
@@ -86,10 +117,51 @@ def test_run_writes_every_output_and_refuses_to_overwrite(tmp_path, capsys):
     assert hp.read_map(str(out / "scores.fits")).size == 48
     assert main(["run", "--config", "tiny", "--out", str(out), "--quiet"]) == 2
     assert "--force" in capsys.readouterr().err
-    assert main(["run", "--config", "tiny", "--out", str(out), "--seed", "3", "--quiet", "--force"]) == 0
+    # again with --render, where MuJoCo cannot render (as without MUJOCO_GL=egl or osmesa)
+    from ctgym.errors import RobotError
+    from ctgym.robot import RobotCell
+
+    why = "no OpenGL backend: set MUJOCO_GL=egl or osmesa; rendering is optional (test)"
+
+    def no_gl(self, *args, **kwargs):
+        raise RobotError(why)
+
+    monkeypatch.setattr(RobotCell, "render", no_gl)
+    argv = ["run", "--config", "tiny", "--out", str(out), "--seed", "3", "--quiet", "--force", "--render"]
+    assert main(argv) == 0
     again = json.loads((out / "report.json").read_text())
     assert [p["pixel"] for p in again["poses"]] == [p["pixel"] for p in report["poses"]]
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary left behind
+    assert again["render"] == {"arm_panel": False, "why": why}
+    assert "note: episode.png has no arm panel: no OpenGL backend: set MUJOCO_GL=egl" in capsys.readouterr().out
+    page = html_matches_markdown(out / "episode.md", out / "episode.html")
+    assert page.images[0][0] == "the episode: score map, final reconstruction, arm"
+    assert "The arm is not shown: no OpenGL backend" in (out / "episode.md").read_text()
+
+
+def test_render_draws_the_arm_where_egl_works(tmp_path):
+    """``--render`` with MuJoCo on EGL: episode.png holds the arm, and nothing says it is missing."""
+    out = tmp_path / "ep"
+    args = ["run", "--config", "tiny", "--sample", "paper-1", "--budget", "4", "--quiet", "--render"]
+    env = dict(os.environ, MUJOCO_GL="egl")  # MuJoCo picks its GL backend at import: a fresh process
+    proc = subprocess.run(
+        [sys.executable, "-m", "ctgym.cli", *args, "--out", str(out)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    render = json.loads((out / "report.json").read_text())["render"]
+    if not render["arm_panel"]:
+        assert f"note: episode.png has no arm panel: {render['why']}" in proc.stdout
+        pytest.skip(f"MuJoCo cannot render the arm here: {render['why']}")
+    assert render == {"arm_panel": True, "why": None} and "no arm panel" not in proc.stdout
+    from matplotlib.image import imread
+
+    picture = imread(out / "episode.png")
+    assert picture.ndim == 3 and picture.shape[1] > 2.9 * picture.shape[0]  # three panels: about 3.1, two: 2.4
 
 
 def test_reachability_writes_fits_and_png(tmp_path, monkeypatch, capsys):
