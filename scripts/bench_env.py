@@ -117,11 +117,16 @@ def _vectorised(config: str, sample: str, steps: int, n_envs: int) -> dict:
     return {"steps_per_s_vec": n / steps_s, "reset_s_vec": reset_s, "episode_steps_per_s_vec": n / (reset_s + steps_s)}
 
 
-def _pool_rate(config: str, samples: str, steps: int, n_envs: int, seed: int, store: str | None = None) -> float:
+def _pool_rate(
+    config: str, samples: str, steps: int, n_envs: int, seed: int, store: str | None = None, update_every: int = 1
+) -> float:
     """Env steps per second of ``n_envs`` workers over whole episodes on ``samples``, resets included."""
     from ctgym.agents.train import make_vec_env
 
-    vec = make_vec_env(n_envs, subprocess=True, config=config, sample=samples, seed=seed, measurement_store=store)
+    kwargs = {"update_every": update_every} if update_every != 1 else {}  # the code before the key ran K = 1
+    vec = make_vec_env(
+        n_envs, subprocess=True, config=config, sample=samples, seed=seed, measurement_store=store, **kwargs
+    )
     rng = np.random.default_rng(seed)
     t0 = time.perf_counter()
     vec.reset()
@@ -135,7 +140,7 @@ def _pool_rate(config: str, samples: str, steps: int, n_envs: int, seed: int, st
     return rate
 
 
-def _breakdown(config: str, samples: str, steps: int, store: str | None) -> dict:
+def _breakdown(config: str, samples: str, steps: int, store: str | None, update_every: int = 1) -> dict:
     """Where a training step's time goes: one env, one torch thread, whole episodes on
     ``samples`` (random valid actions, resets included), ``AcquisitionSession.timings`` summed
     over the episodes. Returns ms per env step of each phase, split into the part spent in
@@ -150,7 +155,8 @@ def _breakdown(config: str, samples: str, steps: int, store: str | None) -> dict
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
-    env = gym.make("ctgym/RoboticCT-v0", config=config, sample=samples, measurement_store=store)
+    kwargs = {"update_every": update_every} if update_every != 1 else {}
+    env = gym.make("ctgym/RoboticCT-v0", config=config, sample=samples, measurement_store=store, **kwargs)
     rng = np.random.default_rng(0)
     wall = {"reset": 0.0, "step": 0.0}
     spent = {"reset": Counter(), "step": Counter()}
@@ -190,6 +196,7 @@ def _breakdown(config: str, samples: str, steps: int, store: str | None) -> dict
     return {
         "samples": samples,
         "store": store,
+        "update_every": update_every,
         "steps": n,
         "episodes": episodes,
         "ms_per_step": total_ms,
@@ -290,6 +297,8 @@ def main() -> None:
     )
     parser.add_argument("--soak", type=int, default=0, metavar="STEPS", help="memory soak of STEPS steps instead")
     parser.add_argument("--soak-every", type=int, default=500, help="soak: a table row every this many steps")
+    parser.add_argument("--update-every", type=int, default=1, help="env.update_every of the pool figures")
+    parser.add_argument("--pool-only", action="store_true", help="only the pool figures (train and fresh)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
@@ -304,7 +313,7 @@ def main() -> None:
         print(f"RSS growth from step 100 to step {soak['steps']}: {soak['rss_growth_pct']:+.1f} %")
         return
     if args.breakdown:
-        b = _breakdown(args.config, args.pool, args.breakdown, args.store)
+        b = _breakdown(args.config, args.pool, args.breakdown, args.store, args.update_every)
         b.update(config=args.config, n_envs=args.n_envs)
         b["steps_per_s_n_envs"] = args.n_envs * 1e3 / b["ms_per_step"]
         b["robot_only_steps_per_s_n_envs"] = args.n_envs * 1e3 / b["robot_ms_per_step"]
@@ -314,11 +323,27 @@ def main() -> None:
             _print_breakdown(b, args.n_envs)
         return
     result = {"config": args.config, "cores": cores, "n_envs": args.n_envs}
-    result.update(_single(args.config, args.sample, args.steps))
-    result.update(_vectorised(args.config, args.sample, args.steps, args.n_envs))
+    if not args.pool_only:
+        result.update(_single(args.config, args.sample, args.steps))
+        result.update(_vectorised(args.config, args.sample, args.steps, args.n_envs))
     if args.pool_steps > 0:
-        result["train_steps_per_s"] = _pool_rate(args.config, args.pool, args.pool_steps, args.n_envs, 0, args.store)
-        result["fresh_steps_per_s"] = _pool_rate(args.config, args.fresh, args.pool_steps, args.n_envs, seed=1)
+        from ctgym.samples import sample_names
+
+        result.update(
+            train_pool=args.pool,
+            train_pool_samples=len(sample_names(args.pool)),
+            train_store=args.store,  # the data set read (None: every image simulated as it comes)
+            update_every=args.update_every,
+            pool_steps=args.pool_steps,
+        )
+        k = args.update_every
+        result["train_steps_per_s"] = _pool_rate(
+            args.config, args.pool, args.pool_steps, args.n_envs, 0, args.store, update_every=k
+        )
+        result["fresh_pool"] = args.fresh
+        result["fresh_steps_per_s"] = _pool_rate(
+            args.config, args.fresh, args.pool_steps, args.n_envs, seed=1, update_every=k
+        )
     if args.json:
         print(json.dumps(result, allow_nan=False))
         return
