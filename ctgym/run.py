@@ -33,6 +33,7 @@ import healpy as hp
 import numpy as np
 
 from ctgym.errors import ConfigError
+from ctgym.outdir import check_out_dir
 from ctgym.sphere import Outcome
 
 __all__ = ["run_episode"]
@@ -64,7 +65,7 @@ def run_episode(
     from ctgym.envs.robotic_ct_v0 import RoboticCTEnv
     from ctgym.policies import build_policy, describe_policy, parse_policy
 
-    out_dir = check_out_dir(out_dir, force)
+    out_dir = _check_run_out(out_dir, force)
     spec = parse_policy(policy)
     overrides = {**spec.overrides(), **({"acquisition.budget": budget} if budget is not None else {})}
     t0 = time.perf_counter()
@@ -96,19 +97,16 @@ def run_episode(
     return report
 
 
-def check_out_dir(out_dir, force: bool) -> Path:
-    """``out_dir`` as a ``Path`` once it is known the outputs can be written there.
+def _check_run_out(out_dir, force: bool) -> Path:
+    """``out_dir`` as a ``Path`` once it is known the outputs can be written there
+    (``ctgym.outdir.check_out_dir``, the outputs written beside it and renamed).
 
     Raises:
-        ConfigError: an empty path; an existing ``out_dir`` without ``force``, or one that is not a
-            folder ``ctgym run`` wrote; a parent that is not a folder or cannot be written.
+        ConfigError: as ``check_out_dir``; an existing ``out_dir`` without ``force``, or one that
+            is not a folder ``ctgym run`` wrote.
     """
-    if not str(out_dir).strip():
-        raise ConfigError("--out is empty; name the output folder, e.g. --out runs/episode")
-    out_dir = Path(out_dir)
-    if out_dir.exists() or out_dir.is_symlink():
-        if not out_dir.is_dir():
-            raise ConfigError(f"--out {str(out_dir)!r} exists and is not a folder; --force replaces only a folder")
+    out_dir = check_out_dir(out_dir, beside=True)
+    if out_dir.exists():
         if not force:
             raise ConfigError(f"output folder {str(out_dir)!r} exists; pass --force to replace it")
         if not (out_dir / "report.json").is_file():
@@ -116,20 +114,6 @@ def check_out_dir(out_dir, force: bool) -> Path:
                 f"output folder {str(out_dir)!r} was not written by ctgym run (no report.json in it); --force "
                 "replaces only such a folder"
             )
-    parent = out_dir.absolute().parent
-    existing = parent
-    while not existing.exists():
-        existing = existing.parent
-    if not existing.is_dir():
-        raise ConfigError(f"--out {str(out_dir)!r} lies under {str(existing)!r}, which is a file, not a folder")
-    try:  # a real probe: permissions, read-only mounts and pseudo-filesystems (/proc) alike
-        probe = existing / f".ctgym-probe.{secrets.token_hex(4)}"
-        probe.mkdir()
-        probe.rmdir()
-    except OSError as exc:
-        raise ConfigError(
-            f"--out {str(out_dir)!r}: cannot create folders in {str(existing)!r} ({exc.strerror or exc})"
-        ) from None
     return out_dir
 
 
@@ -154,7 +138,7 @@ def _write_outputs(out_dir: Path, force: bool, session, report: dict, volume, po
     """Write every output into a hidden sibling folder, then rename it to ``out_dir``."""
     from ctgym.plots import slices_figure, trajectory_figure
 
-    check_out_dir(out_dir, force)  # again: the episode took a while
+    _check_run_out(out_dir, force)  # again: the episode took a while
     out_dir.parent.mkdir(parents=True, exist_ok=True)  # mkdir applies the umask
     tmp = out_dir.parent / f".{out_dir.name}.run.{secrets.token_hex(4)}"
     tmp.mkdir()
