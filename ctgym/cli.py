@@ -148,8 +148,8 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
 def _cmd_train(args: argparse.Namespace) -> int:
     from ctgym.agents.train import train
 
+    model = train(args.config, args.out, resume=args.resume, force=args.force, progress=not args.quiet)
     out = Path(args.out)
-    model = train(args.config, out, resume=args.resume, force=args.force, progress=not args.quiet)
     summary = json.loads((out / "summary.json").read_text())
     best = summary["best_val_mean_reward"]
     print(
@@ -161,10 +161,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_dataset_build(args: argparse.Namespace) -> int:
-    from ctgym.dataset import build_dataset
+    from ctgym.dataset_build import build_dataset
 
     summary = build_dataset(
-        args.config, args.samples, Path(args.out), episodes=args.episodes, seed=args.seed, progress=not args.quiet
+        args.config, args.samples, args.out, episodes=args.episodes, seed=args.seed, progress=not args.quiet
     )
     print(
         f"{summary['built']} samples built, {summary['skipped']} already built; "
@@ -252,7 +252,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train", help="train an SB3 agent (MaskablePPO, PPO or DQN) from a training YAML")
     p.add_argument("--config", required=True, help="training YAML path or built-in name (configs/train/*.yaml)")
     p.add_argument("--out", required=True, help="output folder, e.g. runs/train/NAME")
-    p.add_argument("--resume", default=None, help="checkpoint .zip to continue from (keeps the step count)")
+    p.add_argument(
+        "--resume",
+        default=None,
+        help="checkpoint .zip of a run to continue (keeps the step count; what may change: docs/configs.md)",
+    )
     p.add_argument("--force", action="store_true", help="replace an existing output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_train)
@@ -263,8 +267,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--config", default="fast", help="env config name or YAML path (default: fast)")
     b.add_argument("--samples", default="random:train:0-63", help="sample set or name (default: random:train:0-63)")
     b.add_argument("--out", required=True, help="data set folder (shared by configs; built samples are skipped)")
-    b.add_argument("--episodes", type=int, default=1, help="random-pose episodes per sample (default: 1)")
-    b.add_argument("--seed", type=int, default=0, help="seed of the first episode (default: 0)")
+    b.add_argument(
+        "--episodes", type=_int_at_least(1), default=1, help="random-pose episodes per sample, >= 1 (default: 1)"
+    )
+    b.add_argument("--seed", type=_int_at_least(0), default=0, help="seed of the first episode, >= 0 (default: 0)")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
     b.set_defaults(func=_cmd_dataset_build)
     return parser

@@ -18,8 +18,9 @@ code would simulate, so serving them would silently change episodes.
 The env reads it with ``measurement_store=DIR``: a stored pose is served, any other is simulated
 and written through, so episodes are the same with or without the store. Files are written to a
 temporary name and renamed, so workers can share one store and an interrupted build leaves no
-half-written entry. ``build_dataset`` plays episodes on each sample of a set (the scout scan
-always, then random valid poses) and is resumable: a sample with ``built.json`` is skipped.
+half-written entry. ``ctgym.dataset_build.build_dataset`` plays episodes on each sample of a set
+(the scout scan always, then random valid poses) and is resumable: a sample with ``built.json``
+is skipped. This module never imports the environment: the environment reads the data set.
 """
 
 from __future__ import annotations
@@ -31,14 +32,14 @@ import pickle
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from ctgym.acquisition import SampleReference, ScoutState
-from ctgym.config import Config, config_hash, load_config
-from ctgym.errors import ConfigError
+from ctgym.config import Config, config_hash
+from ctgym.errors import ConfigError, CtGymError
+from ctgym.outdir import check_out_dir
 
-__all__ = ["FORMAT_FILE", "FORMAT_VERSION", "MeasurementStore", "SampleMeasurements", "build_dataset", "check_format"]
+__all__ = ["FORMAT_FILE", "FORMAT_VERSION", "MeasurementStore", "SampleMeasurements", "check_format", "check_store"]
 
 FORMAT_VERSION = 2
 """The data-set format: bumped whenever stored images or references change (2: scatter, metals
@@ -115,10 +116,9 @@ class MeasurementStore:
     """A measurement data set under ``root`` for one config (see the module docstring)."""
 
     def __init__(self, root: str | Path, config: Config):
-        self.root = Path(root)
+        self.root = check_format(root)
         self.config = config
         self.folder = self.root / _image_hash(config)
-        check_format(self.root)
 
     def for_sample(self, sample_key: str) -> SampleMeasurements:
         return SampleMeasurements(self.folder / sample_key, self.config.device)
@@ -127,7 +127,14 @@ class MeasurementStore:
         return (self.folder / sample_key / "built.json").is_file()
 
     def mark_built(self, sample_key: str, info: dict[str, Any]) -> None:
+        """Record that the sample's build finished (a later build skips it).
+
+        Raises:
+            CtGymError: the sample has no measurement stored: an empty sample is never marked built.
+        """
         folder = self.folder / sample_key
+        if len(self.for_sample(sample_key)) == 0:
+            raise CtGymError(f"sample {sample_key!r} has no measurement in {str(folder)!r}; not marking it built")
         folder.mkdir(parents=True, exist_ok=True)
         tmp = folder / "built.json.tmp"
         tmp.write_text(json.dumps(info, indent=2, allow_nan=False))
@@ -138,16 +145,9 @@ def _holds_entries(root: Path) -> bool:
     return any(next(root.glob(pattern), None) is not None for pattern in ("*/*/*.pt", "*/*/built.json"))
 
 
-def check_format(root: Path) -> None:
-    """Make ``root`` a data set of this format: refuse one of another, mark a new or empty one.
-
-    Raises:
-        ConfigError: ``root`` holds entries of another format version, or of none.
-    """
-    from ctgym import __version__
-
-    if root.exists() and not root.is_dir():
-        raise ConfigError(f"measurement data set {str(root)!r} is not a folder; give a data set folder or a new path")
+def _foreign_format(root: Path) -> str | None:
+    """The format version ``root``'s entries were written by, where it is not this one; None for a
+    data set of this format or a new or empty folder."""
     path = root / FORMAT_FILE
     if path.is_file():
         try:
@@ -155,16 +155,25 @@ def check_format(root: Path) -> None:
             found = f"{info['format_version']!r} (written by ctgym {info.get('ctgym_version', '?')})"
         except (OSError, ValueError, TypeError, KeyError):
             info, found = {}, f"unknown (unreadable {FORMAT_FILE})"
-        if info.get("format_version") == FORMAT_VERSION:
-            return
-    elif _holds_entries(root):
-        found = f"1 (no {FORMAT_FILE}: written by ctgym before data-set versions)"
-    else:
-        root.mkdir(parents=True, exist_ok=True)
-        tmp = root / f"{FORMAT_FILE}.{os.getpid()}.tmp"
-        tmp.write_text(json.dumps({"format_version": FORMAT_VERSION, "ctgym_version": __version__}, indent=2))
-        os.replace(tmp, path)
-        return
+        return None if info.get("format_version") == FORMAT_VERSION else found
+    if root.is_dir() and _holds_entries(root):
+        return f"1 (no {FORMAT_FILE}: written by ctgym before data-set versions)"
+    return None
+
+
+def check_store(root: str | Path) -> Path:
+    """``root`` as a ``Path`` once it is known to be usable as a data set of this format; writes nothing.
+
+    Raises:
+        ConfigError: ``root`` is empty, a file or under one, in a folder nothing can be created in
+            (``ctgym.outdir.check_out_dir``), or holds entries of another format version, or of none.
+    """
+    from ctgym import __version__
+
+    root = check_out_dir(root, what="measurement data set")
+    found = _foreign_format(root)
+    if found is None:
+        return root
     raise ConfigError(
         f"measurement data set {str(root)!r} has format version {found}, this ctgym ({__version__}) reads "
         f"version {FORMAT_VERSION}: its images and references are no longer the ones simulated now. "
@@ -172,47 +181,17 @@ def check_format(root: Path) -> None:
     )
 
 
-def build_dataset(
-    config: str | Path | Config,
-    samples: str,
-    out: str | Path,
-    *,
-    episodes: int = 1,
-    seed: int = 0,
-    progress: bool = True,
-    overrides: dict[str, Any] | None = None,
-) -> dict[str, Any]:
-    """Fill the store ``out`` for every sample of ``samples`` (a set or one name); resumable.
+def check_format(root: str | Path) -> Path:
+    """Make ``root`` a data set of this format: refuse one of another (``check_store``), mark a new
+    or empty one; returns it as a ``Path``."""
+    from ctgym import __version__
 
-    Each sample gets ``episodes`` episodes of random valid poses (episode ``e`` seeded
-    ``seed + e``), its scout scan included. Returns counts: samples built and skipped, entries.
-    """
-    from tqdm import tqdm
-
-    from ctgym.envs.robotic_ct_v0 import RoboticCTEnv
-    from ctgym.samples import get_sample, sample_names
-
-    cfg = load_config(config, overrides)
-    store = MeasurementStore(out, cfg)
-    names = sample_names(samples)
-    env = RoboticCTEnv(config=cfg, sample=names[0], measurement_store=out)
-    built = skipped = 0
-    for name in tqdm(names, desc="dataset", unit="sample", disable=not progress):
-        key = get_sample(name).key
-        if store.is_built(key):
-            skipped += 1
-            continue
-        steps = 0
-        for e in range(episodes):
-            env.reset(seed=seed + e, options={"sample": name})
-            rng = np.random.default_rng(seed + e)
-            done = False
-            while not done:
-                action = int(rng.choice(np.flatnonzero(env.action_masks())))
-                _, _, term, trunc, _ = env.step(action)
-                steps += 1
-                done = term or trunc
-        store.mark_built(key, {"sample": name, "episodes": episodes, "steps": steps})
-        built += 1
-    entries = sum(len(store.for_sample(get_sample(n).key)) for n in names)
-    return {"samples": len(names), "built": built, "skipped": skipped, "entries": entries, "folder": str(store.folder)}
+    root = check_store(root)
+    path = root / FORMAT_FILE
+    if path.is_file():
+        return root
+    root.mkdir(parents=True, exist_ok=True)
+    tmp = root / f"{FORMAT_FILE}.{os.getpid()}.tmp"
+    tmp.write_text(json.dumps({"format_version": FORMAT_VERSION, "ctgym_version": __version__}, indent=2))
+    os.replace(tmp, path)
+    return root

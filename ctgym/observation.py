@@ -34,6 +34,7 @@ __all__ = [
     "PIXEL_KEYS",
     "RECON_SUMMARY_SHAPE",
     "build_observation",
+    "env_spaces",
     "observation_space",
 ]
 
@@ -56,6 +57,14 @@ def observation_space(npix: int, with_recon: bool = False, with_distance: bool =
     if with_recon:
         items["recon"] = spaces.Box(0.0, 1.0, RECON_SUMMARY_SHAPE, np.float32)
     return spaces.Dict(items)
+
+
+def env_spaces(config) -> tuple[spaces.Dict, spaces.Discrete]:
+    """``(observation_space, action_space)`` of ``ctgym/RoboticCT-v0`` under a ``Config``: the
+    observation of its dense sphere (``12 loop_nside^2`` pixels) and its optional keys, one action a pixel."""
+    npix = 12 * config.sphere.loop_nside**2
+    env = config.env
+    return observation_space(npix, env.coarse_recon_obs, env.distance_obs), spaces.Discrete(npix)
 
 
 def build_observation(

@@ -13,7 +13,8 @@ from ctgym.acquisition import PHASES, Acquired, AcquisitionSession
 from ctgym.cli import main
 from ctgym.config import load_config
 from ctgym.ct import ground_truth
-from ctgym.dataset import FORMAT_FILE, FORMAT_VERSION, MeasurementStore, SampleMeasurements, build_dataset
+from ctgym.dataset import FORMAT_FILE, FORMAT_VERSION, MeasurementStore, SampleMeasurements
+from ctgym.dataset_build import build_dataset
 from ctgym.envs.robotic_ct_v0 import RoboticCTEnv
 from ctgym.errors import ConfigError
 from ctgym.samples import get_sample

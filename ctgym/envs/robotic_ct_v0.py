@@ -8,14 +8,14 @@ from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
-from gymnasium import spaces
 
 from ctgym.acquisition import AcquisitionSession
 from ctgym.config import Config, load_config, torch_device
 from ctgym.ct.projector import clear_plan_cache
+from ctgym.dataset import MeasurementStore
 from ctgym.errors import ConfigError, CtGymError, NonFiniteError, RobotError
 from ctgym.memory import release_free_memory
-from ctgym.observation import build_observation, observation_space
+from ctgym.observation import build_observation, env_spaces
 from ctgym.robot import RobotCell
 from ctgym.samples import Sample, draw_sample, get_sample, is_sample_set
 from ctgym.sphere import Outcome
@@ -112,7 +112,7 @@ class RoboticCTEnv(gym.Env):
     | ``sample`` | ``"random"`` | ``"paper-1"``, ``"paper-2"``, a procedural sample or set (``"random:train"``, ``"random:val"``, ``"random:test"``: a member drawn each episode; ``"random"`` is ``"random:train"``; see ``ctgym.samples.catalog``), a path, or a ``Sample``; ``reset(options={"sample": ...})`` overrides per episode |
     | ``render_mode`` | ``None`` | ``"rgb_array"``: score map with acquired poses beside a slice of the reconstruction and, where MuJoCo has OpenGL (``MUJOCO_GL=egl`` or ``osmesa``), the robot at its current configuration |
     | ``overrides`` | ``None`` | dotted config overrides, e.g. ``{"physics.noise": False}`` |
-    | ``measurement_store`` | ``None`` | a measurement data set folder (``ctgym dataset build``, ``ctgym.dataset``): stored images are served, others simulated and stored; episodes are unchanged |
+    | ``measurement_store`` | ``None`` | a measurement data set folder (``ctgym dataset build``, ``ctgym.dataset``): stored images are served, others simulated and stored; episodes are unchanged. A file, a folder of another data-set format or one nothing can be written in is refused here (``ConfigError``) |
     | ``budget``, ``reward``, ``reward_reference``, ``motion_cost_per_s``, ``streak_weight``, ``invalid_action``, ``invalid_penalty``, ``max_invalid_in_row``, ``coarse_recon_obs``, ``distance_obs``, ``scout_nside``, ``loop_nside``, ``r_deg``, ``s``, ``device`` | config | shorthands for those config keys |
 
     ## Info
@@ -152,16 +152,11 @@ class RoboticCTEnv(gym.Env):
         self.render_mode = render_mode
         self._sample_spec = sample
         self._fixed_sample = None if is_sample_set(sample) else _resolve_sample(sample)
-        npix = 12 * self.config.sphere.loop_nside**2
-        self.action_space = spaces.Discrete(npix)
-        env_cfg = self.config.env
-        self.observation_space = observation_space(npix, env_cfg.coarse_recon_obs, env_cfg.distance_obs)
+        self.observation_space, self.action_space = env_spaces(self.config)
         self._robot: RobotCell | None = None
         self._caches: dict[tuple, dict] = {}  # (sample key, noise seed) -> measurement cache, newest last
         self._store = None
-        if measurement_store is not None:
-            from ctgym.dataset import MeasurementStore
-
+        if measurement_store is not None:  # refused here, before any episode, if it cannot be a data set
             self._store = MeasurementStore(measurement_store, self.config)
         self.session: AcquisitionSession | None = None
         self._quality = 0.0

@@ -1,0 +1,74 @@
+"""``ctgym dataset build``: fill a measurement data set (``ctgym.dataset``) by playing the env.
+
+The data set is what the environment reads; building one plays the environment, so this lives
+above both (the surface layer) and ``ctgym.dataset`` never imports the environment.
+"""
+
+from __future__ import annotations
+
+from numbers import Integral
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ctgym.config import Config, load_config
+from ctgym.dataset import MeasurementStore
+from ctgym.errors import ConfigError
+
+__all__ = ["build_dataset"]
+
+
+def build_dataset(
+    config: str | Path | Config,
+    samples: str,
+    out: str | Path,
+    *,
+    episodes: int = 1,
+    seed: int = 0,
+    progress: bool = True,
+    overrides: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Fill the store ``out`` for every sample of ``samples`` (a set or one name); resumable.
+
+    Each sample gets ``episodes`` (>= 1) episodes of random valid poses (episode ``e`` seeded
+    ``seed + e``, ``seed`` >= 0), its scout scan included; a sample is marked built once they
+    all finished. Returns counts: samples built and skipped, entries.
+
+    Raises:
+        ConfigError: a bad config, sample set, ``episodes`` or ``seed``, or an ``out`` no data
+            set can be written to; all before anything is simulated or written.
+    """
+    from tqdm import tqdm
+
+    from ctgym.envs.robotic_ct_v0 import RoboticCTEnv
+    from ctgym.samples import get_sample, sample_names
+
+    if isinstance(episodes, bool) or not isinstance(episodes, Integral) or episodes < 1:
+        raise ConfigError(f"episodes must be an integer >= 1 (random-pose episodes per sample), got {episodes!r}")
+    if isinstance(seed, bool) or not isinstance(seed, Integral) or seed < 0:
+        raise ConfigError(f"seed must be an integer >= 0, got {seed!r}")
+    cfg = load_config(config, overrides)
+    names = sample_names(samples)
+    env = RoboticCTEnv(config=cfg, sample=names[0], measurement_store=out)  # checks out (ctgym.dataset.check_store)
+    store = MeasurementStore(out, cfg)
+    built = skipped = 0
+    for name in tqdm(names, desc="dataset", unit="sample", disable=not progress):
+        key = get_sample(name).key
+        if store.is_built(key):
+            skipped += 1
+            continue
+        steps = 0
+        for e in range(episodes):
+            env.reset(seed=seed + e, options={"sample": name})
+            rng = np.random.default_rng(seed + e)
+            done = False
+            while not done:
+                action = int(rng.choice(np.flatnonzero(env.action_masks())))
+                _, _, term, trunc, _ = env.step(action)
+                steps += 1
+                done = term or trunc
+        store.mark_built(key, {"sample": name, "episodes": episodes, "steps": steps})
+        built += 1
+    entries = sum(len(store.for_sample(get_sample(n).key)) for n in names)
+    return {"samples": len(names), "built": built, "skipped": skipped, "entries": entries, "folder": str(store.folder)}
