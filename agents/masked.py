@@ -11,16 +11,30 @@ masked pixels lose no probability to rounding). DQN's stochastic ``predict`` is 
 from __future__ import annotations
 
 import json
+import pickle
+import warnings
 import zipfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from gymnasium import spaces
 
 from ctgym.errors import ConfigError
 
-__all__ = ["ALGORITHM_CLASSES", "MaskedAgent", "algorithm_class", "observation_overrides", "saved_algorithm"]
+__all__ = [
+    "ALGORITHM_CLASSES",
+    "MaskedAgent",
+    "algorithm_class",
+    "check_agent_spaces",
+    "observation_overrides",
+    "resolve_model_path",
+    "run_folder",
+    "saved_algorithm",
+    "saved_spaces",
+    "trained_env_config",
+]
 
 ALGORITHM_CLASSES = {"maskable_ppo": "MaskablePPO", "ppo": "PPO", "dqn": "DQN"}
 """The SB3 class name of each ``TrainConfig.algorithm``."""
@@ -43,18 +57,31 @@ def algorithm_class(name: str):
     raise ConfigError(f"unknown algorithm {name!r}; allowed: {', '.join(ALGORITHM_CLASSES)}")
 
 
+def _saved_data(path: Path) -> dict:
+    """The JSON ``data`` entry of an SB3 ``.zip`` (class parameters, spaces serialised).
+
+    Raises:
+        ConfigError: not a zip holding SB3's ``data`` mapping.
+    """
+    try:
+        with zipfile.ZipFile(path) as zf:
+            data = json.loads(zf.read("data"))
+    except (OSError, KeyError, zipfile.BadZipFile, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"agent {str(path)!r} is not a model saved by ctgym train / SB3 ({exc})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"agent {str(path)!r} is not a model saved by ctgym train / SB3 (its data is no mapping)")
+    return data
+
+
 def saved_algorithm(path: str | Path) -> str:
     """The algorithm name of an SB3 ``.zip`` (read from its policy class, without loading it).
 
     Raises:
         ConfigError: not a file SB3 saved, or a policy of another algorithm.
     """
-    try:
-        with zipfile.ZipFile(path) as zf:
-            data = json.loads(zf.read("data"))
-    except (OSError, KeyError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
-        raise ConfigError(f"agent {str(path)!r} is not a model saved by ctgym train / SB3 ({exc})") from None
-    policy_class = data.get("policy_class", {})
+    policy_class = _saved_data(Path(path)).get("policy_class", {})
+    if not isinstance(policy_class, dict):
+        policy_class = {}
     module = str(policy_class.get("__module__", ""))
     if module == "ctgym.agents.pixel_head" and policy_class.get("ctgym_algorithm") in ALGORITHM_CLASSES:
         return str(policy_class["ctgym_algorithm"])
@@ -67,6 +94,33 @@ def saved_algorithm(path: str | Path) -> str:
     raise ConfigError(f"agent {str(path)!r}: policy class from {module!r} is none of MaskablePPO, PPO, DQN")
 
 
+def saved_spaces(path: str | Path) -> tuple[spaces.Space, spaces.Space]:
+    """``(observation_space, action_space)`` a saved agent was trained with (a ``.zip`` or a run
+    folder), read without loading its networks.
+
+    Raises:
+        ConfigError: no such file, not a file SB3 saved, or one without readable spaces.
+    """
+    from stable_baselines3.common.save_util import json_to_data
+    from stable_baselines3.common.vec_env.patch_gym import _convert_space
+
+    p = resolve_model_path(path)
+    data = _saved_data(p)
+    entries = {k: data[k] for k in ("observation_space", "action_space") if k in data}
+    try:  # cloudpickled spaces of an untrusted file: any failure means it is not readable here
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            loaded = {k: _convert_space(v) for k, v in json_to_data(json.dumps(entries)).items()}
+    except Exception as exc:
+        raise ConfigError(f"agent {str(p)!r}: its saved spaces do not load ({type(exc).__name__}: {exc})") from None
+    obs, act = loaded.get("observation_space"), loaded.get("action_space")
+    if not isinstance(obs, spaces.Space) or not isinstance(act, spaces.Space):
+        raise ConfigError(
+            f"agent {str(p)!r} is not a model saved by ctgym train / SB3 (no readable observation and action spaces)"
+        )
+    return obs, act
+
+
 def observation_overrides(path: str | Path) -> dict[str, bool]:
     """The env config overrides that give a saved agent the observation it was trained on
     (``{"env.coarse_recon_obs": ..., "env.distance_obs": ...}``), read from its saved space.
@@ -74,18 +128,85 @@ def observation_overrides(path: str | Path) -> dict[str, bool]:
     Raises:
         ConfigError: not a file SB3 saved.
     """
-    from stable_baselines3.common.save_util import load_from_zip_file
-
     from ctgym.observation import OPTIONAL_KEYS
 
-    p = _resolve(path)
-    saved_algorithm(p)  # a named error for a file SB3 did not save
-    data, _, _ = load_from_zip_file(p, load_data=True, device="cpu")
-    keys = set(getattr(data.get("observation_space"), "spaces", {}))
+    saved_algorithm(resolve_model_path(path))  # a named error for a file SB3 did not save
+    obs, _ = saved_spaces(path)
+    keys = set(getattr(obs, "spaces", {}))
     return {config_key: key in keys for key, config_key in OPTIONAL_KEYS.items()}
 
 
-def _resolve(path: str | Path) -> Path:
+def check_agent_spaces(path: str | Path, config, *, what: str = "agent") -> None:
+    """Refuse a saved agent whose spaces are not those of ``ctgym/RoboticCT-v0`` under ``config``
+    (``ctgym.observation.env_spaces``), before any episode: the message names the difference and
+    the env config the agent was trained on, where its run folder's ``train.yaml`` says.
+
+    Raises:
+        ConfigError: the spaces differ, or the file is not an agent SB3 saved.
+    """
+    from ctgym.observation import OPTIONAL_KEYS, env_spaces
+
+    obs, act = saved_spaces(path)
+    want_obs, want_act = env_spaces(config)
+    if obs == want_obs and act == want_act:
+        return
+    trained = trained_env_config(path)
+    origin = f" (trained on env config {trained!r})" if trained is not None else ""
+    here = f"config {config.name!r}"
+    if not isinstance(obs, spaces.Dict) or not isinstance(act, spaces.Discrete):
+        problem = f"it observes {obs} and acts in {act}, not ctgym's Dict observation and Discrete pixels"
+    elif act.n != want_act.n:
+        problem = f"it chooses among {_pixels(act.n)} where {here} has {_pixels(want_act.n)}"
+    else:
+        added = sorted(set(want_obs.spaces) - set(obs.spaces))
+        dropped = sorted(set(obs.spaces) - set(want_obs.spaces))
+        parts = [f"{here} adds {k!r} ({OPTIONAL_KEYS.get(k, k)}: true), which it never observed" for k in added]
+        parts += [f"it observes {k!r}, which {here} leaves out ({OPTIONAL_KEYS.get(k, k)}: false)" for k in dropped]
+        problem = "; ".join(parts) or f"its observation space {obs} is not {here}'s {want_obs}"
+    raise ConfigError(f"{what} {str(path)!r}{origin} does not fit the env: {problem}")
+
+
+def _pixels(npix: int) -> str:
+    nside = round((npix / 12) ** 0.5)
+    return f"{npix} pixels (loop_nside {nside})" if 12 * nside**2 == npix else f"{npix} actions"
+
+
+def run_folder(path: str | Path) -> Path | None:
+    """The ``ctgym train`` folder a saved model belongs to (its ``model.zip``, ``best/`` or
+    ``checkpoints/``, the folder itself), or None."""
+    p = Path(path)
+    if p.is_dir():
+        return p if (p / "train.yaml").is_file() else None
+    if (p.parent / "train.yaml").is_file():
+        return p.parent
+    if p.parent.name in ("best", "checkpoints") and (p.parent.parent / "train.yaml").is_file():
+        return p.parent.parent
+    return None
+
+
+def trained_env_config(path: str | Path) -> str | None:
+    """The env config (``env.config`` of ``train.yaml``) a saved model was trained on, where its
+    run folder says; None otherwise."""
+    import yaml
+
+    folder = run_folder(path)
+    if folder is None:
+        return None
+    try:
+        data = yaml.safe_load((folder / "train.yaml").read_text())
+        return str(data["env"]["config"])
+    except (OSError, yaml.YAMLError, KeyError, TypeError):
+        return None
+
+
+def resolve_model_path(path: str | Path) -> Path:
+    """The ``.zip`` a model path names: the file, or a ``ctgym train`` folder's ``model.zip``.
+
+    Raises:
+        ConfigError: an empty path, or no such file.
+    """
+    if not str(path).strip():
+        raise ConfigError("agent path is empty; name a .zip saved by ctgym train, or its run folder")
     p = Path(path)
     if p.is_dir():
         p = p / "model.zip"
@@ -121,8 +242,21 @@ class MaskedAgent:
     @classmethod
     def load(cls, path: str | Path, device: str = "cpu") -> MaskedAgent:
         """Load a ``.zip`` written by ``ctgym train`` (or a training folder: its ``model.zip``)."""
-        p = _resolve(path)
-        model = algorithm_class(saved_algorithm(p)).load(str(p), device=device)
+        p = resolve_model_path(path)
+        cls_ = algorithm_class(saved_algorithm(p))
+        obs, act = saved_spaces(p)
+        if not (isinstance(obs, spaces.Dict) and "action_mask" in obs.spaces and isinstance(act, spaces.Discrete)):
+            raise ConfigError(
+                f"agent {str(p)!r} observes {obs} and acts in {act}: not an agent of ctgym/RoboticCT-v0 "
+                "(a Dict observation with an action_mask, one Discrete action a pixel)"
+            )
+        try:  # a file that passes the checks above and still does not load is a forged or torn one
+            model = cls_.load(str(p), device=device)
+        except (KeyError, ValueError, RuntimeError, TypeError, AttributeError, EOFError, pickle.UnpicklingError) as exc:
+            raise ConfigError(
+                f"agent {str(p)!r} does not load as a {cls_.__name__} ({type(exc).__name__}: {exc}); "
+                "is it a model saved by ctgym train?"
+            ) from None
         return cls(model, p)
 
     @property

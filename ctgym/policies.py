@@ -12,16 +12,16 @@ agent:
 | ``random`` | uniform draws without replacement |
 | ``circular`` (``:n_views=N:tilt_deg=T``) | one great circle |
 | ``greedy`` | the lowest known score |
-| ``ppo:PATH`` | a trained agent saved by ``ctgym train`` (``ctgym.agents.load``) |
+| ``ppo:PATH`` | a trained agent saved by ``ctgym train`` (``ctgym.agents.load``): a ``.zip`` or its run folder |
 
 ``ctgym run``, ``ctgym benchmark`` and the tests build every policy through :func:`build_policy`
-and record :func:`describe_policy` of the object that actually plays.
+and record :func:`describe_policy` of the object that actually plays. A trained agent's spaces
+are checked against the episode's config when it is built, before any episode.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -114,11 +114,16 @@ def parse_policy(text: str) -> PolicySpec:
         raise ConfigError(f"policy spec must be a non-empty string, got {text!r}; allowed: {', '.join(policy_names())}")
     text = text.strip()
     if text.startswith(AGENT_PREFIX):
+        from ctgym.agents.masked import resolve_model_path
+
         path = text[len(AGENT_PREFIX) :]
-        if not path or not Path(path).is_file():
+        try:
+            resolve_model_path(path)
+        except ConfigError:
             raise ConfigError(
-                f"policy {text!r}: no trained agent file {path!r} (ppo:PATH names a file saved by ctgym train)"
-            )
+                f"policy {text!r}: no trained agent file {path!r} (ppo:PATH names a .zip saved by ctgym train, or its "
+                "run folder holding model.zip)"
+            ) from None
         return PolicySpec("ppo", {}, path)
     name, *items = text.split(":")
     if name not in POLICIES:
@@ -162,7 +167,9 @@ def build_policy(spec: PolicySpec | str, *, config, seed: int, budget: int | Non
     spec = parse_policy(spec) if isinstance(spec, str) else spec
     if spec.name == "ppo":
         from ctgym.agents import load
+        from ctgym.agents.masked import check_agent_spaces
 
+        check_agent_spaces(spec.path, config, what=f"policy {spec.text!r}")  # before any episode
         return load(spec.path)
     budget = config.acquisition.budget if budget is None else (budget or None)
     rng = np.random.default_rng([seed, 1])
