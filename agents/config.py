@@ -13,9 +13,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from ctgym.config import Config, config_dir, load_config
+from ctgym.config import Config, _parse_device, config_dir, load_config
 from ctgym.errors import ConfigError, CtGymError
 
 __all__ = [
@@ -126,13 +126,22 @@ class TrainConfig(_Section):
     n_envs: int = Field(2, ge=1, le=256, description="parallel training environments")
     vec_env: Literal["dummy", "subprocess"] = Field("subprocess", description="in-process or one process per env")
     seed: int = Field(0, ge=0, description="seed of the model and the envs (env i gets seed + i)")
-    device: str = Field("cpu", description="torch device of the networks")
+    device: str = Field("cpu", description="torch device of the networks: 'cpu', 'cuda', 'cuda:N', 'mps'")
     policy: PolicySection = PolicySection()
     hyperparameters: dict[str, Any] = Field(
         default_factory=dict, description="the algorithm's, see PPOParams/DQNParams"
     )
     eval: EvalSection = EvalSection()
     checkpoint: CheckpointSection = CheckpointSection()
+
+    @field_validator("device")
+    @classmethod
+    def _device_form(cls, value: str) -> str:
+        try:  # its form here; whether this machine has it, where training starts
+            _parse_device(value)
+        except ValueError as exc:
+            raise ValueError(f"device = {value!r}: {exc}") from None
+        return value
 
     @model_validator(mode="after")
     def _check(self):

@@ -7,11 +7,17 @@ comparison) with the sphere-convolution features extractor, and learns, with:
 * validation: ``MaskableEvalCallback`` every ``eval.freq`` steps on the same
   ``eval.episodes`` validation samples (member ``k`` of ``env.val_samples`` with seed
   ``seed + k``), deterministic and masked for every algorithm; the best model is kept;
-* checkpoints every ``checkpoint.freq`` steps; ``resume=CHECKPOINT`` continues the step
-  count (``reset_num_timesteps=False``) up to ``total_timesteps``;
+* checkpoints every ``checkpoint.freq`` steps; ``resume=CHECKPOINT`` (a checkpoint of a run,
+  inside its folder) continues the step count (``reset_num_timesteps=False``) up to
+  ``total_timesteps``. The config may differ from the run's ``train.yaml`` only in the keys of
+  ``RESUMABLE`` (applied to the model, and written to ``train.yaml``); the run's earlier
+  validations are kept, so ``best/`` and the summary's best are over all of them;
 * TensorBoard logs and a progress bar.
 
-Output folder (refused when it exists, unless ``force``, or ``resume`` into it)::
+Everything is checked before the output folder is touched (the config, the device on this
+machine, the output path, ``env.measurement_store``, a checkpoint's algorithm, spaces and
+config), so a run that cannot start leaves it as it was. Output folder (refused when it exists,
+unless ``force``, or ``resume`` into it)::
 
     train.yaml            the validated config
     checkpoints/          model_<steps>_steps.zip
@@ -29,6 +35,7 @@ import json
 import os
 import shutil
 import time
+import zipfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -41,9 +48,12 @@ from ctgym.agents.features import SphereConvExtractor
 from ctgym.agents.masked import MaskedModelProxy, algorithm_class, saved_algorithm
 from ctgym.agents.pixel_head import MaskablePixelPolicy, PixelPolicy, SpherePixelExtractor
 
+from ctgym.config import check_device
+from ctgym.dataset import check_store
 from ctgym.errors import ConfigError, CtGymError
+from ctgym.outdir import check_out_dir
 
-__all__ = ["FixedSamples", "make_env_fn", "make_vec_env", "train", "validation_env"]
+__all__ = ["RESUMABLE", "FixedSamples", "make_env_fn", "make_vec_env", "resume_changes", "train", "validation_env"]
 
 
 def make_env_fn(
@@ -141,7 +151,10 @@ def validation_env(cfg: TrainConfig) -> FixedSamples:
     return FixedSamples(env_fn(), names, seed=cfg.seed)
 
 
-def _validation_callback(cfg: TrainConfig, out: Path):
+def _validation_callback(cfg: TrainConfig, out: Path, history: tuple[list, list, list]):
+    """Validation every ``eval.freq`` steps, continuing ``history`` (a resumed run's earlier
+    validations): they stay in ``evaluations.npz``, and a model is kept as ``best/`` only if it
+    beats them all."""
     from sb3_contrib.common.maskable.callbacks import MaskableEvalCallback
     from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
@@ -156,7 +169,7 @@ def _validation_callback(cfg: TrainConfig, out: Path):
                 self.eval_env.env_method("restart")
             return super()._on_step()
 
-    return _Validation(
+    callback = _Validation(
         eval_env,
         n_eval_episodes=cfg.eval.episodes,
         eval_freq=max(1, cfg.eval.freq // cfg.n_envs),
@@ -165,6 +178,16 @@ def _validation_callback(cfg: TrainConfig, out: Path):
         deterministic=True,
         verbose=0,
     )
+    timesteps, results, lengths = history
+    callback.evaluations_timesteps, callback.evaluations_results, callback.evaluations_length = (
+        list(timesteps),
+        list(results),
+        list(lengths),
+    )
+    means = [float(np.mean(r)) for r in results if np.all(np.isfinite(r))]
+    if means:
+        callback.best_mean_reward = max(means)
+    return callback
 
 
 class _Progress:
@@ -189,21 +212,127 @@ class _Progress:
         return _Bar()
 
 
-def _prepare_out(out: Path, cfg: TrainConfig, *, force: bool, resume: Path | None) -> None:
-    if out.exists():
-        is_run = (out / "train.yaml").is_file()
-        if resume is not None and is_run:
-            return
-        if not force:
-            raise ConfigError(
-                f"output folder {str(out)!r} exists; pass --force to replace it"
-                + (" (or --resume a checkpoint of the run in it)" if is_run else "")
-            )
-        if not is_run and any(out.iterdir()):
-            raise ConfigError(f"output folder {str(out)!r} is not empty and not a ctgym train folder; not replacing it")
+RESUMABLE = (
+    "total_timesteps",
+    "hyperparameters.learning_rate",
+    "eval.freq",
+    "checkpoint.freq",
+    "device",
+    "vec_env",
+)
+"""The keys of a training YAML that may change on ``--resume`` (and are applied); every other key
+must be the run's: a different network, env, pool or validation would not continue the run."""
+
+
+def _plan_out(out, *, force: bool, resume: Path | None) -> tuple[Path, str]:
+    """``(out, plan)``, plan ``"create"``, ``"replace"`` or ``"resume"`` (into the run in ``out``),
+    decided without writing anything.
+
+    Raises:
+        ConfigError: an unusable path (``ctgym.outdir.check_out_dir``), an existing folder without
+            ``force``, or one that is not a ctgym train folder.
+    """
+    out = check_out_dir(out, beside=force)
+    if not out.exists():
+        return out, "create"
+    is_run = (out / "train.yaml").is_file()
+    if resume is not None and is_run:
+        return out, "resume"
+    if not force:
+        raise ConfigError(
+            f"output folder {str(out)!r} exists; pass --force to replace it"
+            + (" (or --resume a checkpoint of the run in it)" if is_run else "")
+        )
+    if not is_run and any(out.iterdir()):
+        raise ConfigError(f"output folder {str(out)!r} is not empty and not a ctgym train folder; not replacing it")
+    return out, "replace"
+
+
+def _check_resume(cfg: TrainConfig, resume: Path, out: Path, plan: str) -> None:
+    """Refuse a resume the run cannot continue: another algorithm, spaces the env does not give,
+    or a config that differs from the run's ``train.yaml`` outside ``RESUMABLE``.
+
+    Raises:
+        ConfigError: naming the checkpoint, and each changed key with its old and new value.
+    """
+    from ctgym.agents.masked import check_agent_spaces, run_folder
+
+    if not resume.is_file():
+        raise ConfigError(f"checkpoint {str(resume)!r} does not exist")
+    if saved_algorithm(resume) != cfg.algorithm:
+        raise ConfigError(
+            f"checkpoint {str(resume)!r} is a {saved_algorithm(resume)} model; the config trains {cfg.algorithm}"
+        )
+    check_agent_spaces(resume, cfg.env_config(), what="checkpoint")
+    folder = out if plan == "resume" else run_folder(resume)
+    if folder is None:
+        raise ConfigError(
+            f"checkpoint {str(resume)!r} lies in no ctgym train folder (no train.yaml beside it or above its "
+            "checkpoints/ folder): --resume continues a run, so give one of its checkpoints"
+        )
+    ref_path = folder / "train.yaml"
+    changed = [
+        f"{key} ({old!r} -> {new!r})"
+        for key, (old, new) in resume_changes(load_train_config(ref_path), cfg).items()
+        if key not in RESUMABLE
+    ]
+    if changed:
+        raise ConfigError(
+            f"--resume {str(resume)!r}: the config changes {', '.join(changed)} from the run's {str(ref_path)!r}; "
+            f"on resume only {', '.join(RESUMABLE)} may change (train a new run, another --out, for the rest)"
+        )
+
+
+def resume_changes(old: TrainConfig, new: TrainConfig) -> dict[str, tuple[Any, Any]]:
+    """``{dotted key: (old value, new value)}`` of every key two training configs differ in,
+    hyperparameters compared with their defaults filled in."""
+
+    def flat(cfg: TrainConfig) -> dict[str, Any]:
+        data = cfg.model_dump(mode="json")
+        data["hyperparameters"] = cfg.params()
+        items: dict[str, Any] = {}
+
+        def walk(prefix: str, value) -> None:
+            if isinstance(value, dict) and value:
+                for k, v in value.items():
+                    walk(f"{prefix}.{k}" if prefix else str(k), v)
+            else:
+                items[prefix] = value
+
+        walk("", data)
+        return items
+
+    a, b = flat(old), flat(new)
+    return {k: (a.get(k), b.get(k)) for k in sorted(a.keys() | b.keys()) if a.get(k) != b.get(k)}
+
+
+def _prepare_out(out: Path, cfg: TrainConfig, plan: str) -> None:
+    """Make ``out`` as ``plan`` says and write ``train.yaml`` (on resume: with the changes applied)."""
+    if plan == "replace":
         shutil.rmtree(out)
-    out.mkdir(parents=True)
+    if plan != "resume":
+        out.mkdir(parents=True)
     _write_atomic(out / "train.yaml", yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
+
+
+def _validation_history(out: Path) -> tuple[list, list, list]:
+    """``(timesteps, results, ep_lengths)`` of the validations recorded in ``out/eval/evaluations.npz``
+    (empty lists where there are none), as ``MaskableEvalCallback`` keeps them."""
+    path = out / "eval" / "evaluations.npz"
+    if not path.is_file():
+        return [], [], []
+    try:
+        with np.load(path) as data:
+            return (
+                [int(t) for t in data["timesteps"]],
+                [list(map(float, r)) for r in data["results"]],
+                [list(map(int, n)) for n in data["ep_lengths"]],
+            )
+    except (OSError, ValueError, KeyError, TypeError, zipfile.BadZipFile) as exc:
+        raise ConfigError(
+            f"the run's validations {str(path)!r} do not read ({exc}); resuming would lose them: move the file "
+            "aside to resume without them"
+        ) from None
 
 
 def _write_atomic(path: Path, text: str) -> None:
@@ -256,7 +385,7 @@ def train(
     Args:
         config: a ``TrainConfig``, a mapping, a built-in name or a YAML path.
         out: the output folder.
-        resume: a checkpoint ``.zip`` of the same algorithm to continue from.
+        resume: a checkpoint ``.zip`` of the same algorithm, in its run's folder, to continue from.
         force: replace an existing ``out``.
         progress: show a progress bar.
         callbacks: extra SB3 callbacks.
@@ -265,26 +394,30 @@ def train(
         The trained model.
 
     Raises:
-        ConfigError: a bad config, an existing ``out``, a checkpoint of another algorithm.
+        ConfigError: a bad config, a device this machine lacks, an unusable or existing ``out``
+            or ``env.measurement_store``, a checkpoint of another algorithm, of other spaces, or
+            whose run's config differs outside ``RESUMABLE``; all before ``out`` is touched.
     """
     from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
     from stable_baselines3.common.vec_env import VecMonitor
 
+    # everything is checked before the output folder is touched: a failed start leaves it as it was
     cfg = load_train_config(config)
-    out = Path(out)
+    if resume is not None and not str(resume).strip():
+        raise ConfigError("--resume is empty; name a checkpoint .zip of the run")
     resume = None if resume is None else Path(resume)
+    out, plan = _plan_out(out, force=force, resume=resume)
+    check_device(cfg.device, "set device: cpu in the training YAML")
+    if cfg.env.measurement_store is not None:
+        check_store(cfg.env.measurement_store)
     if resume is not None:
-        if not resume.is_file():
-            raise ConfigError(f"checkpoint {str(resume)!r} does not exist")
-        if saved_algorithm(resume) != cfg.algorithm:
-            raise ConfigError(
-                f"checkpoint {str(resume)!r} is a {saved_algorithm(resume)} model; the config trains {cfg.algorithm}"
-            )
+        _check_resume(cfg, resume, out, plan)
     if importlib.util.find_spec("tensorboard") is None:
         raise CtGymError(
             "ctgym train writes TensorBoard logs and needs the tensorboard package: pip install 'ctgym[train]'"
         )
-    _prepare_out(out, cfg, force=force, resume=resume)
+    history = _validation_history(out) if plan == "resume" else ([], [], [])
+    _prepare_out(out, cfg, plan)
     vec = VecMonitor(
         make_vec_env(
             cfg.n_envs,
@@ -297,17 +430,24 @@ def train(
         )
     )
     tb = str(out / "tb")
+    validation = None
     try:
         if resume is None:
             model = build_model(cfg, vec, tb)
-        else:
-            model = algorithm_class(cfg.algorithm).load(str(resume), env=vec, device=cfg.device, tensorboard_log=tb)
+        else:  # the resumable keys that live in the model are set before SB3 rebuilds its schedules
+            model = algorithm_class(cfg.algorithm).load(
+                str(resume),
+                env=vec,
+                device=cfg.device,
+                tensorboard_log=tb,
+                learning_rate=cfg.params()["learning_rate"],
+            )
         start_steps = int(model.num_timesteps)
         cbs = list(callbacks)
         if cfg.checkpoint.freq > 0:
             cbs.append(CheckpointCallback(max(1, cfg.checkpoint.freq // cfg.n_envs), str(out / "checkpoints"), "model"))
-        validation = _validation_callback(cfg, out) if cfg.eval.freq > 0 else None
-        if validation is not None:
+        if cfg.eval.freq > 0:
+            validation = _validation_callback(cfg, out, history)
             cbs.append(validation)
         if progress:
             cbs.append(_Progress.callback(cfg.total_timesteps))
@@ -324,6 +464,9 @@ def train(
         tmp = out / "model.tmp.zip"
         model.save(str(tmp))
         os.replace(tmp, out / "model.zip")
+        results = validation.evaluations_results if validation is not None else history[1]
+        means = [_finite(np.mean(r)) for r in results]
+        finite = [m for m in means if m is not None]
         summary = {
             "algorithm": cfg.algorithm,
             "num_timesteps": int(model.num_timesteps),
@@ -331,13 +474,14 @@ def train(
             "resumed_at_timesteps": start_steps if resume is not None else None,
             "wall_s": wall_s,
             "steps_per_s": (int(model.num_timesteps) - start_steps) / wall_s if wall_s > 0 else None,
-            "best_val_mean_reward": _finite(validation.best_mean_reward) if validation is not None else None,
-            "last_val_mean_reward": _finite(validation.last_mean_reward) if validation is not None else None,
+            # over every validation in eval/evaluations.npz, a resumed run's earlier ones included
+            "best_val_mean_reward": max(finite) if finite else None,
+            "last_val_mean_reward": means[-1] if means else None,
         }
         _write_atomic(out / "summary.json", json.dumps(summary, indent=2, allow_nan=False))
+    finally:
         if validation is not None:
             validation.eval_env.close()
-    finally:
         vec.close()
     return model
 

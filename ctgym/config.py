@@ -38,6 +38,7 @@ __all__ = [
     "ScannerConfig",
     "SphereConfig",
     "builtin_config_names",
+    "check_device",
     "config_dir",
     "config_hash",
     "load_config",
@@ -297,24 +298,35 @@ def torch_device(config: Config):
     Raises:
         ConfigError: naming the device and how to run without it.
     """
+    return check_device(config.device, _PAPER_ON_CPU)
+
+
+def check_device(device: str, without: str = "use device: cpu"):
+    """``device`` (``'cpu'``, ``'cuda'``, ``'cuda:N'``, ``'mps'``) as a ``torch.device``, checked
+    against what torch offers on this machine; ``without`` says how to run without it.
+
+    Raises:
+        ConfigError: naming the device and ``without``.
+    """
     import torch
 
-    dev = _parse_device(config.device)
+    try:
+        dev = _parse_device(device)
+    except ValueError as exc:
+        raise ConfigError(f"device = {device!r}: {exc}") from None
     if dev.type == "cuda":
         if not torch.backends.cuda.is_built():
             raise ConfigError(
-                f"device = {config.device!r}: this torch ({torch.__version__}) is not a CUDA build; "
-                f"install a CUDA build of torch, or {_PAPER_ON_CPU}"
+                f"device = {device!r}: this torch ({torch.__version__}) is not a CUDA build; "
+                f"install a CUDA build of torch, or {without}"
             )
         n = torch.cuda.device_count()
         if n == 0:
-            raise ConfigError(f"device = {config.device!r}: torch finds no CUDA GPU on this machine; {_PAPER_ON_CPU}")
+            raise ConfigError(f"device = {device!r}: torch finds no CUDA GPU on this machine; {without}")
         if dev.index is not None and dev.index >= n:
-            raise ConfigError(
-                f"device = {config.device!r}: this machine has {n} CUDA device(s), cuda:0 to cuda:{n - 1}"
-            )
+            raise ConfigError(f"device = {device!r}: this machine has {n} CUDA device(s), cuda:0 to cuda:{n - 1}")
     elif dev.type == "mps" and not torch.backends.mps.is_available():
-        raise ConfigError(f"device = {config.device!r}: torch offers no MPS device on this machine; use device=cpu")
+        raise ConfigError(f"device = {device!r}: torch offers no MPS device on this machine; use device=cpu")
     return dev
 
 

@@ -19,3 +19,9 @@ MICRO = {
 def micro():
     """The MICRO env overrides."""
     return dict(MICRO)
+
+
+@pytest.fixture(scope="session")
+def micro_session():
+    """The MICRO env overrides, for session-scoped fixtures (a copy: never changed in place)."""
+    return dict(MICRO)
