@@ -23,16 +23,15 @@ import csv
 import json
 import secrets
 import shutil
-import signal
-import threading
 import time
-from contextlib import contextmanager
 from pathlib import Path
 
 import healpy as hp
 import numpy as np
 
+from ctgym import outdir
 from ctgym.errors import ConfigError
+from ctgym.process import sigterm_as_exit
 from ctgym.sphere import Outcome
 
 __all__ = ["run_episode"]
@@ -91,7 +90,7 @@ def run_episode(
     volume, quality = session.evaluate_final(with_ssim=True)
     report = _report(session, cfg, played, seed, quality, loop_s, time.perf_counter() - t0)
 
-    with _sigterm_as_exit():
+    with sigterm_as_exit():
         _write_outputs(out_dir, force, session, report, volume, played["name"])
     return report
 
@@ -101,11 +100,10 @@ def check_out_dir(out_dir, force: bool) -> Path:
 
     Raises:
         ConfigError: an empty path; an existing ``out_dir`` without ``force``, or one that is not a
-            folder ``ctgym run`` wrote; a parent that is not a folder or cannot be written.
+            folder ``ctgym run`` wrote; a parent that is not a folder or cannot be written
+            (``ctgym.outdir.check_out_dir``).
     """
-    if not str(out_dir).strip():
-        raise ConfigError("--out is empty; name the output folder, e.g. --out runs/episode")
-    out_dir = Path(out_dir)
+    out_dir = outdir.check_out_dir(out_dir, beside=True)
     if out_dir.exists() or out_dir.is_symlink():
         if not out_dir.is_dir():
             raise ConfigError(f"--out {str(out_dir)!r} exists and is not a folder; --force replaces only a folder")
@@ -116,38 +114,7 @@ def check_out_dir(out_dir, force: bool) -> Path:
                 f"output folder {str(out_dir)!r} was not written by ctgym run (no report.json in it); --force "
                 "replaces only such a folder"
             )
-    parent = out_dir.absolute().parent
-    existing = parent
-    while not existing.exists():
-        existing = existing.parent
-    if not existing.is_dir():
-        raise ConfigError(f"--out {str(out_dir)!r} lies under {str(existing)!r}, which is a file, not a folder")
-    try:  # a real probe: permissions, read-only mounts and pseudo-filesystems (/proc) alike
-        probe = existing / f".ctgym-probe.{secrets.token_hex(4)}"
-        probe.mkdir()
-        probe.rmdir()
-    except OSError as exc:
-        raise ConfigError(
-            f"--out {str(out_dir)!r}: cannot create folders in {str(existing)!r} ({exc.strerror or exc})"
-        ) from None
     return out_dir
-
-
-@contextmanager
-def _sigterm_as_exit():
-    """SIGTERM raises ``SystemExit(143)`` inside the block, so cleanup handlers run (main thread only)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum, frame):
-        raise SystemExit(128 + signum)
-
-    previous = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 def _write_outputs(out_dir: Path, force: bool, session, report: dict, volume, policy_name: str) -> None:
