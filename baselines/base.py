@@ -10,15 +10,20 @@ from an SB3 vec env ``(n_envs, npix)``. The dense Nside is derived from ``npix =
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any
 
 import healpy as hp
 import numpy as np
 
+from ctgym.errors import ConfigError
 from ctgym.sphere import nside_from_npix
 
 __all__ = [
+    "MAX_NSIDE",
+    "Param",
     "Policy",
     "TourPolicy",
     "as_generator",
@@ -27,6 +32,67 @@ __all__ = [
     "pixel_directions",
     "split_observation",
 ]
+
+
+@dataclass(frozen=True)
+class Param:
+    """A policy parameter's type (``int`` or ``float``) and closed range ``[low, high]``
+    (``None``: unbounded that side); a value must be finite. The one declaration of each range:
+    the constructors check their arguments with it, ``ctgym.policies.parse_policy`` a spec's."""
+
+    kind: type
+    low: float | None = None
+    high: float | None = None
+
+    @classmethod
+    def of_field(cls, kind: type, model, name: str) -> Param:
+        """The range of a config field (its pydantic ``ge`` and ``le``)."""
+        low = high = None
+        for bound in model.model_fields[name].metadata:
+            low = getattr(bound, "ge", low)
+            high = getattr(bound, "le", high)
+        return cls(kind, low, high)
+
+    def allowed(self) -> str:
+        """What is allowed, in words: ``"an integer from 1 to 256"``, ``"a finite number >= 0"``."""
+        what = "an integer" if self.kind is int else "a finite number"
+        if self.low is not None and self.high is not None:
+            return f"{what} from {self.low:g} to {self.high:g}"
+        if self.low is not None:
+            return f"{what} >= {self.low:g}"
+        if self.high is not None:
+            return f"{what} <= {self.high:g}"
+        return what
+
+    def contains(self, value) -> bool:
+        """Whether ``value`` is a number of this kind within the range."""
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+            return False
+        v = float(value)
+        if not math.isfinite(v) or (self.kind is int and v != int(v)):
+            return False
+        return (self.low is None or v >= self.low) and (self.high is None or v <= self.high)
+
+    def check(self, name: str, value):
+        """``value`` as ``kind``.
+
+        Raises:
+            ConfigError: ``value`` is outside the range, not finite or not of the kind; the
+                message names ``name``, the value and what is allowed.
+        """
+        if not self.contains(value):
+            raise ConfigError(f"{name} must be {self.allowed()}, got {value!r}")
+        return self.kind(value)
+
+
+def _max_nside() -> int:
+    from ctgym.config import SphereConfig
+
+    return int(Param.of_field(int, SphereConfig, "loop_nside").high)
+
+
+MAX_NSIDE = _max_nside()
+"""The finest sphere a tour is laid on: that of the finest dense sphere (``sphere.loop_nside``)."""
 
 
 def as_generator(rng: np.random.Generator | int | None) -> np.random.Generator:

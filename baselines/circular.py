@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import healpy as hp
 import numpy as np
-from ctgym.baselines.base import TourPolicy, nearest_pixels, pixel_directions
+from ctgym.baselines.base import MAX_NSIDE, Param, TourPolicy, nearest_pixels, pixel_directions
 
 from ctgym.geometry import rotation_matrix
 
@@ -36,14 +38,14 @@ class Circular(TourPolicy):
             whole circle.
     """
 
+    PARAMS: ClassVar[dict[str, Param]] = {"n_views": Param(int, 1, 12 * MAX_NSIDE**2), "tilt_deg": Param(float)}
+    """The constructor's parameters and their ranges (``n_views`` also ``None``); more views
+    than the finest dense sphere has pixels would only repeat pixels."""
+
     def __init__(self, n_views: int | None = None, tilt_deg: float = 0.0, budget: int | None = None):
         super().__init__(budget)
-        if n_views is not None and (isinstance(n_views, bool) or int(n_views) != n_views or n_views < 1):
-            raise ValueError(f"n_views must be a positive integer or None, got {n_views!r}")
-        if not np.isfinite(tilt_deg):
-            raise ValueError(f"tilt_deg must be finite, got {tilt_deg!r}")
-        self.n_views = None if n_views is None else int(n_views)
-        self.tilt_deg = float(tilt_deg)
+        self.n_views = None if n_views is None else self.PARAMS["n_views"].check("n_views", n_views)
+        self.tilt_deg = self.PARAMS["tilt_deg"].check("tilt_deg", tilt_deg)
 
     def __repr__(self) -> str:
         return f"Circular(n_views={self.n_views!r}, tilt_deg={self.tilt_deg!r}, budget={self.budget!r})"

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import numpy as np
-from ctgym.baselines.base import Policy, as_generator
+from ctgym.baselines.base import Param, Policy, as_generator
 
 from ctgym.sphere import inverse_power_probabilities
 
@@ -29,13 +31,13 @@ class InversePowerSampler(Policy):
 
     keys = ("score", "score_known")
 
+    PARAMS: ClassVar[dict[str, Param]] = {"r_deg": Param(float, 0, 180), "s": Param(float, 0)}
+    """The constructor's parameters and their ranges (a spec's ``r`` and ``s`` become the
+    config's ``sphere.r_deg`` and ``sphere.s``, whose ranges are narrower)."""
+
     def __init__(self, r_deg: float = 5.0, s: float = 20.0, rng: np.random.Generator | int | None = None):
-        if not np.isfinite(r_deg) or not 0 <= r_deg <= 180:
-            raise ValueError(f"r_deg must be in [0, 180] degrees, got {r_deg!r}")
-        if not np.isfinite(s) or s < 0:
-            raise ValueError(f"s must be a finite number >= 0, got {s!r}")
-        self.r_deg = float(r_deg)
-        self.s = float(s)
+        self.r_deg = self.PARAMS["r_deg"].check("r_deg", r_deg)
+        self.s = self.PARAMS["s"].check("s", s)
         self.rng = as_generator(rng)
 
     def __repr__(self) -> str:

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import healpy as hp
 import numpy as np
-from ctgym.baselines.base import TourPolicy, nearest_pixels
+from ctgym.baselines.base import MAX_NSIDE, Param, TourPolicy, nearest_pixels
 
 __all__ = ["WholeSphere", "serpentine_rings"]
 
@@ -48,11 +50,12 @@ class WholeSphere(TourPolicy):
             whole tour.
     """
 
+    PARAMS: ClassVar[dict[str, Param]] = {"nside": Param(int, 1, MAX_NSIDE)}
+    """The constructor's parameters and their ranges."""
+
     def __init__(self, nside: int = 9, budget: int | None = None):
         super().__init__(budget)
-        if isinstance(nside, bool) or int(nside) != nside or nside < 1:
-            raise ValueError(f"nside must be a positive integer, got {nside!r}")
-        self.nside = int(nside)
+        self.nside = self.PARAMS["nside"].check("nside", nside)
 
     def __repr__(self) -> str:
         return f"WholeSphere(nside={self.nside}, budget={self.budget!r})"

@@ -14,12 +14,17 @@ agent:
 | ``greedy`` | the lowest known score |
 | ``ppo:PATH`` | a trained agent saved by ``ctgym train`` (``ctgym.agents.load``) |
 
+Parameters come in any order, each at most once, within the range :func:`parameter_range` gives;
+the canonical spec (:attr:`PolicySpec.text`, which the CSV and reports name) lists them in the
+order of ``PARAMETERS``. An agent's record holds its file's SHA-256 and trained steps.
+
 ``ctgym run``, ``ctgym benchmark`` and the tests build every policy through :func:`build_policy`
 and record :func:`describe_policy` of the object that actually plays.
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -28,24 +33,28 @@ import numpy as np
 from ctgym.errors import ConfigError
 
 __all__ = [
+    "AGENT_IDENTITY",
     "PARAMETERS",
     "PolicySpec",
     "build_policy",
+    "check_policy",
     "describe_policy",
+    "parameter_range",
     "parse_policy",
     "policy_names",
     "tour_nside",
 ]
 
-PARAMETERS: dict[str, dict[str, type]] = {
-    "inverse-power": {"r": float, "s": float},
-    "max-absorption": {"r": float, "s": float},
-    "whole-sphere": {"nside": int},
+PARAMETERS: dict[str, dict[str, str]] = {
+    "inverse-power": {"r": "r_deg", "s": "s"},
+    "max-absorption": {"r": "r_deg", "s": "s"},
+    "whole-sphere": {"nside": "nside"},
     "random": {},
-    "circular": {"n_views": int, "tilt_deg": float},
+    "circular": {"n_views": "n_views", "tilt_deg": "tilt_deg"},
     "greedy": {},
 }
-"""The parameters a spec may give each registered baseline, with their types."""
+"""The parameters a spec may give each registered baseline, in canonical order, and the
+constructor argument (or, for the samplers, the ``sphere`` config key) each one sets."""
 
 SAMPLERS = ("inverse-power", "max-absorption")
 """The baselines built from the config's ``sphere.r_deg`` and ``sphere.s``, which ``r`` and ``s`` override."""
@@ -98,15 +107,36 @@ class PolicySpec:
 
 
 def _fmt(v) -> str:
-    return f"{v:g}" if isinstance(v, float) else str(v)
+    """A parameter value as the canonical spec writes it: the shortest text that reads back as
+    the same number (``20.0`` -> ``20``, ``7.25`` -> ``7.25``)."""
+    if isinstance(v, float):
+        text = repr(v)
+        return text[:-2] if text.endswith(".0") else text
+    return str(v)
+
+
+def parameter_range(name: str, key: str):
+    """The ``ctgym.baselines.Param`` (type and range) of parameter ``key`` of baseline ``name``:
+    for the samplers that of the config key it sets (``sphere.r_deg``, ``sphere.s``), for the
+    others that of the constructor argument."""
+    from ctgym.baselines import POLICIES
+    from ctgym.baselines.base import Param
+    from ctgym.config import SphereConfig
+
+    arg = PARAMETERS[name][key]
+    if name in SAMPLERS:
+        return Param.of_field(float, SphereConfig, arg)
+    return POLICIES[name].PARAMS[arg]
 
 
 def parse_policy(text: str) -> PolicySpec:
-    """Parse a spec (see the module doc).
+    """Parse a spec (see the module doc) into its canonical form: parameters in the order of
+    ``PARAMETERS``, numbers as :func:`_fmt` writes them, an agent's path normalised.
 
     Raises:
-        ConfigError: an unknown name or parameter, a bad value, a missing agent file; the
-            message lists what is allowed.
+        ConfigError: an unknown name or parameter, a repeated parameter, a value of the wrong
+            type, out of its range or not finite, a missing agent file; the message lists what
+            is allowed.
     """
     from ctgym.baselines import POLICIES
 
@@ -119,22 +149,29 @@ def parse_policy(text: str) -> PolicySpec:
             raise ConfigError(
                 f"policy {text!r}: no trained agent file {path!r} (ppo:PATH names a file saved by ctgym train)"
             )
-        return PolicySpec("ppo", {}, path)
+        return PolicySpec("ppo", {}, os.path.normpath(path))
     name, *items = text.split(":")
     if name not in POLICIES:
         raise ConfigError(f"unknown policy {name!r}; allowed: {', '.join(policy_names())}")
     allowed = PARAMETERS[name]
-    params = {}
+    given = {}
     for item in items:
         key, sep, value = item.partition("=")
         if not sep or key not in allowed:
             choices = ", ".join(f"{k}=" for k in allowed) or "none"
             raise ConfigError(f"policy {text!r}: bad parameter {item!r}; {name} takes {choices} (name:key=value:...)")
+        if key in given:
+            raise ConfigError(f"policy {text!r}: {key} is given twice; give each parameter once")
+        param = parameter_range(name, key)
         try:
-            params[key] = allowed[key](value)
+            number = param.kind(value)
         except ValueError:
-            raise ConfigError(f"policy {text!r}: {key}={value!r} is not a {allowed[key].__name__}") from None
-    return PolicySpec(name, params)
+            kind = "an int" if param.kind is int else "a float"
+            raise ConfigError(f"policy {text!r}: {key}={value!r} is not {kind}") from None
+        if not param.contains(number):
+            raise ConfigError(f"policy {text!r}: {key} must be {param.allowed()}, got {value}")
+        given[key] = param.kind(number)
+    return PolicySpec(name, {k: given[k] for k in allowed if k in given})
 
 
 def tour_nside(config) -> int:
@@ -176,6 +213,33 @@ def build_policy(spec: PolicySpec | str, *, config, seed: int, budget: int | Non
     if spec.name == "greedy":
         return make_policy(spec.name, rng=rng)
     return make_policy(spec.name, rng=rng)
+
+
+def check_policy(spec: PolicySpec | str, config) -> dict:
+    """Build the policy a spec names once, for ``config`` (a ``Config``) with the spec's
+    overrides, so that what is wrong with it (a parameter the config refuses, an agent file SB3
+    did not save or trained for another environment) is found before any episode runs.
+
+    Returns:
+        What identifies an agent's model, ``{"sha256", "num_timesteps"}`` (as :func:`describe_policy`
+        records them); ``{}`` for a baseline.
+
+    Raises:
+        ConfigError: naming the spec and what is wrong.
+    """
+    from ctgym.observation import env_spaces
+
+    spec = parse_policy(spec) if isinstance(spec, str) else spec
+    cfg = config.with_overrides(spec.overrides())
+    policy = build_policy(spec, config=cfg, seed=0)
+    if spec.name != "ppo":
+        return {}
+    policy.check_spaces(*env_spaces(cfg))
+    return {k: policy.params()[k] for k in AGENT_IDENTITY}
+
+
+AGENT_IDENTITY = ("sha256", "num_timesteps")
+"""The keys of a trained agent's ``params()`` that identify its model file."""
 
 
 def describe_policy(policy, spec: PolicySpec | str) -> dict:
