@@ -10,6 +10,8 @@ masked pixels lose no probability to rounding). DQN's stochastic ``predict`` is 
 
 from __future__ import annotations
 
+import hashlib
+import io
 import json
 import zipfile
 from pathlib import Path
@@ -116,14 +118,19 @@ class MaskedAgent:
             raise ConfigError(f"MaskedAgent takes a MaskablePPO, PPO or DQN, got {type(model).__name__}")
         self.model = model
         self.path = None if path is None else str(path)
+        self.sha256: str | None = None  # of the file it was loaded from
         self._rng = np.random.default_rng(model.seed)
 
     @classmethod
     def load(cls, path: str | Path, device: str = "cpu") -> MaskedAgent:
         """Load a ``.zip`` written by ``ctgym train`` (or a training folder: its ``model.zip``)."""
         p = _resolve(path)
-        model = algorithm_class(saved_algorithm(p)).load(str(p), device=device)
-        return cls(model, p)
+        algorithm = saved_algorithm(p)
+        data = p.read_bytes()  # hashed and loaded from the same bytes, so the hash is the played model's
+        model = algorithm_class(algorithm).load(io.BytesIO(data), device=device)
+        agent = cls(model, p)
+        agent.sha256 = hashlib.sha256(data).hexdigest()
+        return agent
 
     @property
     def description(self) -> dict[str, Any]:
@@ -133,6 +140,33 @@ class MaskedAgent:
             "path": self.path,
             "num_timesteps": int(self.model.num_timesteps),
         }
+
+    def params(self) -> dict[str, Any]:
+        """What identifies the model that plays (JSON-able), for reports: its algorithm, trained
+        steps and the SHA-256 of the file it was loaded from (``None`` when not loaded from one)."""
+        return {
+            "algorithm": ALGORITHM_CLASSES[self.algorithm],
+            "num_timesteps": int(self.model.num_timesteps),
+            "sha256": self.sha256,
+        }
+
+    def check_spaces(self, observation_space, action_space) -> None:
+        """Raise ``ConfigError`` unless the model was trained on these spaces (an env's): the same
+        observation keys and shapes, and the same number of actions."""
+
+        def shapes(space):
+            if isinstance(getattr(space, "spaces", None), dict):
+                return {k: tuple(v.shape) for k, v in space.spaces.items()}
+            return f"{type(space).__name__}{tuple(getattr(space, 'shape', None) or ())}"
+
+        saved, expected = shapes(self.model.observation_space), shapes(observation_space)
+        n_saved, n_expected = getattr(self.model.action_space, "n", None), getattr(action_space, "n", None)
+        if saved != expected or n_saved != n_expected:
+            raise ConfigError(
+                f"agent {self.path!r} was trained on another environment (observation {saved}, {n_saved} actions) "
+                f"than this config gives (observation {expected}, {n_expected} actions): a model of another config, "
+                "or not saved by ctgym train"
+            )
 
     def predict(
         self,

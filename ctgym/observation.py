@@ -34,6 +34,7 @@ __all__ = [
     "PIXEL_KEYS",
     "RECON_SUMMARY_SHAPE",
     "build_observation",
+    "env_spaces",
     "observation_space",
 ]
 
@@ -56,6 +57,13 @@ def observation_space(npix: int, with_recon: bool = False, with_distance: bool =
     if with_recon:
         items["recon"] = spaces.Box(0.0, 1.0, RECON_SUMMARY_SHAPE, np.float32)
     return spaces.Dict(items)
+
+
+def env_spaces(config) -> tuple[spaces.Dict, spaces.Discrete]:
+    """``(observation_space, action_space)`` of an environment of ``config``: a pixel of the dense
+    sphere (``sphere.loop_nside``) per action, the optional keys the ``env`` section asks for."""
+    npix = 12 * config.sphere.loop_nside**2
+    return observation_space(npix, config.env.coarse_recon_obs, config.env.distance_obs), spaces.Discrete(npix)
 
 
 def build_observation(

@@ -8,14 +8,13 @@ from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
-from gymnasium import spaces
 
 from ctgym.acquisition import AcquisitionSession
 from ctgym.config import Config, load_config, torch_device
 from ctgym.ct.projector import clear_plan_cache
 from ctgym.errors import ConfigError, CtGymError, NonFiniteError, RobotError
 from ctgym.memory import release_free_memory
-from ctgym.observation import build_observation, observation_space
+from ctgym.observation import build_observation, env_spaces
 from ctgym.robot import RobotCell
 from ctgym.samples import Sample, draw_sample, get_sample, is_sample_set
 from ctgym.sphere import Outcome
@@ -152,10 +151,7 @@ class RoboticCTEnv(gym.Env):
         self.render_mode = render_mode
         self._sample_spec = sample
         self._fixed_sample = None if is_sample_set(sample) else _resolve_sample(sample)
-        npix = 12 * self.config.sphere.loop_nside**2
-        self.action_space = spaces.Discrete(npix)
-        env_cfg = self.config.env
-        self.observation_space = observation_space(npix, env_cfg.coarse_recon_obs, env_cfg.distance_obs)
+        self.observation_space, self.action_space = env_spaces(self.config)
         self._robot: RobotCell | None = None
         self._caches: dict[tuple, dict] = {}  # (sample key, noise seed) -> measurement cache, newest last
         self._store = None
