@@ -123,16 +123,19 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     from ctgym.benchmark import parse_sweep, run_benchmark
 
     sweep = parse_sweep(args.sweep) if args.sweep else None
-    samples = _names(args.samples) if args.samples else (["paper-1"] if sweep else ["paper-1", "paper-2"])
+    if args.samples is None:
+        samples = ["paper-1"] if sweep else ["paper-1", "paper-2"]
+    else:  # given, even empty: an empty list is refused, never the default
+        samples = _names(args.samples)
     summary = run_benchmark(
         config=args.config,
         policies=_names(args.policies),
         samples=samples,
         seeds=args.seeds,
-        out_dir=Path(args.out),
+        out_dir=args.out,
         budget=args.budget,
         sweep=sweep,
-        metrics=_names(args.metrics) if args.metrics else None,
+        metrics=None if args.metrics is None else _names(args.metrics),
         workers=args.workers,
         executor=args.executor,
         ray_address=args.ray_address,

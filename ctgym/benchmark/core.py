@@ -2,14 +2,25 @@
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Sequence
+from contextlib import closing
 from pathlib import Path
 
 from ctgym.benchmark.episode import TOUR, EpisodeTask
 from ctgym.benchmark.executors import execute
-from ctgym.benchmark.store import check_manifest, read_episode, write_csv, write_episode
+from ctgym.benchmark.store import (
+    DamagedEpisode,
+    check_manifest,
+    episode_paths,
+    read_episode,
+    write_csv,
+    write_episode,
+)
 from ctgym.errors import ConfigError, SampleError
+from ctgym.outdir import check_out_dir
+from ctgym.process import sigterm_as_exit
 
 __all__ = [
     "MAX_SAMPLES",
@@ -39,7 +50,10 @@ def metric_names(records: Sequence[dict] = ()) -> tuple[str, ...]:
 
 
 def parse_sweep(items: Sequence[str]) -> dict[str, list[float]]:
-    """``["r=5,10,15", "s=5,10,20"]`` -> ``{"r": [5, 10, 15], "s": [5, 10, 20]}`` (both keys required)."""
+    """``["r=5,10,15", "s=5,10,20"]`` -> ``{"r": [5, 10, 15], "s": [5, 10, 20]}`` (both keys required,
+    each value in the range of the inverse-power spec's parameter)."""
+    from ctgym.policies import parameter_range
+
     out: dict[str, list[float]] = {}
     for item in items:
         key, sep, values = item.partition("=")
@@ -51,6 +65,10 @@ def parse_sweep(items: Sequence[str]) -> dict[str, list[float]]:
             raise ConfigError(f"--sweep {item!r}: values must be numbers separated by commas") from None
         if not out[key]:
             raise ConfigError(f"--sweep {item!r}: no values")
+        param = parameter_range("inverse-power", key)
+        bad = [v for v in out[key] if not param.contains(v)]
+        if bad:
+            raise ConfigError(f"--sweep {item!r}: {key} must be {param.allowed()}, got {bad[0]:g}")
     if set(out) != set(SWEEP_KEYS):
         raise ConfigError(f"--sweep needs both r=LIST and s=LIST, got {' '.join(items)!r}")
     return out
@@ -60,7 +78,7 @@ def sweep_policies(sweep: dict[str, list[float]]) -> list[str]:
     """The inverse-power specs of a sweep, ``r`` slowest."""
     from ctgym.policies import parse_policy
 
-    return [parse_policy(f"inverse-power:r={r:g}:s={s:g}").text for r in sweep["r"] for s in sweep["s"]]
+    return [parse_policy(f"inverse-power:r={r!r}:s={s!r}").text for r in sweep["r"] for s in sweep["s"]]
 
 
 MAX_SAMPLES = 1000
@@ -88,8 +106,10 @@ def expand_samples(samples: Sequence[str]) -> list[str]:
 
 
 def _validate(config, policies, samples, seeds, budget, metrics):
+    """Everything a benchmark is given, checked before anything is written: ``(cfg, specs,
+    config hash, agents)``, ``agents`` the identity of each trained agent's model file by spec."""
     from ctgym.config import config_hash, load_config
-    from ctgym.policies import parse_policy, policy_names
+    from ctgym.policies import check_policy, parse_policy, policy_names
     from ctgym.samples import get_sample, list_samples
 
     cfg = load_config(config)
@@ -109,12 +129,19 @@ def _validate(config, policies, samples, seeds, budget, metrics):
     if budget is not None and budget != WHOLE_SPHERE_BUDGET:
         if isinstance(budget, bool) or not isinstance(budget, int) or budget < 1:
             raise ConfigError(f"budget must be a positive integer or {WHOLE_SPHERE_BUDGET!r}, got {budget!r}")
+    if metrics is not None and not metrics:
+        raise ConfigError(f"no metrics given; allowed: {', '.join(metric_names())} (or leave --metrics out: all)")
     if metrics:
         known = metric_names()
         bad = [m for m in metrics if known and m not in known]
         if bad:
             raise ConfigError(f"unknown metric(s) {', '.join(bad)}; allowed: {', '.join(known)}")
-    return cfg, specs, config_hash(cfg)
+    agents = {}
+    for spec in specs:
+        identity = check_policy(spec, cfg)
+        if identity:
+            agents[spec] = identity
+    return cfg, specs, config_hash(cfg), agents
 
 
 def plan(config: str, specs: Sequence[str], samples: Sequence[str], seeds: int, budget, cfg) -> list[EpisodeTask]:
@@ -138,7 +165,7 @@ def run_benchmark(
     policies: Sequence[str] = ("inverse-power", "whole-sphere", "random"),
     samples: Sequence[str] = ("paper-1",),
     seeds: int = 1,
-    out_dir: Path = Path("runs/benchmark"),
+    out_dir: str | Path = "runs/benchmark",
     budget: int | str | None = None,
     sweep: dict[str, list[float]] | None = None,
     metrics: Sequence[str] | None = None,
@@ -160,15 +187,24 @@ def run_benchmark(
         metrics: the metrics the report's tables show (default: all).
         workers, executor, ray_address: see ``ctgym.benchmark.executors.execute``.
 
+    Everything is checked before anything is written (the output folder, every argument, each
+    policy built once, an agent file's model against the config's spaces); SIGTERM stops the run
+    as Ctrl-C does. A rerun resumes: finished episodes are kept, damaged ones run again.
+
     Returns:
-        ``{"episodes": total, "ran": newly run, "skipped": already finished, "wall_s": seconds}``.
+        ``{"episodes": total, "ran": newly run, "skipped": already finished, "rerun": the damaged
+        episode files run again, "wall_s": seconds}``.
+
+    Raises:
+        ConfigError, SampleError: a bad argument or output folder, or a folder holding another
+            benchmark (or a changed agent file), before any episode runs.
     """
     t0 = time.perf_counter()
-    out_dir = Path(out_dir)
+    out_dir = check_out_dir(out_dir)
     if sweep is not None:
         policies = sweep_policies(sweep)
     samples = expand_samples(samples)
-    cfg, specs, chash = _validate(config, list(policies), samples, seeds, budget, metrics)
+    cfg, specs, chash, agents = _validate(config, list(policies), samples, seeds, budget, metrics)
     manifest = {
         "config": str(config),
         "config_hash": chash,
@@ -178,17 +214,26 @@ def run_benchmark(
         "budget": budget,
         "sweep": sweep,
     }
-    check_manifest(out_dir, manifest)
+    if agents:  # only then: folders of benchmarks without agents keep their manifest
+        manifest["agents"] = agents
+    with sigterm_as_exit():  # as Ctrl-C: the workers are stopped, finished episodes kept
+        check_manifest(out_dir, manifest)
+        return _run(out_dir, manifest, cfg, budget, metrics, workers, executor, ray_address, progress, t0)
 
+
+def _run(out_dir, manifest, cfg, budget, metrics, workers, executor, ray_address, progress, t0) -> dict:
+    config, specs, samples, seeds = manifest["config"], manifest["policies"], manifest["samples"], manifest["seeds"]
+    agents = manifest.get("agents", {})
     bar = _bar(progress)
     ran = skipped = 0
+    rerun: list[str] = []
 
     def run(tasks):
         nonlocal ran, skipped
         out = {}
         todo = []
         for task in tasks:
-            record = read_episode(out_dir, task)
+            record = _finished(out_dir, task, agents, rerun)
             if record is None:
                 todo.append(task)
             else:
@@ -200,12 +245,14 @@ def run_benchmark(
         # a sample's episodes back to back: a worker keeps an env per sample, whose cache then
         # replays the sample's scout scan for every policy after the first (same figures, less time)
         todo.sort(key=lambda t: (t.sample, t.config))
-        for task, record, volume in execute(todo, executor=executor, workers=workers, address=ray_address):
-            write_episode(out_dir, task, record, volume)
-            out[task] = record
-            ran += 1
-            if bar is not None:
-                bar.update(1)
+        with closing(execute(todo, executor=executor, workers=workers, address=ray_address)) as results:
+            for task, record, volume in results:
+                _check_played(task, record, agents)
+                write_episode(out_dir, task, record, volume)
+                out[task] = record
+                ran += 1
+                if bar is not None:
+                    bar.update(1)
         return out
 
     records: dict[EpisodeTask, dict] = {}
@@ -245,7 +292,49 @@ def run_benchmark(
         manifest,
         list(metrics) if metrics else list(names),
     )
-    return {"episodes": len(rows), "ran": ran, "skipped": skipped, "wall_s": time.perf_counter() - t0}
+    return {
+        "episodes": len(rows),
+        "ran": ran,
+        "skipped": skipped,
+        "rerun": rerun,
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def _played_agent(record: dict) -> dict:
+    from ctgym.policies import AGENT_IDENTITY
+
+    params = record.get("played", {}).get("params", {})
+    return {k: params.get(k) for k in AGENT_IDENTITY}
+
+
+def _finished(out_dir: Path, task: EpisodeTask, agents: dict, rerun: list[str]) -> dict | None:
+    """A finished episode's record, or ``None`` (to be run); a damaged episode, or one another
+    agent file played, is to be run again, and said so on stderr (its file appended to ``rerun``)."""
+    try:
+        record = read_episode(out_dir, task)
+    except DamagedEpisode as exc:
+        rerun.append(str(exc.path))
+        print(f"ctgym: {exc.path} is damaged ({exc.why}); running that episode again", file=sys.stderr)
+        return None
+    if record is not None and task.policy in agents and _played_agent(record) != agents[task.policy]:
+        path = episode_paths(out_dir, task)[0]
+        path.unlink()
+        rerun.append(str(path))
+        print(f"ctgym: {path} was played by another agent file; running that episode again", file=sys.stderr)
+        return None
+    return record
+
+
+def _check_played(task: EpisodeTask, record: dict, agents: dict) -> None:
+    """Refuse an episode that another model file played than the one the benchmark started with."""
+    expected = agents.get(task.policy)
+    if expected is not None and _played_agent(record) != expected:
+        raise ConfigError(
+            f"agent file {task.policy.partition(':')[2]!r} changed while the benchmark ran (sha256 "
+            f"{expected['sha256'][:12]} at the start, {str(_played_agent(record)['sha256'])[:12]} in an episode); "
+            "put the first file back and rerun to resume"
+        )
 
 
 def _bar(enabled: bool):

@@ -8,7 +8,9 @@ machine needs no shared file system.
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator, Sequence
+import signal
+import threading
+from collections.abc import Generator, Sequence
 
 import numpy as np
 
@@ -37,7 +39,7 @@ def ray_available() -> bool:
     return True
 
 
-def _local(tasks: Sequence[EpisodeTask], workers: int) -> Iterator[tuple[EpisodeTask, dict, np.ndarray]]:
+def _local(tasks: Sequence[EpisodeTask], workers: int) -> Generator[tuple[EpisodeTask, dict, np.ndarray], None, None]:
     if workers == 1:
         for task in tasks:
             yield (task, *run_task(task))
@@ -45,7 +47,11 @@ def _local(tasks: Sequence[EpisodeTask], workers: int) -> Iterator[tuple[Episode
     import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+    from ctgym.process import exit_with_parent
+
+    pool = ProcessPoolExecutor(
+        max_workers=workers, mp_context=mp.get_context("spawn"), initializer=exit_with_parent, initargs=(os.getpid(),)
+    )
     pending = {pool.submit(run_task, task): task for task in tasks}
     try:
         while pending:
@@ -53,22 +59,40 @@ def _local(tasks: Sequence[EpisodeTask], workers: int) -> Iterator[tuple[Episode
             for future in done:
                 task = pending.pop(future)
                 yield (task, *future.result())
-    finally:  # interrupted: queued episodes are dropped, running ones are not waited for
-        pool.shutdown(wait=not pending, cancel_futures=True)
+    finally:  # interrupted or failed: queued episodes are dropped, running ones stopped
+        if pending:
+            _stop_workers(pool)
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _stop_workers(pool) -> None:
+    """Terminate a process pool's workers (their episodes are lost) and wait for them to exit."""
+    # the pool's own processes: ProcessPoolExecutor has no public way to stop running work
+    # before Python 3.14 (terminate_workers)
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    for p in processes:
+        p.terminate()
+    for p in processes:
+        p.join(timeout=10)
+        if p.is_alive():
+            p.kill()
+            p.join()
 
 
 def _ray(
     tasks: Sequence[EpisodeTask], workers: int, address: str | None
-) -> Iterator[tuple[EpisodeTask, dict, np.ndarray]]:
+) -> Generator[tuple[EpisodeTask, dict, np.ndarray], None, None]:
     import ray
 
     started = False
     if not ray.is_initialized():
+        sigterm = signal.getsignal(signal.SIGTERM)
         if address:
             ray.init(address=address, log_to_driver=False)
         else:
             ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
         started = True
+        _restore_sigterm(sigterm)
     try:
         remote = ray.remote(num_cpus=1, max_retries=0)(run_task)
         refs = {remote.remote(task.as_dict()): task for task in tasks}
@@ -85,10 +109,21 @@ def _ray(
             ray.shutdown()
 
 
+def _restore_sigterm(handler) -> None:
+    """Put back the SIGTERM handler ``ray.init`` replaced with its own (``sys.exit(15)``, or an abort
+    in its C++ core), so that SIGTERM stops a Ray benchmark as it stops a local one."""
+    if handler is not None and threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, handler)
+
+
 def execute(
     tasks: Sequence[EpisodeTask], *, executor: str = "local", workers: int | None = None, address: str | None = None
-) -> Iterator[tuple[EpisodeTask, dict, np.ndarray]]:
+) -> Generator[tuple[EpisodeTask, dict, np.ndarray], None, None]:
     """Run ``tasks``; yield ``(task, record, volume)`` as each finishes.
+
+    Returns a generator: closing it before the end (an interruption, an error) stops the
+    episodes still running (local workers terminated, Ray tasks cancelled). Local workers also
+    end on their own when this process dies (``ctgym.process.exit_with_parent``).
 
     Args:
         executor: ``"local"`` (worker processes; one worker runs in this process) or ``"ray"``.
@@ -104,7 +139,7 @@ def execute(
     if executor == "ray" and not ray_available():
         raise ConfigError(f"--executor ray needs Ray, which is not installed; install it with {RAY_INSTALL}")
     if not tasks:
-        return iter(())
+        return (item for item in ())
     workers = int(workers) if workers is not None else max(1, min(len(tasks), _cpus()))
     if executor == "ray":
         return _ray(tasks, workers, address)

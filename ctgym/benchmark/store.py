@@ -4,7 +4,7 @@ interrupted benchmark leaves finished episodes whole and nothing half-written.
 
 | path | content |
 | --- | --- |
-| ``benchmark.json`` | the arguments of the first run; a rerun must give the same |
+| ``benchmark.json`` | the arguments of the first run (an agent file's hash and steps too); a rerun must give the same |
 | ``episodes/<key>.json`` | one finished episode's record (written last) |
 | ``episodes/<key>.npy`` | its final reconstruction, float32 ``(nz, ny, nx)``, 1/mm (written first) |
 | ``results.csv`` | one row per episode (see ``CSV_COLUMNS``) |
@@ -16,22 +16,25 @@ import csv
 import hashlib
 import io
 import json
-import os
 import re
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from ctgym.benchmark.episode import EpisodeTask
 from ctgym.errors import ConfigError
+from ctgym.outdir import write_atomic
 
 __all__ = [
     "CSV_COLUMNS",
+    "MANIFEST",
     "TIMING_COLUMNS",
+    "DamagedEpisode",
     "check_manifest",
     "csv_columns",
     "episode_key",
+    "episode_paths",
+    "finished_episodes",
     "read_episode",
     "write_atomic",
     "write_csv",
@@ -60,20 +63,6 @@ TIMING_COLUMNS = ("compute_time_s",)
 """Columns that vary from run to run of the same episode (wall-clock time)."""
 
 
-def write_atomic(path: Path, data: bytes | str) -> None:
-    """Write ``data`` to ``path`` through a temporary sibling and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data.encode() if isinstance(data, str) else data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def dumps(obj) -> str:
     """Strict JSON (no NaN or Infinity)."""
     return json.dumps(obj, indent=2, allow_nan=False)
@@ -86,7 +75,8 @@ def episode_key(task: EpisodeTask) -> str:
     return f"{slug}--{digest}"
 
 
-def _paths(out_dir: Path, task: EpisodeTask) -> tuple[Path, Path]:
+def episode_paths(out_dir: Path, task: EpisodeTask) -> tuple[Path, Path]:
+    """``(record, reconstruction)`` paths of a task's episode."""
     # appended, not with_suffix: a key holds dots (ppo:PATH.zip, r=7.5), and with_suffix would
     # cut the key at its last dot, so tasks that differ after it would share one file
     base = str(Path(out_dir) / "episodes" / episode_key(task))
@@ -95,37 +85,105 @@ def _paths(out_dir: Path, task: EpisodeTask) -> tuple[Path, Path]:
 
 def write_episode(out_dir: Path, task: EpisodeTask, record: dict, volume: np.ndarray) -> None:
     """Write an episode's reconstruction, then its record (the record marks it finished)."""
-    json_path, npy_path = _paths(out_dir, task)
+    json_path, npy_path = episode_paths(out_dir, task)
     buf = io.BytesIO()
     np.save(buf, np.asarray(volume, dtype=np.float32))
     write_atomic(npy_path, buf.getvalue())
     write_atomic(json_path, dumps(record))
 
 
+class DamagedEpisode(Exception):
+    """An episode's files are on disk but cannot be read back (``path``: the damaged file)."""
+
+    def __init__(self, path: Path, why: str):
+        super().__init__(f"{path}: {why}")
+        self.path, self.why = Path(path), why
+
+
 def read_episode(out_dir: Path, task: EpisodeTask) -> dict | None:
     """The record of a finished episode, or ``None`` if it has not finished: an episode is
-    finished when both its record and its reconstruction are on disk."""
-    json_path, npy_path = _paths(out_dir, task)
+    finished when both its record and its reconstruction are on disk.
+
+    Raises:
+        DamagedEpisode: the record is not a JSON record of ``task``, or the reconstruction is not
+            a whole ``.npy`` file; the record is removed, so the episode reads as unfinished.
+    """
+    json_path, npy_path = episode_paths(out_dir, task)
     if not (json_path.is_file() and npy_path.is_file()):
         return None
-    record = json.loads(json_path.read_text())
-    return record if record.get("task") == json.loads(json.dumps(task.as_dict())) else None
+    try:
+        record = json.loads(json_path.read_text())
+        if not isinstance(record, dict) or record.get("task") != json.loads(json.dumps(task.as_dict())):
+            raise DamagedEpisode(json_path, "not the record of this episode")
+        _check_npy(npy_path)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        json_path.unlink(missing_ok=True)
+        raise DamagedEpisode(json_path, str(exc)) from None
+    except DamagedEpisode:
+        json_path.unlink(missing_ok=True)
+        raise
+    return record
+
+
+def _check_npy(path: Path) -> None:
+    """Raise ``DamagedEpisode`` unless ``path`` holds a whole float32 ``.npy`` array (header and size)."""
+    readers = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
+    try:
+        with open(path, "rb") as fh:
+            version = np.lib.format.read_magic(fh)
+            if version not in readers:
+                raise ValueError(f".npy version {version}")
+            shape, _, dtype = readers[version](fh)
+            offset = fh.tell()
+    except (OSError, ValueError) as exc:
+        raise DamagedEpisode(path, f"not a .npy file ({exc})") from None
+    expected = offset + int(np.prod(shape)) * dtype.itemsize
+    size = path.stat().st_size
+    if dtype != np.float32 or size != expected:
+        raise DamagedEpisode(path, f"{size} bytes, a whole {dtype} array of shape {shape} takes {expected}")
 
 
 def read_volume(out_dir: Path, task: EpisodeTask) -> np.ndarray | None:
-    _, npy_path = _paths(out_dir, task)
+    _, npy_path = episode_paths(out_dir, task)
     return np.load(npy_path) if npy_path.is_file() else None
+
+
+MANIFEST = "benchmark.json"
+"""The file in a benchmark folder that records its arguments."""
+
+
+def finished_episodes(out_dir: Path) -> int:
+    """How many episode records a benchmark folder holds (finished episodes, damaged ones included)."""
+    folder = Path(out_dir) / "episodes"
+    return sum(1 for _ in folder.glob("*.json")) if folder.is_dir() else 0
 
 
 def check_manifest(out_dir: Path, manifest: dict) -> None:
     """Record the arguments of a new benchmark folder, or check a rerun's against them.
 
+    A folder with no finished episode holds nothing to protect: its manifest (from a run that
+    failed or was stopped before its first episode finished) is replaced.
+
     Raises:
-        ConfigError: the folder holds another benchmark (the differing arguments named).
+        ConfigError: the folder holds another benchmark (the differing arguments named), an
+            agent file changed since the first run (named), a damaged manifest, or files that
+            are not a benchmark's.
     """
-    path = Path(out_dir) / "benchmark.json"
-    if path.is_file():
-        old = json.loads(path.read_text())
+    out_dir = Path(out_dir)
+    path = out_dir / MANIFEST
+    n = finished_episodes(out_dir)
+    if path.is_file() and n:
+        try:
+            old = json.loads(path.read_text())
+            if not isinstance(old, dict):
+                raise ValueError(f"a JSON {type(old).__name__}, not an object")
+        except (OSError, UnicodeDecodeError, ValueError) as exc:
+            raise ConfigError(
+                f"{str(path)!r} is damaged ({exc}); it records the arguments of the benchmark whose {n} finished "
+                f"episode(s) are in {str(out_dir)!r}: restore it, or delete {str(out_dir)!r} to start again, or "
+                "choose another --out"
+            ) from None
+        _check_agents(out_dir, old.get("agents") or {}, manifest.get("agents") or {})
         diff = [k for k in sorted(set(old) | set(manifest)) if old.get(k) != manifest.get(k)]
         if diff:
             detail = "; ".join(f"{k}: first run {old.get(k)!r}, now {manifest.get(k)!r}" for k in diff)
@@ -134,9 +192,29 @@ def check_manifest(out_dir: Path, manifest: dict) -> None:
                 "rerun with the same arguments to resume it, or choose another --out"
             )
         return
-    if Path(out_dir).exists() and any(p.name != "benchmark.json" for p in Path(out_dir).iterdir()):
+    if out_dir.exists() and any(not _ours(p, path.is_file()) for p in out_dir.iterdir()):
         raise ConfigError(f"{str(out_dir)!r} exists and is not a benchmark folder; choose another --out")
     write_atomic(path, dumps(manifest))
+
+
+def _ours(p: Path, has_manifest: bool) -> bool:
+    """Whether a benchmark could have left ``p`` in its folder (with its manifest: its outputs,
+    a temporary file; without: nothing)."""
+    outputs = {MANIFEST, "episodes", "figures", "results.csv", "report.md"}
+    return has_manifest and (p.name in outputs or p.name.startswith("."))
+
+
+def _check_agents(out_dir: Path, old: dict, new: dict) -> None:
+    """Refuse a resume whose agent files are not the ones the first run played."""
+    for spec, first in old.items():
+        now = new.get(spec)
+        if now is not None and now != first:
+            raise ConfigError(
+                f"agent file {spec.partition(':')[2]!r} has changed since the benchmark in {str(out_dir)!r} started "
+                f"(sha256 {first.get('sha256', '?')[:12]}, {first.get('num_timesteps')} steps then; "
+                f"{now.get('sha256', '?')[:12]}, {now.get('num_timesteps')} steps now): put the first file back to "
+                "resume, or choose another --out"
+            )
 
 
 def csv_columns(metric_names) -> list[str]:

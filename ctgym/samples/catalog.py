@@ -69,6 +69,12 @@ def sample_seeds(spec) -> range | None:
         return split_seeds(parts[1])
     if len(parts) == 3 and parts[1] in SPLITS:
         lo, _, hi = parts[2].partition("-")
+        if not lo:  # "-3": a negative index, not a range
+            n = len(SPLITS[parts[1]])
+            raise SampleError(
+                f"sample {spec!r}: member {parts[2]!r} of split {parts[1]!r} is not a non-negative integer; "
+                f"give <i> or <i>-<j> with indices 0-{n - 1} (it has {n} samples)"
+            )
         first = _int(lo, spec, "member index")
         last = _int(hi, spec, "last member index") if hi else first
         if last < first:
