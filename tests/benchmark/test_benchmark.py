@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import stat
 from pathlib import Path
 
 import pytest
@@ -80,6 +81,10 @@ def test_benchmark_writes_csv_report_and_figures(local_run):
         _strict(path.read_text())
     assert {p.name for p in (local_run / "figures").iterdir()} == {"trajectories_paper-1.png", "profiles_paper-1.png"}
     assert not [p for p in local_run.rglob(".*")]  # no temporary left
+    umask = os.umask(0)
+    os.umask(umask)
+    for path in local_run.rglob("*"):  # the umask's modes, as ctgym run's
+        assert stat.S_IMODE(path.stat().st_mode) == (0o777 if path.is_dir() else 0o666) & ~umask, path
 
 
 def test_resume_skips_finished_episodes(local_run, counted, capsys):
