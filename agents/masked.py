@@ -10,6 +10,8 @@ masked pixels lose no probability to rounding). DQN's stochastic ``predict`` is 
 
 from __future__ import annotations
 
+import hashlib
+import io
 import json
 import pickle
 import warnings
@@ -237,6 +239,7 @@ class MaskedAgent:
             raise ConfigError(f"MaskedAgent takes a MaskablePPO, PPO or DQN, got {type(model).__name__}")
         self.model = model
         self.path = None if path is None else str(path)
+        self.sha256: str | None = None  # of the file it was loaded from
         self._rng = np.random.default_rng(model.seed)
 
     @classmethod
@@ -250,14 +253,17 @@ class MaskedAgent:
                 f"agent {str(p)!r} observes {obs} and acts in {act}: not an agent of ctgym/RoboticCT-v0 "
                 "(a Dict observation with an action_mask, one Discrete action a pixel)"
             )
+        data = p.read_bytes()  # hashed and loaded from the same bytes, so the hash is the played model's
         try:  # a file that passes the checks above and still does not load is a forged or torn one
-            model = cls_.load(str(p), device=device)
+            model = cls_.load(io.BytesIO(data), device=device)
         except (KeyError, ValueError, RuntimeError, TypeError, AttributeError, EOFError, pickle.UnpicklingError) as exc:
             raise ConfigError(
                 f"agent {str(p)!r} does not load as a {cls_.__name__} ({type(exc).__name__}: {exc}); "
                 "is it a model saved by ctgym train?"
             ) from None
-        return cls(model, p)
+        agent = cls(model, p)
+        agent.sha256 = hashlib.sha256(data).hexdigest()
+        return agent
 
     @property
     def description(self) -> dict[str, Any]:
@@ -266,6 +272,15 @@ class MaskedAgent:
             "algorithm": ALGORITHM_CLASSES[self.algorithm],
             "path": self.path,
             "num_timesteps": int(self.model.num_timesteps),
+        }
+
+    def params(self) -> dict[str, Any]:
+        """What identifies the model that plays (JSON-able), for reports: its algorithm, trained
+        steps and the SHA-256 of the file it was loaded from (``None`` when not loaded from one)."""
+        return {
+            "algorithm": ALGORITHM_CLASSES[self.algorithm],
+            "num_timesteps": int(self.model.num_timesteps),
+            "sha256": self.sha256,
         }
 
     def predict(

@@ -1,19 +1,22 @@
-"""Output paths checked before any work: a command that runs for minutes or hours fails at once,
-with one line naming the path, rather than with a traceback at its first write.
+"""Output folders: checked before any work, written so that nothing half-written is left.
 
-``check_out_dir`` is the one check of ``ctgym run``, ``ctgym train`` and ``ctgym dataset build``
-(and of an env's ``measurement_store``); what an existing folder may be (a run to replace, a run
-to resume, a data set to fill) each command decides itself.
+``check_out_dir`` is the one check of ``ctgym run``, ``ctgym benchmark``, ``ctgym train`` and
+``ctgym dataset build`` (and of an env's ``measurement_store``): a command that runs for minutes
+or hours fails at once, with one line naming the path, rather than with a traceback at its first
+write. What an existing folder may be (a run to replace, a run to resume, a data set to fill)
+each command decides itself. ``write_atomic`` writes one file through a temporary sibling and a
+rename, with the mode the umask gives.
 """
 
 from __future__ import annotations
 
+import os
 import secrets
 from pathlib import Path
 
 from ctgym.errors import ConfigError
 
-__all__ = ["check_out_dir"]
+__all__ = ["check_out_dir", "write_atomic"]
 
 
 def check_out_dir(path, *, what: str = "--out", beside: bool = False) -> Path:
@@ -57,3 +60,19 @@ def _nearest_existing(path: Path) -> Path:
     while not path.exists():
         path = path.parent
     return path
+
+
+def write_atomic(path: Path, data: bytes | str) -> None:
+    """Write ``data`` to ``path`` through a temporary sibling and a rename (folders made as
+    needed). The file gets the mode the umask gives (``0o666 & ~umask``), as ``open`` would."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)  # the umask applies, as with open()
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data.encode() if isinstance(data, str) else data)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise

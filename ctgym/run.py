@@ -25,10 +25,7 @@ import csv
 import json
 import secrets
 import shutil
-import signal
-import threading
 import time
-from contextlib import contextmanager
 from pathlib import Path
 
 import healpy as hp
@@ -37,6 +34,7 @@ import numpy as np
 from ctgym.document import Block, Figure, Heading, Paragraph, Table, to_html, to_markdown
 from ctgym.errors import ConfigError, RobotError
 from ctgym.outdir import check_out_dir
+from ctgym.process import sigterm_as_exit
 from ctgym.sphere import Outcome
 
 __all__ = ["figure_text", "run_episode"]
@@ -101,7 +99,7 @@ def run_episode(
         arm_view, why = _arm_view(session)
         report["render"] = {"arm_panel": arm_view is not None, "why": why}
 
-    with _sigterm_as_exit():
+    with sigterm_as_exit():
         _write_outputs(out_dir, force, session, report, volume, played["name"], arm_view)
     return report
 
@@ -133,23 +131,6 @@ def _check_run_out(out_dir, force: bool) -> Path:
                 "replaces only such a folder"
             )
     return out_dir
-
-
-@contextmanager
-def _sigterm_as_exit():
-    """SIGTERM raises ``SystemExit(143)`` inside the block, so cleanup handlers run (main thread only)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum, frame):
-        raise SystemExit(128 + signum)
-
-    previous = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 def _write_outputs(out_dir: Path, force: bool, session, report: dict, volume, policy_name: str, arm_view) -> None:

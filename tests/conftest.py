@@ -106,6 +106,8 @@ def html_matches_markdown():
         return page
 
     return check
+
+
 @pytest.fixture(scope="session")
 def micro_session():
     """The MICRO env overrides, for session-scoped fixtures (a copy: never changed in place)."""

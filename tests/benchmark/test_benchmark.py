@@ -7,6 +7,7 @@ import csv
 import json
 import os
 import shutil
+import stat
 import subprocess
 from pathlib import Path
 
@@ -86,6 +87,10 @@ def test_benchmark_writes_csv_report_and_figures(local_run, html_matches_markdow
     assert [alt for alt, _ in page.images] == ["trajectories on paper-1", "slices and line profiles on paper-1"]
     assert len(page.tables) == 2  # the episodes and paper-1's
     assert not [p for p in local_run.rglob(".*")]  # no temporary left
+    umask = os.umask(0)
+    os.umask(umask)
+    for path in local_run.rglob("*"):  # the umask's modes, as ctgym run's
+        assert stat.S_IMODE(path.stat().st_mode) == (0o777 if path.is_dir() else 0o666) & ~umask, path
 
 
 _BROWSERS = ("chromium", "chromium-browser", "google-chrome")
