@@ -1,6 +1,9 @@
 """Procedural absorbers of five metals: drawn by their weights from a stream of their own, the
 shapes of every seed unchanged from the aluminium-only generator."""
 
+import hashlib
+import re
+
 import numpy as np
 import pytest
 
@@ -8,18 +11,30 @@ from ctgym.errors import SampleError
 from ctgym.samples import get_sample, random_sample, split_seeds
 from ctgym.samples.procedural import ABSORBER_METALS, MATERIAL_TAG, draw_absorber_metal, material_stream
 
-# Sample.key of random_sample(default_rng(seed)) at the commit before the metals (8963f95), when
-# every absorber was aluminium: train, validation and test seeds.
+# Content keys of random_sample(default_rng(seed)) at the commit before the metals (8963f95), when
+# every absorber was aluminium (train, validation and test seeds), with every
+# float of a shape rounded to 10 significant digits: the shapes' tilted axes come from sin and
+# cos, whose last bit differs between NumPy builds, so full-precision keys are one machine's.
 ALUMINIUM_KEYS = {
-    0: "35deab22b033fdbde404",
-    7: "ede6cd6a80208b288037",
-    11: "210a0e9341b698bd091c",
-    99_999: "5333194f99b81f11f751",
-    1_000_000: "e138dbc332cf77e5446f",
-    1_000_063: "3ea40e92782af572084a",
-    2_000_000: "abaded5499036586df74",
-    2_000_007: "8d33907a02e2e06f673e",
+    0: "b8dc90470e0097b42eba",
+    7: "21930f1e567664d98e57",
+    11: "ff3a8b5f9ddf4a4f56fc",
+    99_999: "23782c8b4b739951e74a",
+    1_000_000: "cf62fbbf5a5b2ef6dd3d",
+    1_000_063: "2afbc1ef92b4c19c9f4a",
+    2_000_000: "e97f983e1c650d921cee",
+    2_000_007: "7af400855250033eb16c",
 }
+_FLOAT = re.compile(r"-?\d+\.\d+(?:e[-+]?\d+)?")
+
+
+def _rounded_key(sample) -> str:
+    """The sample's content key (``Sample.key``'s recipe) with each shape float to 10 digits."""
+    h = hashlib.sha256()
+    for p in sample.holder.parts + sample.parts:
+        shape = _FLOAT.sub(lambda m: f"{float(m.group()):.10g}", p.shape.key())
+        h.update(f"{shape}|{p.material}|{p.role}|{p.bounded};".encode())
+    return h.hexdigest()[:20]
 
 
 def test_weights_are_a_distribution_over_five_metals():
@@ -53,7 +68,7 @@ def test_shapes_are_those_of_the_aluminium_only_generator(seed):
     """The aluminium override reproduces the old sample bit for bit (its content key); the drawn
     metal changes the absorbers' material and nothing else."""
     old = random_sample(np.random.default_rng(seed), absorber_material="aluminium")
-    assert old.key == ALUMINIUM_KEYS[seed]
+    assert _rounded_key(old) == ALUMINIUM_KEYS[seed]
     new = get_sample(f"random:{seed}")
     metal = new.absorber_materials[0]
     assert [p.shape.key() for p in new.parts] == [p.shape.key() for p in old.parts]
