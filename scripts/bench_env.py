@@ -299,6 +299,7 @@ def main() -> None:
     parser.add_argument("--soak-every", type=int, default=500, help="soak: a table row every this many steps")
     parser.add_argument("--update-every", type=int, default=1, help="env.update_every of the pool figures")
     parser.add_argument("--pool-only", action="store_true", help="only the pool figures (train and fresh)")
+    parser.add_argument("--no-fresh", action="store_true", help="leave out fresh_steps_per_s")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
@@ -340,11 +341,17 @@ def main() -> None:
         result["train_steps_per_s"] = _pool_rate(
             args.config, args.pool, args.pool_steps, args.n_envs, 0, args.store, update_every=k
         )
+        if args.no_fresh:
+            return _emit(result, args.json)
         result["fresh_pool"] = args.fresh
         result["fresh_steps_per_s"] = _pool_rate(
             args.config, args.fresh, args.pool_steps, args.n_envs, seed=1, update_every=k
         )
-    if args.json:
+    _emit(result, args.json)
+
+
+def _emit(result: dict, as_json: bool) -> None:
+    if as_json:
         print(json.dumps(result, allow_nan=False))
         return
     print(f"{'figure':<26}{'value':>10}")
