@@ -112,3 +112,24 @@ def html_matches_markdown():
 def micro_session():
     """The MICRO env overrides, for session-scoped fixtures (a copy: never changed in place)."""
     return dict(MICRO)
+
+
+@pytest.fixture
+def refused_cleanly(capsys):
+    """``check(argv, words, folder)``: ``ctgym argv`` exits 2 with one last error line holding
+    every word of ``words``, and leaves ``folder``'s tree as it was."""
+    from ctgym.cli import main
+
+    def check(argv, words, folder: Path) -> None:
+        before = sorted(str(p.relative_to(folder)) for p in folder.rglob("*"))
+        try:
+            code = main(argv)
+        except SystemExit as exc:  # argparse's own errors
+            code = exc.code
+        assert code == 2
+        err = capsys.readouterr().err.strip().splitlines()[-1]
+        for w in words:
+            assert w in err, err
+        assert sorted(str(p.relative_to(folder)) for p in folder.rglob("*")) == before
+
+    return check

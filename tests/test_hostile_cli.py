@@ -45,21 +45,12 @@ CASES = {
 
 
 @pytest.mark.parametrize("argv, words", CASES.values(), ids=CASES.keys())
-def test_bad_command_line_exits_2_and_leaves_nothing(argv, words, tmp_path, capsys):
+def test_bad_command_line_exits_2_and_leaves_nothing(argv, words, tmp_path, refused_cleanly):
     (tmp_path / "file.txt").write_text("keep me")
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "notes.txt").write_text("mine")
     (tmp_path / "empty.yaml").write_text("")
-    before = _tree(tmp_path)
-    try:
-        code = main(argv(tmp_path))
-    except SystemExit as exc:  # argparse's own errors
-        code = exc.code
-    assert code == 2
-    err = capsys.readouterr().err.strip().splitlines()[-1]
-    for w in words:
-        assert w in err
-    assert _tree(tmp_path) == before
+    refused_cleanly(argv(tmp_path), words, tmp_path)
     assert (tmp_path / "file.txt").read_text() == "keep me"
 
 

@@ -12,7 +12,6 @@ import pytest
 
 import ctgym
 from ctgym.acquisition import AcquisitionSession
-from ctgym.cli import main
 from ctgym.config import load_config
 from ctgym.dataset import FORMAT_FILE, MeasurementStore
 from ctgym.dataset_build import build_dataset
@@ -46,18 +45,9 @@ BUILD_CASES = {
 
 
 @pytest.mark.parametrize(("argv", "words"), BUILD_CASES.values(), ids=BUILD_CASES.keys())
-def test_a_bad_build_is_refused_before_any_sample_is_simulated(argv, words, tmp_path, capsys, no_scan):
+def test_a_bad_build_is_refused_before_any_sample_is_simulated(argv, words, tmp_path, refused_cleanly, no_scan):
     (tmp_path / "file.txt").write_text("keep me")
-    before = _tree(tmp_path)
-    try:
-        code = main(argv(tmp_path))
-    except SystemExit as exc:  # argparse's own errors
-        code = exc.code
-    assert code == 2
-    err = capsys.readouterr().err.strip().splitlines()[-1]
-    for w in words:
-        assert w in err, err
-    assert _tree(tmp_path) == before
+    refused_cleanly(argv(tmp_path), words, tmp_path)
 
 
 @pytest.mark.parametrize("episodes", [0, -1, True, 1.5])

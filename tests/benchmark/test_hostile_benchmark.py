@@ -96,7 +96,11 @@ REFUSED = {
     "repeated key": ("inverse-power:r=5:r=6", [], ["r is given twice"]),
     "same spec twice": ("inverse-power:r=20:s=10,inverse-power:s=10:r=20", [], ["named twice"]),
     "not a zip": ("ppo:{notzip}", [], ["notzip.zip", "not a model saved by ctgym train"]),
-    "foreign model": ("ppo:{cartpole}", [], ["cartpole.zip", "does not fit the env", "Discrete(2)", "not ctgym's Dict observation"]),
+    "foreign model": (
+        "ppo:{cartpole}",
+        [],
+        ["cartpole.zip", "does not fit the env", "Discrete(2)", "not ctgym's Dict observation"],
+    ),
     "other config's model": ("ppo:{fast}", [], ["fast.zip", "does not fit the env", "768", "48"]),
     "bad sweep": ("random", ["--sweep", "r=5,-5", "s=10"], ["--sweep", "r must be", "from 0 to 90", "-5"]),
     "sweep s=0": ("random", ["--sweep", "r=5", "s=0,10"], ["--sweep", "s must be", "got 0"]),
