@@ -45,11 +45,12 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from ctgym.cache import LRUCache
 from ctgym.calibration import calibrated_or_commanded
 from ctgym.config import Config, config_hash, torch_device
 from ctgym.ct.physics import bin_measurement, ground_truth_volume, simulate
 from ctgym.ct.reconstruct import IncrementalCG, reconstruct
-from ctgym.ct.score import l0_scores
+from ctgym.ct.score import l0_counts, l0_scores
 from ctgym.ct.segment import segment, segmentation_regions
 from ctgym.errors import CalibrationError, CtGymError, SampleError
 from ctgym.geometry import BEAM_AXIS, ConeBeamGeometry, VolumeGeometry
@@ -62,6 +63,7 @@ from ctgym.sphere import Outcome, ScoreMap
 __all__ = [
     "PHASES",
     "SCOUT_PROBE",
+    "SCOUT_PROJECTORS",
     "Acquired",
     "AcquisitionSession",
     "FinalEvaluation",
@@ -71,6 +73,11 @@ __all__ = [
     "StepResult",
 ]
 
+SCOUT_PROJECTOR_BYTES = 512 << 20
+"""Bound on ``SCOUT_PROJECTORS``: about four samples' scout matrices at ``fast``."""
+SCOUT_PROJECTORS = LRUCache(max_bytes=SCOUT_PROJECTOR_BYTES, sizeof=lambda ops: sum(op.kept_bytes() for op in ops))
+"""The loop solver's projectors (with their sparse matrices) of the stored scout scans restored in
+this process, by scout key and device: a reset on a sample seen before reuses them."""
 SCOUT_PROBE = 8  # the scout gives up when this many imaged poses in a row fail calibration from its start
 PHASES = ("reference", "ik", "motion", "image", "restore", "reconstruct", "rescore", "quality")
 """The phases ``AcquisitionSession.timings`` times: the sample's truth and masks (built or read),
@@ -128,6 +135,11 @@ class StepResult(NamedTuple):
     streak: float | None = None  # its streak figure, 1/mm (None if not acquired or not defined on the grid)
     quality_ref: float | None = None  # the same two against the reference reconstruction x_ref
     streak_ref: float | None = None
+
+    def figures(self) -> dict:
+        """The loop figures this step computed, by name (``{}`` where it made no update)."""
+        names = ("quality", "streak", "quality_ref", "streak_ref")
+        return {name: getattr(self, name) for name in names if getattr(self, name) is not None}
 
 
 class ScoutState(NamedTuple):
@@ -236,6 +248,7 @@ class AcquisitionSession:
         self._segment_regions = None
         self._n_moves = 0
         self.scout_replayed = False  # the scout scan was restored from the measurement cache
+        self._pending: list[PoseRecord] = []  # acquired loop poses awaiting update()
 
     @contextmanager
     def _timed(self, phase: str):
@@ -353,7 +366,7 @@ class AcquisitionSession:
         with self._timed("restore"):
             stored = self._cache.get(key) if key is not None and self._cache is not None else None
             if stored is not None:
-                self._restore_scout(stored)
+                self._restore_scout(stored, key)
         if stored is not None:
             if progress is not None:
                 for rec in self.records:
@@ -389,8 +402,10 @@ class AcquisitionSession:
             segmentation=self.segmentation,
         )
 
-    def _restore_scout(self, state: ScoutState) -> None:
-        """Continue from a stored scout scan as if it had just run (the episode's generator too)."""
+    def _restore_scout(self, state: ScoutState, key: tuple) -> None:
+        """Continue from a stored scout scan as if it had just run (the episode's generator too).
+        The loop solver's projectors of a scan restored before in this process are reused
+        (``SCOUT_PROJECTORS``), so its matrices are not built again."""
         self.records = copy.deepcopy(state.records)
         self.pool.items = [a.to(self.device) for a in state.items]
         self.q = np.array(state.q, dtype=np.float64)
@@ -399,7 +414,13 @@ class AcquisitionSession:
         self.robot.skip_move_draws(self.rng, state.n_moves)
         rc = self.config.recon
         if state.recon is not None:
-            self._recon = IncrementalCG.from_state(state.recon, self.loop_vol, self.device, tikhonov=rc.tikhonov)
+            ops_key = (key, str(self.device))
+            ops = SCOUT_PROJECTORS.get(ops_key)
+            self._recon = IncrementalCG.from_state(
+                state.recon, self.loop_vol, self.device, tikhonov=rc.tikhonov, projectors=ops
+            )
+            if ops is None:
+                SCOUT_PROJECTORS.put(ops_key, self._recon.projectors())
             self.volume = self._recon.x.clone()
         else:
             self.volume = state.volume.to(self.device).clone()
@@ -455,8 +476,9 @@ class AcquisitionSession:
         raise CtGymError(msg)
 
     # ------------------------------------------------------------------ loop (III)
-    def step(self, dense_pixel: int) -> StepResult:
-        """Attempt one dense pixel and run the update of step III if it was acquired."""
+    def step(self, dense_pixel: int, *, update: bool = True) -> StepResult:
+        """Attempt one dense pixel; if it was acquired, run the update of step III (``update``)
+        or leave it pending for the next :meth:`update` (the figures are then ``None``)."""
         if self.dense is None:
             raise RuntimeError("call scout() before step()")
         pix = int(dense_pixel)
@@ -466,18 +488,37 @@ class AcquisitionSession:
             raise ValueError(f"pixel {pix} was already attempted")
         rec = self._attempt(self.dense.direction(pix), "loop", pix, pix)
         self.dense.set_outcome(pix, rec.outcome)
-        quality = streak = quality_ref = streak_ref = None
+        figures = {}
         if rec.outcome == Outcome.ACQUIRED:
-            with self._timed("reconstruct"):
-                self._update_reconstruction(self.config.recon.loop_iterations)
-            with self._timed("rescore"):
-                self._rescore()
-            self.dense.disc_update(pix, rec.score, np.radians(self.config.sphere.r_deg))
-            with self._timed("quality"):
-                figures = self.loop_figures()
-            quality, streak = figures["quality"], figures["streak"]
-            quality_ref, streak_ref = figures["quality_ref"], figures["streak_ref"]
-        return StepResult(rec.outcome, rec, quality, streak, quality_ref, streak_ref)
+            self._pending.append(rec)
+            if update:
+                figures = self.update()
+        return StepResult(
+            rec.outcome, rec, *(figures.get(k) for k in ("quality", "streak", "quality_ref", "streak_ref"))
+        )
+
+    @property
+    def n_pending(self) -> int:
+        """Acquired loop images not yet in the loop reconstruction and the scores."""
+        return len(self._pending)
+
+    def update(self) -> dict:
+        """Step III for the images acquired since the last update: the loop reconstruction's
+        ``recon.loop_iterations`` warm-started iterations over the whole pool, the re-scoring, each
+        pending pose's disc update (in the order acquired), and the loop figures
+        (:meth:`loop_figures`). ``{}`` when nothing is pending."""
+        if not self._pending:
+            return {}
+        with self._timed("reconstruct"):
+            self._update_reconstruction(self.config.recon.loop_iterations)
+        with self._timed("rescore"):
+            self._rescore()
+        r_rad = np.radians(self.config.sphere.r_deg)
+        for rec in self._pending:
+            self.dense.disc_update(rec.pixel, rec.score, r_rad)
+        self._pending = []
+        with self._timed("quality"):
+            return self.loop_figures()
 
     def _update_reconstruction(self, iterations: int) -> None:
         """Warm-started iterations on the whole pool; CG carries its state, so each update only
@@ -513,8 +554,12 @@ class AcquisitionSession:
             n_thresholds=sph.segment_thresholds,
             regions=self._regions(),
         )
-        _, _, geom = self.pool.stack("loop")
-        scores = l0_scores(seg.volume, self.loop_vol, geom)
+        if self._recon is not None and self._recon.n_views == self.n_acquired:
+            # the solver's projectors hold every pool view planned already (sparse matrices on the CPU)
+            scores = l0_counts(self._recon.project(seg.volume), seg.volume, self.loop_vol)
+        else:
+            _, _, geom = self.pool.stack("loop")
+            scores = l0_scores(seg.volume, self.loop_vol, geom)
         for rec in self.records:
             if rec.pool_index is not None:
                 rec.score = float(scores[rec.pool_index])

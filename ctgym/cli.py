@@ -67,7 +67,7 @@ def _cmd_reachability(args: argparse.Namespace) -> int:
 
 
 def _cmd_robot_table(args: argparse.Namespace) -> int:
-    from ctgym.dataset import store_pose_table
+    from ctgym.dataset_build import store_pose_table
 
     summary = store_pose_table(args.config, Path(args.out) if args.out is not None else None)
     print(json.dumps(summary, indent=2, allow_nan=False))
@@ -75,7 +75,7 @@ def _cmd_robot_table(args: argparse.Namespace) -> int:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from ctgym.run import run_episode
+    from ctgym.run import figure_text, run_episode
 
     report = run_episode(
         config=args.config,
@@ -86,15 +86,18 @@ def _cmd_run(args: argparse.Namespace) -> int:
         force=args.force,
         budget=args.budget,
         progress=not args.quiet,
+        render=args.render,
     )
     totals = report["totals"]
     print(
         f"acquired {totals['acquired']} images ({totals['attempted']} poses attempted) in "
         f"{totals['measurement_time_s'] / 60:.1f} min of measurement time; "
-        f"quality_ref {_figure(report['quality']['quality_ref'])} (against the ideal-data reference), "
-        f"RMSE {_figure(report['quality']['rmse'])} 1/mm, "
-        f"streak {_figure(report['quality']['streak'])} 1/mm (absorbers excluded) -> {args.out}"
+        f"quality_ref {figure_text(report['quality']['quality_ref'])} (against the ideal-data reference), "
+        f"RMSE {figure_text(report['quality']['rmse'])} 1/mm, "
+        f"streak {figure_text(report['quality']['streak'])} 1/mm (absorbers excluded) -> {args.out}"
     )
+    if report.get("render", {}).get("why"):
+        print(f"note: episode.png has no arm panel: {report['render']['why']}")
     if totals["segmented_voxels"] == 0:
         print(
             "note: the segmentation of the loop reconstruction stayed empty (no voxel above its threshold), so "
@@ -102,11 +105,6 @@ def _cmd_run(args: argparse.Namespace) -> int:
             "voxel (recon.extent_mm / recon.loop_shape) are not segmented"
         )
     return 0
-
-
-def _figure(value) -> str:
-    """A quality figure for the console: 4 significant digits, or n/a where it is missing."""
-    return "n/a" if value is None else f"{value:.4g}"
 
 
 def _names(text: str) -> list[str]:
@@ -131,16 +129,19 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     from ctgym.benchmark import parse_sweep, run_benchmark
 
     sweep = parse_sweep(args.sweep) if args.sweep else None
-    samples = _names(args.samples) if args.samples else (["paper-1"] if sweep else ["paper-1", "paper-2"])
+    if args.samples is None:
+        samples = ["paper-1"] if sweep else ["paper-1", "paper-2"]
+    else:  # given, even empty: an empty list is refused, never the default
+        samples = _names(args.samples)
     summary = run_benchmark(
         config=args.config,
         policies=_names(args.policies),
         samples=samples,
         seeds=args.seeds,
-        out_dir=Path(args.out),
+        out_dir=args.out,
         budget=args.budget,
         sweep=sweep,
-        metrics=_names(args.metrics) if args.metrics else None,
+        metrics=None if args.metrics is None else _names(args.metrics),
         workers=args.workers,
         executor=args.executor,
         ray_address=args.ray_address,
@@ -148,7 +149,8 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     )
     print(
         f"{summary['episodes']} episodes ({summary['ran']} run, {summary['skipped']} already finished) "
-        f"in {summary['wall_s']:.0f} s -> {Path(args.out) / 'results.csv'}, {Path(args.out) / 'report.md'}"
+        f"in {summary['wall_s']:.0f} s -> {Path(args.out) / 'results.csv'}, {Path(args.out) / 'report.md'}, "
+        f"{Path(args.out) / 'report.html'}"
     )
     return 0
 
@@ -156,8 +158,8 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
 def _cmd_train(args: argparse.Namespace) -> int:
     from ctgym.agents.train import train
 
+    model = train(args.config, args.out, resume=args.resume, force=args.force, progress=not args.quiet)
     out = Path(args.out)
-    model = train(args.config, out, resume=args.resume, force=args.force, progress=not args.quiet)
     summary = json.loads((out / "summary.json").read_text())
     best = summary["best_val_mean_reward"]
     print(
@@ -169,10 +171,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_dataset_build(args: argparse.Namespace) -> int:
-    from ctgym.dataset import build_dataset
+    from ctgym.dataset_build import build_dataset
 
     summary = build_dataset(
-        args.config, args.samples, Path(args.out), episodes=args.episodes, seed=args.seed, progress=not args.quiet
+        args.config, args.samples, args.out, episodes=args.episodes, seed=args.seed, progress=not args.quiet
     )
     print(
         f"{summary['built']} samples built, {summary['skipped']} already built; "
@@ -181,11 +183,24 @@ def _cmd_dataset_build(args: argparse.Namespace) -> int:
     return 0
 
 
+def _version() -> str:
+    """The installed distribution's version, else (run from a checkout) ``ctgym.__version__``."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("ctgym")
+    except PackageNotFoundError:
+        import ctgym
+
+        return ctgym.__version__
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="ctgym",
         description="Robotic X-ray CT pose selection: simulate acquisitions, run policies, benchmark.",
     )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     p = sub.add_parser("samples", help="list the built-in samples (or materials)")
@@ -208,6 +223,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--force", action="store_true", help="overwrite an existing output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--render",
+        action="store_true",
+        help="also save episode.png: score map, final reconstruction and the arm (the arm needs MUJOCO_GL=egl "
+        "or osmesa)",
+    )
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("benchmark", help="compare policies over samples and seeds on equal terms")
@@ -272,7 +293,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train", help="train an SB3 agent (MaskablePPO, PPO or DQN) from a training YAML")
     p.add_argument("--config", required=True, help="training YAML path or built-in name (configs/train/*.yaml)")
     p.add_argument("--out", required=True, help="output folder, e.g. runs/train/NAME")
-    p.add_argument("--resume", default=None, help="checkpoint .zip to continue from (keeps the step count)")
+    p.add_argument(
+        "--resume",
+        default=None,
+        help="checkpoint .zip of a run to continue (keeps the step count; what may change: docs/configs.md)",
+    )
     p.add_argument("--force", action="store_true", help="replace an existing output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_train)
@@ -283,8 +308,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--config", default="fast", help="env config name or YAML path (default: fast)")
     b.add_argument("--samples", default="random:train:0-63", help="sample set or name (default: random:train:0-63)")
     b.add_argument("--out", required=True, help="data set folder (shared by configs; built samples are skipped)")
-    b.add_argument("--episodes", type=int, default=1, help="random-pose episodes per sample (default: 1)")
-    b.add_argument("--seed", type=int, default=0, help="seed of the first episode (default: 0)")
+    b.add_argument(
+        "--episodes", type=_int_at_least(1), default=1, help="random-pose episodes per sample, >= 1 (default: 1)"
+    )
+    b.add_argument("--seed", type=_int_at_least(0), default=0, help="seed of the first episode, >= 0 (default: 0)")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
     b.set_defaults(func=_cmd_dataset_build)
     return parser

@@ -15,6 +15,8 @@ and an existing ``out_dir`` is replaced only with ``force`` and only if it is a 
 | ``geometry.npy`` | ASTRA ``cone_vec`` rows ``(V, 12)`` of the acquired views (calibrated, mm, sample frame) |
 | ``joints.csv`` | the joint configuration of every acquired pose, for replay on a real arm |
 | ``scores.fits`` | the dense score map (healpy; ``UNSEEN`` where no score is known) |
+| ``episode.md``, ``episode.html`` | the report's tables (totals, quality, poses) and figures; the HTML one self-contained file, its figures embedded |
+| ``episode.png`` | with ``render``: the score map with the acquired poses, the YZ slice of the final reconstruction and the arm at its final configuration, rendered once at the end (where MuJoCo has OpenGL, ``MUJOCO_GL=egl`` or ``osmesa``; otherwise the panel is left out, and the figure and ``report.json``'s ``render`` say why) |
 """
 
 from __future__ import annotations
@@ -23,19 +25,19 @@ import csv
 import json
 import secrets
 import shutil
-import signal
-import threading
 import time
-from contextlib import contextmanager
 from pathlib import Path
 
 import healpy as hp
 import numpy as np
 
-from ctgym.errors import ConfigError
+from ctgym.document import Block, Figure, Heading, Paragraph, Table, to_html, to_markdown
+from ctgym.errors import ConfigError, RobotError
+from ctgym.outdir import check_out_dir
+from ctgym.process import sigterm_as_exit
 from ctgym.sphere import Outcome
 
-__all__ = ["run_episode"]
+__all__ = ["figure_text", "run_episode"]
 
 
 def _progress_bar(enabled: bool, total: int):
@@ -56,15 +58,17 @@ def run_episode(
     force: bool = False,
     budget: int | None = None,
     progress: bool = True,
+    render: bool = False,
 ) -> dict:
-    """Run one episode through the environment with a baseline policy; write its outputs.
+    """Run one episode through the environment with a baseline policy; write its outputs
+    (``render``: ``episode.png`` too).
 
     Returns the report written to ``report.json``.
     """
     from ctgym.envs.robotic_ct_v0 import RoboticCTEnv
     from ctgym.policies import build_policy, describe_policy, parse_policy
 
-    out_dir = check_out_dir(out_dir, force)
+    out_dir = _check_run_out(out_dir, force)
     spec = parse_policy(policy)
     overrides = {**spec.overrides(), **({"acquisition.budget": budget} if budget is not None else {})}
     t0 = time.perf_counter()
@@ -90,25 +94,35 @@ def run_episode(
 
     volume, quality = session.evaluate_final(with_ssim=True)
     report = _report(session, cfg, played, seed, quality, loop_s, time.perf_counter() - t0)
+    arm_view = None
+    if render:
+        arm_view, why = _arm_view(session)
+        report["render"] = {"arm_panel": arm_view is not None, "why": why}
 
-    with _sigterm_as_exit():
-        _write_outputs(out_dir, force, session, report, volume, played["name"])
+    with sigterm_as_exit():
+        _write_outputs(out_dir, force, session, report, volume, played["name"], arm_view)
     return report
 
 
-def check_out_dir(out_dir, force: bool) -> Path:
-    """``out_dir`` as a ``Path`` once it is known the outputs can be written there.
+def _arm_view(session) -> tuple[np.ndarray | None, str | None]:
+    """``(image (h, w, 3) uint8, None)`` of the arm at its final configuration, or ``(None,
+    why)`` where MuJoCo cannot render (no OpenGL backend)."""
+    try:
+        return session.robot.render(session.q, width=480, height=360), None
+    except RobotError as exc:
+        return None, str(exc)
+
+
+def _check_run_out(out_dir, force: bool) -> Path:
+    """``out_dir`` as a ``Path`` once it is known the outputs can be written there
+    (``ctgym.outdir.check_out_dir``, the outputs written beside it and renamed).
 
     Raises:
-        ConfigError: an empty path; an existing ``out_dir`` without ``force``, or one that is not a
-            folder ``ctgym run`` wrote; a parent that is not a folder or cannot be written.
+        ConfigError: as ``check_out_dir``; an existing ``out_dir`` without ``force``, or one that
+            is not a folder ``ctgym run`` wrote.
     """
-    if not str(out_dir).strip():
-        raise ConfigError("--out is empty; name the output folder, e.g. --out runs/episode")
-    out_dir = Path(out_dir)
-    if out_dir.exists() or out_dir.is_symlink():
-        if not out_dir.is_dir():
-            raise ConfigError(f"--out {str(out_dir)!r} exists and is not a folder; --force replaces only a folder")
+    out_dir = check_out_dir(out_dir, beside=True)
+    if out_dir.exists():
         if not force:
             raise ConfigError(f"output folder {str(out_dir)!r} exists; pass --force to replace it")
         if not (out_dir / "report.json").is_file():
@@ -116,45 +130,15 @@ def check_out_dir(out_dir, force: bool) -> Path:
                 f"output folder {str(out_dir)!r} was not written by ctgym run (no report.json in it); --force "
                 "replaces only such a folder"
             )
-    parent = out_dir.absolute().parent
-    existing = parent
-    while not existing.exists():
-        existing = existing.parent
-    if not existing.is_dir():
-        raise ConfigError(f"--out {str(out_dir)!r} lies under {str(existing)!r}, which is a file, not a folder")
-    try:  # a real probe: permissions, read-only mounts and pseudo-filesystems (/proc) alike
-        probe = existing / f".ctgym-probe.{secrets.token_hex(4)}"
-        probe.mkdir()
-        probe.rmdir()
-    except OSError as exc:
-        raise ConfigError(
-            f"--out {str(out_dir)!r}: cannot create folders in {str(existing)!r} ({exc.strerror or exc})"
-        ) from None
     return out_dir
 
 
-@contextmanager
-def _sigterm_as_exit():
-    """SIGTERM raises ``SystemExit(143)`` inside the block, so cleanup handlers run (main thread only)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
+def _write_outputs(out_dir: Path, force: bool, session, report: dict, volume, policy_name: str, arm_view) -> None:
+    """Write every output into a hidden sibling folder, then rename it to ``out_dir``
+    (``episode.png`` where ``report`` has a ``render`` entry, with ``arm_view`` if rendered)."""
+    from ctgym.plots import episode_figure, slices_figure, trajectory_figure
 
-    def handler(signum, frame):
-        raise SystemExit(128 + signum)
-
-    previous = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
-def _write_outputs(out_dir: Path, force: bool, session, report: dict, volume, policy_name: str) -> None:
-    """Write every output into a hidden sibling folder, then rename it to ``out_dir``."""
-    from ctgym.plots import slices_figure, trajectory_figure
-
-    check_out_dir(out_dir, force)  # again: the episode took a while
+    _check_run_out(out_dir, force)  # again: the episode took a while
     out_dir.parent.mkdir(parents=True, exist_ok=True)  # mkdir applies the umask
     tmp = out_dir.parent / f".{out_dir.name}.run.{secrets.token_hex(4)}"
     tmp.mkdir()
@@ -175,6 +159,13 @@ def _write_outputs(out_dir: Path, force: bool, session, report: dict, volume, po
         slices_figure(
             volume, tmp / "slices.png", title=f"{session.sample.name}, {policy_name}, {session.n_acquired} images"
         )
+        if "render" in report:
+            why = report["render"]["why"]
+            episode_figure(session, volume, tmp / "episode.png", arm_view, note=f"arm not shown: {why}" if why else "")
+        blocks = _episode_blocks(report)
+        (tmp / "episode.md").write_text(to_markdown(blocks))
+        title = f"ctgym run: {report['sample']}, {report['policy']['name']}"
+        (tmp / "episode.html").write_text(to_html(blocks, tmp, title=title))
         if out_dir.exists():
             old = out_dir.with_name(f".{out_dir.name}.old.{secrets.token_hex(4)}")
             out_dir.rename(old)
@@ -229,6 +220,77 @@ def _report(session, cfg, policy: dict, seed: int, quality: dict, loop_s: float,
         "quality": quality,
         "poses": poses,
     }
+
+
+def figure_text(value) -> str:
+    """A quality figure as text: 4 significant digits, or n/a where it is missing."""
+    return "n/a" if value is None else f"{value:.4g}"
+
+
+def _episode_blocks(report: dict) -> list[Block]:
+    """The episode's report (what ``report.json`` holds) as document blocks: its totals, quality
+    and poses as tables, its figures (``episode.png`` where it was rendered)."""
+    totals, quality, policy = report["totals"], report["quality"], report["policy"]
+    params = ", ".join(f"{k}={v}" for k, v in policy["params"].items())
+    outcomes = totals["outcomes"]
+    blocks: list[Block] = [
+        Heading(f"ctgym run: {report['sample']}, `{policy['name']}`", 1),
+        Paragraph(
+            f"Config `{report['config']}`, sample {report['sample']}, policy `{policy['name']}` "
+            f"(`{policy['class']}`{', ' + params if params else ''}), seed {report['seed']}."
+        ),
+        Heading("Figures"),
+    ]
+    if "render" in report:
+        blocks.append(Figure("the episode: score map, final reconstruction, arm", "episode.png"))
+        if report["render"]["why"]:
+            blocks.append(Paragraph(f"The arm is not shown: {report['render']['why']}"))
+    blocks += [
+        Figure("Mollweide map of the dense sphere coloured by score, acquired poses marked", "trajectory.png"),
+        Figure("three orthogonal slices of the final reconstruction", "slices.png"),
+        Heading("Totals"),
+        Table(
+            ("quantity", "value"),
+            (
+                ("poses attempted", str(totals["attempted"])),
+                ("images acquired", str(totals["acquired"])),
+                *((f"outcome: {name}", str(n)) for name, n in outcomes.items() if name != "acquired"),
+                ("measurement time, min", figure_text(totals["measurement_time_s"] / 60)),
+                ("move time, s", figure_text(totals["move_time_s"])),
+                ("wall time, s", figure_text(totals["wall_time_s"])),
+                ("loop wall time, s", figure_text(totals["loop_wall_time_s"])),
+                ("segmented voxels (last loop segmentation)", str(totals["segmented_voxels"])),
+            ),
+        ),
+        Heading("Quality of the final reconstruction"),
+        Table(
+            ("figure", "value"),
+            tuple(
+                (
+                    name,
+                    figure_text(value) if value is not None else f"n/a: {quality['missing'].get(name, 'not computed')}",
+                )
+                for name, value in quality.items()
+                if name != "missing"
+            ),
+        ),
+    ]
+    rows = tuple(
+        (
+            str(i),
+            p["phase"],
+            str(p["pixel"]),
+            p["outcome"],
+            figure_text(p["roll_deg"]),
+            figure_text(p["score"]),
+            figure_text(p["move_s"]),
+            figure_text(p["exposure_s"]),
+            figure_text(p["reprojection_px"]),
+        )
+        for i, p in enumerate(report["poses"])
+    )
+    header = ("#", "phase", "pixel", "outcome", "roll, deg", "score", "move, s", "exposure, s", "reprojection, px")
+    return [*blocks, Heading("Poses"), Table(header, rows)]
 
 
 def _write_joints(session, path: Path) -> None:
