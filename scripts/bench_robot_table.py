@@ -3,7 +3,7 @@
 Usage::
 
     PYTHONPATH=$PWD python scripts/bench_robot_table.py [--config fast] [--samples random:test:0-7]
-        [--seed 0] [--store DIR] [--json]
+        [--seed 0] [--store DIR] [--rows DIR] [--json]
 
 On each sample the sampler (``inverse-power``, the config's budget, policy seed ``--seed``)
 plays three episodes through the environment:
@@ -30,6 +30,10 @@ of the ``ik`` and ``motion`` phases of ``AcquisitionSession.timings`` (the poses
 scout scan are not attempted again and not counted). The table gives the mean of each arm and the
 paired difference (table minus IK, and the ratio of measurement times) with 95 % Student-t
 intervals over the samples. Wall times depend on what else runs on the machine.
+
+``--rows DIR`` writes each sample's row to ``DIR/<sample>.json`` as it finishes and skips the
+samples already there, so a long run resumes where it stopped; the table is over every row of
+the samples asked for.
 """
 
 from __future__ import annotations
@@ -48,6 +52,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from ctgym.benchmark.report import interval
 from ctgym.config import load_config
 from ctgym.dataset_build import store_pose_table
+from ctgym.outdir import write_atomic
 from ctgym.envs.robotic_ct_v0 import RoboticCTEnv
 from ctgym.policies import build_policy, parse_policy
 from ctgym.samples import sample_names
@@ -127,7 +132,7 @@ def arm_alone(config: str, n: int) -> dict:
     return out
 
 
-def run(config: str, samples: str, seed: int, store: Path) -> dict:
+def run(config: str, samples: str, seed: int, store: Path, rows_dir: Path | None = None) -> dict:
     base = load_config(config)
     t0 = time.perf_counter()
     table = store_pose_table(base, store)  # read from the cache or built, then kept in the data set
@@ -135,13 +140,22 @@ def run(config: str, samples: str, seed: int, store: Path) -> dict:
     configs = {"ik": load_config(config, {"robot.pose_table": False}), "table": base}
     rows = []
     for name in sample_names(samples):
-        row = {"sample": name}
+        done = None if rows_dir is None else rows_dir / f"{name.replace(':', '-')}.json"
+        if done is not None and done.is_file():
+            row = json.loads(done.read_text())
+            if row.get("config") != base.name or row.get("seed") != seed:
+                raise SystemExit(f"{done} holds a row of config {row.get('config')!r} seed {row.get('seed')!r}")
+            rows.append(row)
+            continue
+        row = {"sample": name, "config": base.name, "seed": seed}
         for arm in ("ik", "table"):
             env = RoboticCTEnv(config=configs[arm], sample=name, measurement_store=str(store))
             row[arm] = _play(env, configs[arm], seed)
             if arm == "table":
                 row["repeat"] = _play(env, configs[arm], seed)  # the same env: its plans in memory
         rows.append(row)
+        if done is not None:
+            write_atomic(done, json.dumps(row, indent=2, allow_nan=False))
         print(f"{name}: " + ", ".join(f"{a} {row[a]['wall_s']:.0f} s" for a in ARMS), file=sys.stderr)
     return {"config": base.name, "samples": samples, "seed": seed, "table": table, "rows": rows}
 
@@ -195,19 +209,23 @@ def main() -> None:
     ap.add_argument("--samples", default="random:test:0-7", help="sample set or name (default: random:test:0-7)")
     ap.add_argument("--seed", type=int, default=0, help="the sampler's seed and the episodes' (default: 0)")
     ap.add_argument("--store", default=None, help="measurement data set folder (default: a temporary one)")
+    ap.add_argument("--rows", default=None, help="folder of per-sample rows: written as they finish, reused on rerun")
     ap.add_argument("--json", action="store_true", help="print the rows and the summary as JSON")
     ap.add_argument("--sequences", type=int, default=0, help="also the arm alone on N loop sequences (default: 0)")
     ap.add_argument("--skip-episodes", action="store_true", help="only the arm alone (with --sequences)")
     args = ap.parse_args()
+    rows_dir = None if args.rows is None else Path(args.rows)
+    if rows_dir is not None:
+        rows_dir.mkdir(parents=True, exist_ok=True)
     out: dict = {}
     if args.sequences:
         out["arm_alone"] = arm_alone(args.config, args.sequences)
     if not args.skip_episodes:
         if args.store is not None:
-            result = run(args.config, args.samples, args.seed, Path(args.store))
+            result = run(args.config, args.samples, args.seed, Path(args.store), rows_dir)
         else:
             with tempfile.TemporaryDirectory(prefix="bench-robot-table-") as tmp:
-                result = run(args.config, args.samples, args.seed, Path(tmp))
+                result = run(args.config, args.samples, args.seed, Path(tmp), rows_dir)
         out.update(result, summary=summarise(result))
     if args.json:
         print(json.dumps(out, indent=2, allow_nan=False))
