@@ -52,8 +52,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from ctgym.benchmark.report import interval
 from ctgym.config import load_config
 from ctgym.dataset_build import store_pose_table
-from ctgym.outdir import write_atomic
 from ctgym.envs.robotic_ct_v0 import RoboticCTEnv
+from ctgym.outdir import write_atomic
 from ctgym.policies import build_policy, parse_policy
 from ctgym.samples import sample_names
 from ctgym.sphere import Outcome
