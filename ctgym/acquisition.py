@@ -128,6 +128,10 @@ class FinalEvaluation(NamedTuple):
     metrics: dict  # name -> float | None, and "missing": {name: reason}; see ctgym.metrics
 
 
+LOOP_FIGURES = ("quality", "streak", "quality_ref", "streak_ref")
+"""The loop figures a step's update computes (``AcquisitionSession.loop_figures``), in ``StepResult``'s order."""
+
+
 class StepResult(NamedTuple):
     outcome: Outcome
     record: PoseRecord
@@ -138,8 +142,7 @@ class StepResult(NamedTuple):
 
     def figures(self) -> dict:
         """The loop figures this step computed, by name (``{}`` where it made no update)."""
-        names = ("quality", "streak", "quality_ref", "streak_ref")
-        return {name: getattr(self, name) for name in names if getattr(self, name) is not None}
+        return {name: getattr(self, name) for name in LOOP_FIGURES if getattr(self, name) is not None}
 
 
 class ScoutState(NamedTuple):
@@ -493,9 +496,7 @@ class AcquisitionSession:
             self._pending.append(rec)
             if update:
                 figures = self.update()
-        return StepResult(
-            rec.outcome, rec, *(figures.get(k) for k in ("quality", "streak", "quality_ref", "streak_ref"))
-        )
+        return StepResult(rec.outcome, rec, *(figures.get(k) for k in LOOP_FIGURES))
 
     @property
     def n_pending(self) -> int:
@@ -554,7 +555,9 @@ class AcquisitionSession:
             n_thresholds=sph.segment_thresholds,
             regions=self._regions(),
         )
-        if self._recon is not None and self._recon.n_views == self.n_acquired:
+        if not seg.volume.any():  # nothing absorbs: every pose scores 0, no projection needed
+            scores = np.zeros(len(self.pool.items), dtype=np.int64)
+        elif self._recon is not None and self._recon.n_views == self.n_acquired:
             # the solver's projectors hold every pool view planned already (sparse matrices on the CPU)
             scores = l0_counts(self._recon.project(seg.volume), seg.volume, self.loop_vol)
         else:

@@ -77,6 +77,27 @@ def test_rescoring_through_the_solvers_projectors_gives_the_planned_scores(robot
     assert np.array_equal(planned, np.array(recorded))
 
 
+def test_an_empty_segmentation_scores_every_pose_zero_without_projecting(robot, sample, monkeypatch):
+    """Where nothing in the loop reconstruction passes the threshold every pose's L0 score is 0,
+    and the re-scoring does not project the empty volume through the solver's projectors."""
+    import dataclasses
+
+    import ctgym.acquisition as acquisition
+
+    s = _session(robot, sample, seed=3)
+    real = acquisition.segment
+    monkeypatch.setattr(
+        acquisition,
+        "segment",
+        lambda *a, **k: dataclasses.replace(seg := real(*a, **k), volume=torch.zeros_like(seg.volume)),
+    )
+    monkeypatch.setattr(s._recon, "project", lambda *_: pytest.fail("projected an empty segmentation"))
+    for pix in np.flatnonzero(~s.dense.attempted & ~s.dense.prior_unreachable)[:3]:
+        s.step(int(pix))
+    scores = [r.score for r in s.records if r.pool_index is not None]
+    assert len(scores) == s.n_acquired and scores == [0.0] * len(scores)
+
+
 def test_a_restored_scout_reuses_the_projectors_of_the_last_restore_and_changes_nothing(robot, sample):
     from ctgym.acquisition import SCOUT_PROJECTORS
 

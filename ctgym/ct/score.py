@@ -62,18 +62,30 @@ def l0_scores(segmented, vol_geom: VolumeGeometry, geom: ConeBeamGeometry, *, cr
     if tuple(volume.shape) != vol_geom.shape:
         raise GeometryError(f"segmented has shape {tuple(volume.shape)}, vol_geom {vol_geom.shape}")
     volume = volume.detach()
-    if not volume.numel() or float(volume.abs().max()) == 0.0:
+    tol = _count_tolerance(volume, vol_geom)
+    if tol is None:
         return np.zeros(geom.n_views, dtype=np.int64)
     cropped, cropped_geom = _crop_symmetric(volume, vol_geom) if crop else (volume, vol_geom)
-    return l0_counts(forward_project(cropped, cropped_geom, geom), volume, vol_geom)
+    return _count(forward_project(cropped, cropped_geom, geom), tol)
 
 
 def l0_counts(projection: torch.Tensor, segmented: torch.Tensor, vol_geom: VolumeGeometry) -> np.ndarray:
     """L0 scores from a projection already made: ``projection`` ``(V, rows, cols)``, the line
     integrals of ``segmented`` (``(nz, ny, nx)`` on ``vol_geom``) by any projector of the poses
     (the loop solver's, which has its matrices planned, or :func:`l0_scores`'); ``(V,)`` int64."""
-    top = float(segmented.detach().abs().max()) if segmented.numel() else 0.0
-    if top == 0.0:
+    tol = _count_tolerance(segmented.detach(), vol_geom)
+    if tol is None:
         return np.zeros(projection.shape[0], dtype=np.int64)
-    tol = L0_RELATIVE_TOLERANCE * top * min(vol_geom.voxel_size)
+    return _count(projection, tol)
+
+
+def _count_tolerance(segmented: torch.Tensor, vol_geom: VolumeGeometry) -> float | None:
+    """The line integral above which a detector pixel counts: ``L0_RELATIVE_TOLERANCE``
+    of the segmentation's largest value over the smallest voxel side; ``None`` for an empty one."""
+    top = float(segmented.abs().max()) if segmented.numel() else 0.0
+    return None if top == 0.0 else L0_RELATIVE_TOLERANCE * top * min(vol_geom.voxel_size)
+
+
+def _count(projection: torch.Tensor, tol: float) -> np.ndarray:
+    """``(V,)`` int64: the pixels of each view of ``projection`` above ``tol``."""
     return (projection.abs() > tol).sum(dim=(1, 2)).cpu().numpy().astype(np.int64)
