@@ -4,7 +4,9 @@ An ``AcquisitionSession`` holds the sample, the robot cell, the image pool, the 
 reconstruction and the score maps. ``scout()`` runs the scout scan over the coarse sphere and
 initialises the dense map (paper, steps I and II); ``step(pixel)`` acquires one dense pixel and
 updates reconstruction, segmentation, scores and the disc around it (step III);
-``final_reconstruction()`` reconstructs the whole pool at full quality. The Gymnasium
+``final_reconstruction()`` reconstructs the whole pool at full quality. ``updates`` keeps every
+update of the loop reconstruction (the scout scan's and step III's): its images, measurement
+time and figures, the benchmark's anytime curve. The Gymnasium
 environment, ``ctgym run`` and every baseline drive this same object.
 
 Each attempt goes: robot.pose -> robot.move (unreachable / hardware failure) -> the real pose
@@ -67,6 +69,7 @@ __all__ = [
     "Acquired",
     "AcquisitionSession",
     "FinalEvaluation",
+    "LoopUpdate",
     "PoseRecord",
     "SampleReference",
     "ScoutState",
@@ -142,6 +145,16 @@ class StepResult(NamedTuple):
         return {name: getattr(self, name) for name in names if getattr(self, name) is not None}
 
 
+class LoopUpdate(NamedTuple):
+    """One update of the loop reconstruction (the scout scan's, then each of step III's): how many
+    images it holds, the measurement time when its last image was acquired (s) and its figures
+    (:meth:`AcquisitionSession.loop_figures`)."""
+
+    n_images: int
+    time_s: float
+    figures: dict
+
+
 class ScoutState(NamedTuple):
     """Everything a finished scout scan leaves in a session (see the module docstring)."""
 
@@ -180,9 +193,11 @@ def _stable_seed(*parts) -> int:
 class _Pool:
     items: list[Acquired] = field(default_factory=list)
 
-    def stack(self, kind: str, start: int = 0) -> tuple[torch.Tensor, torch.Tensor, ConeBeamGeometry]:
-        """Images, weights ``(N, rows, cols)`` and geometry of ``items[start:]``."""
-        items = self.items[start:]
+    def stack(
+        self, kind: str, start: int = 0, stop: int | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, ConeBeamGeometry]:
+        """Images, weights ``(N, rows, cols)`` and geometry of ``items[start:stop]``."""
+        items = self.items[start:stop]
         images = torch.stack([getattr(a, f"{kind}_image") for a in items])  # (N, rows, cols)
         weights = torch.stack([getattr(a, f"{kind}_weight") for a in items])
         geom = ConeBeamGeometry.concatenate([getattr(a, f"{kind}_geom") for a in items])
@@ -249,6 +264,8 @@ class AcquisitionSession:
         self._n_moves = 0
         self.scout_replayed = False  # the scout scan was restored from the measurement cache
         self._pending: list[PoseRecord] = []  # acquired loop poses awaiting update()
+        self._pending_time_s = 0.0  # the measurement time when the last pending pose was acquired
+        self.updates: list[LoopUpdate] = []  # every update of the loop reconstruction, in order
 
     @contextmanager
     def _timed(self, phase: str):
@@ -371,10 +388,12 @@ class AcquisitionSession:
             if progress is not None:
                 for rec in self.records:
                     progress(rec)
-            return
-        self._scout_live(progress)
-        if key is not None and self._cache is not None:
-            self._cache[key] = self._scout_state()
+        else:
+            self._scout_live(progress)
+            if key is not None and self._cache is not None:
+                self._cache[key] = self._scout_state()
+        with self._timed("quality"):
+            self.updates.append(LoopUpdate(self.n_acquired, self.measurement_time_s, self.loop_figures()))
 
     def scout_key(self) -> tuple | None:
         """The cache key of this session's scout scan, or ``None`` where it cannot be replayed
@@ -491,6 +510,7 @@ class AcquisitionSession:
         figures = {}
         if rec.outcome == Outcome.ACQUIRED:
             self._pending.append(rec)
+            self._pending_time_s = self.measurement_time_s
             if update:
                 figures = self.update()
         return StepResult(
@@ -506,7 +526,7 @@ class AcquisitionSession:
         """Step III for the images acquired since the last update: the loop reconstruction's
         ``recon.loop_iterations`` warm-started iterations over the whole pool, the re-scoring, each
         pending pose's disc update (in the order acquired), and the loop figures
-        (:meth:`loop_figures`). ``{}`` when nothing is pending."""
+        (:meth:`loop_figures`, also kept in ``updates``). ``{}`` when nothing is pending."""
         if not self._pending:
             return {}
         with self._timed("reconstruct"):
@@ -518,7 +538,9 @@ class AcquisitionSession:
             self.dense.disc_update(rec.pixel, rec.score, r_rad)
         self._pending = []
         with self._timed("quality"):
-            return self.loop_figures()
+            figures = self.loop_figures()
+        self.updates.append(LoopUpdate(self.n_acquired, self._pending_time_s, figures))
+        return figures
 
     def _update_reconstruction(self, iterations: int) -> None:
         """Warm-started iterations on the whole pool; CG carries its state, so each update only
@@ -658,9 +680,10 @@ class AcquisitionSession:
         """RMS of a loop-grid volume over the sample's non-absorber region, 1/mm."""
         return float(np.sqrt(np.mean(volume.double().cpu().numpy()[self.reference.masks_loop.region] ** 2)))
 
-    def final_reconstruction(self, iterations: int | None = None) -> torch.Tensor:
-        """Reconstruct the whole pool on the final grid with the full CG iterations."""
-        images, weights, geom = self.pool.stack("final")
+    def final_reconstruction(self, iterations: int | None = None, n_images: int | None = None) -> torch.Tensor:
+        """Reconstruct the whole pool (its first ``n_images``, in the order acquired, where given)
+        on the final grid with the full CG iterations."""
+        images, weights, geom = self.pool.stack("final", stop=n_images)
         rc = self.config.recon
         return reconstruct(
             images,
@@ -672,14 +695,18 @@ class AcquisitionSession:
             weights=weights if rc.weighted else None,
         )
 
-    def evaluate_final(self, *, with_ssim: bool = True) -> FinalEvaluation:
-        """The final reconstruction of the pool and its quality figures on the final grid.
+    def evaluate_final(self, *, with_ssim: bool = True, n_images: int | None = None) -> FinalEvaluation:
+        """The final reconstruction of the pool (of its first ``n_images``, scout included, where
+        given: what an episode with that budget would have reconstructed) and its quality figures
+        on the final grid.
 
         ``metrics`` holds every name of ``ctgym.metrics.REFERENCE_METRIC_NAMES`` and
         ``METRIC_NAMES`` (the SSIMs only with ``with_ssim``), each a float or ``None``, and
         ``"missing"``: ``{name: reason}``.
         """
-        volume = self.final_reconstruction()
+        if n_images is not None and not 1 <= n_images <= self.n_acquired:
+            raise ValueError(f"n_images must be 1 to the {self.n_acquired} images acquired, got {n_images}")
+        volume = self.final_reconstruction(n_images=n_images)
         truth = ground_truth_volume(self.sample, self.final_vol, self.config.physics)
         ref = self.reference
         r = reference_quality(

@@ -126,9 +126,10 @@ def _budget(text: str):
 
 
 def _cmd_benchmark(args: argparse.Namespace) -> int:
-    from ctgym.benchmark import parse_sweep, run_benchmark
+    from ctgym.benchmark import parse_budget_curve, parse_sweep, run_benchmark
 
     sweep = parse_sweep(args.sweep) if args.sweep else None
+    curve = parse_budget_curve(args.budget_curve) if args.budget_curve is not None else None
     if args.samples is None:
         samples = ["paper-1"] if sweep else ["paper-1", "paper-2"]
     else:  # given, even empty: an empty list is refused, never the default
@@ -142,6 +143,7 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
         budget=args.budget,
         sweep=sweep,
         metrics=None if args.metrics is None else _names(args.metrics),
+        budget_curve=curve,
         workers=args.workers,
         executor=args.executor,
         ray_address=args.ray_address,
@@ -260,7 +262,19 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="inverse-power hyperparameter grid, e.g. r=5,10,15 s=5,10,20 (replaces --policies; sample paper-1)",
     )
-    p.add_argument("--metrics", default=None, help="comma-separated metrics for the report's tables (default: all)")
+    p.add_argument(
+        "--budget-curve",
+        default=None,
+        metavar="N,N,...",
+        help="image counts (scout included, ascending, at most the budget), e.g. 60,90,120: each episode also "
+        "reports the final figures of its first N images as <metric>@<N>",
+    )
+    p.add_argument(
+        "--metrics",
+        default=None,
+        help="comma-separated metrics for the report's tables, <metric>@<N> for a budget of the curve "
+        "(default: all, and the *_ref ones at each budget of the curve)",
+    )
     p.add_argument("--workers", type=int, default=None, help="parallel episodes (default: the CPUs available)")
     p.add_argument("--executor", choices=("local", "ray"), default="local", help="local processes or Ray tasks")
     p.add_argument("--ray-address", default=None, help="address of a running Ray cluster (default: start one here)")

@@ -1,6 +1,6 @@
 """Figures: the Mollweide score map with the acquired poses, orthogonal slices, the picture of
 an episode, and the benchmark's figures (trajectories side by side, slices with their line
-profiles, the sweep grid, the paired changes against the sampler).
+profiles, the sweep grid, the paired changes against the sampler, the anytime curves).
 
 Matplotlib runs on its Agg backend; nothing here opens a window.
 """
@@ -20,6 +20,7 @@ import torch
 from ctgym.sphere import Outcome
 
 __all__ = [
+    "anytime_figure",
     "episode_figure",
     "episode_frame",
     "mollweide_image",
@@ -296,5 +297,24 @@ def paired_changes_figure(changes: dict, path: Path, title: str = "") -> None:
         ax.tick_params(axis="x", labelsize=7)
     if title:
         fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def anytime_figure(times_s: np.ndarray, lines: dict, path: Path, title: str = "") -> None:
+    """``quality_ref`` against measurement time (minutes): per policy its mean line and its band.
+    ``lines[policy] = (mean, low, high)``, each ``(len(times_s),)`` on the times ``times_s`` (s)."""
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    minutes = np.asarray(times_s) / 60
+    for i, (policy, (mean, low, high)) in enumerate(lines.items()):
+        colour = f"C{i % 10}"
+        ax.fill_between(minutes, low, high, color=colour, alpha=0.2, lw=0)
+        ax.plot(minutes, mean, color=colour, lw=1.4, label=policy)
+    ax.set_xlabel("measurement time (min)")
+    ax.set_ylabel("loop quality_ref")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    if title:
+        ax.set_title(title, fontsize=9)
     fig.tight_layout()
     _save(fig, path)

@@ -6,7 +6,7 @@ disk (``store``) and writes ``results.csv``, ``report.md``, ``report.html`` (the
 figures, self-contained) and the figures (``report``).
 """
 
-from ctgym.benchmark.core import WHOLE_SPHERE_BUDGET, metric_names, parse_sweep, run_benchmark
+from ctgym.benchmark.core import WHOLE_SPHERE_BUDGET, metric_names, parse_budget_curve, parse_sweep, run_benchmark
 from ctgym.benchmark.episode import TOUR, EpisodeTask, run_task
 from ctgym.benchmark.executors import EXECUTORS, execute, ray_available
 
@@ -17,6 +17,7 @@ __all__ = [
     "EpisodeTask",
     "execute",
     "metric_names",
+    "parse_budget_curve",
     "parse_sweep",
     "ray_available",
     "run_benchmark",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import sys
 import time
 from collections.abc import Sequence
@@ -27,6 +28,7 @@ __all__ = [
     "WHOLE_SPHERE_BUDGET",
     "expand_samples",
     "metric_names",
+    "parse_budget_curve",
     "parse_sweep",
     "plan",
     "run_benchmark",
@@ -74,6 +76,39 @@ def parse_sweep(items: Sequence[str]) -> dict[str, list[float]]:
     return out
 
 
+def parse_budget_curve(text: str) -> list[int]:
+    """``"60,90,120"`` -> ``[60, 90, 120]`` (checked against the budget by ``run_benchmark``)."""
+    items = [t.strip() for t in text.split(",") if t.strip()]
+    if not items:
+        raise ConfigError(f"--budget-curve takes image counts separated by commas (e.g. 60,90,120), got {text!r}")
+    try:
+        return [int(t) for t in items]
+    except ValueError:
+        raise ConfigError(
+            f"--budget-curve {text!r}: values must be whole numbers of images separated by commas (e.g. 60,90,120)"
+        ) from None
+
+
+def _check_budget_curve(curve, budget, cfg) -> list[int]:
+    """The budget curve as ints: each a positive image count, ascending without repeats, at most
+    the budget (``"whole-sphere"``: known only per episode, so not bounded here)."""
+    values = list(curve)
+    if not values:
+        raise ConfigError("budget curve: no values; give image counts such as 60,90,120 (or leave it out)")
+    bad = [v for v in values if isinstance(v, bool) or not isinstance(v, int) or v < 1]
+    if bad:
+        raise ConfigError(f"budget curve: every value must be a positive whole number of images, got {bad[0]!r}")
+    if any(b <= a for a, b in itertools.pairwise(values)):
+        raise ConfigError(f"budget curve: values must be ascending without repeats, got {','.join(map(str, values))}")
+    limit = cfg.acquisition.budget if budget is None else budget
+    if limit != WHOLE_SPHERE_BUDGET and values[-1] > limit:
+        raise ConfigError(
+            f"budget curve: {values[-1]} images is over the budget of {limit} images (scout included); "
+            f"allowed: 1 to {limit}"
+        )
+    return values
+
+
 def sweep_policies(sweep: dict[str, list[float]]) -> list[str]:
     """The inverse-power specs of a sweep, ``r`` slowest."""
     from ctgym.policies import parse_policy
@@ -105,9 +140,10 @@ def expand_samples(samples: Sequence[str]) -> list[str]:
     return out
 
 
-def _validate(config, policies, samples, seeds, budget, metrics):
+def _validate(config, policies, samples, seeds, budget, metrics, curve=None):
     """Everything a benchmark is given, checked before anything is written: ``(cfg, specs,
-    config hash, agents)``, ``agents`` the identity of each trained agent's model file by spec."""
+    config hash, agents, curve)``, ``agents`` the identity of each trained agent's model file by
+    spec, ``curve`` the budget curve as a list (``[]`` without one)."""
     from ctgym.config import config_hash, load_config
     from ctgym.policies import check_policy, parse_policy, policy_names
     from ctgym.samples import get_sample, list_samples
@@ -129,10 +165,12 @@ def _validate(config, policies, samples, seeds, budget, metrics):
     if budget is not None and budget != WHOLE_SPHERE_BUDGET:
         if isinstance(budget, bool) or not isinstance(budget, int) or budget < 1:
             raise ConfigError(f"budget must be a positive integer or {WHOLE_SPHERE_BUDGET!r}, got {budget!r}")
+    curve = [] if curve is None else _check_budget_curve(curve, budget, cfg)
     if metrics is not None and not metrics:
         raise ConfigError(f"no metrics given; allowed: {', '.join(metric_names())} (or leave --metrics out: all)")
     if metrics:
         known = metric_names()
+        known = [*known, *(f"{m}@{n}" for n in curve for m in known)]
         bad = [m for m in metrics if known and m not in known]
         if bad:
             raise ConfigError(f"unknown metric(s) {', '.join(bad)}; allowed: {', '.join(known)}")
@@ -141,13 +179,16 @@ def _validate(config, policies, samples, seeds, budget, metrics):
         identity = check_policy(spec, cfg)
         if identity:
             agents[spec] = identity
-    return cfg, specs, config_hash(cfg), agents
+    return cfg, specs, config_hash(cfg), agents, curve
 
 
-def plan(config: str, specs: Sequence[str], samples: Sequence[str], seeds: int, budget, cfg) -> list[EpisodeTask]:
-    """The episodes of a benchmark; with the whole-sphere budget, the tours' (``TOUR``) come first."""
+def plan(
+    config: str, specs: Sequence[str], samples: Sequence[str], seeds: int, budget, cfg, curve: Sequence[int] = ()
+) -> list[EpisodeTask]:
+    """The episodes of a benchmark with an integer or the config's budget (``budget`` ``None``)."""
     n = cfg.acquisition.budget if budget is None else budget
-    return [EpisodeTask(p, s, k, n, str(config)) for p in specs for s in samples for k in range(seeds)]
+    curve = tuple(curve)
+    return [EpisodeTask(p, s, k, n, str(config), curve=curve) for p in specs for s in samples for k in range(seeds)]
 
 
 def _tour_spec(specs: Sequence[str]) -> str:
@@ -169,6 +210,7 @@ def run_benchmark(
     budget: int | str | None = None,
     sweep: dict[str, list[float]] | None = None,
     metrics: Sequence[str] | None = None,
+    budget_curve: Sequence[int] | None = None,
     workers: int | None = None,
     executor: str = "local",
     ray_address: str | None = None,
@@ -184,7 +226,10 @@ def run_benchmark(
         budget: images per episode, scout included: an int, ``"whole-sphere"`` (what the
             whole-sphere tour acquires on that sample with that seed) or ``None`` (the config's).
         sweep: ``{"r": [...], "s": [...]}``: the inverse-power hyperparameter grid.
-        metrics: the metrics the report's tables show (default: all).
+        metrics: the metrics the report's tables show (default: all, and the ``*_ref`` ones at
+            each budget of the curve).
+        budget_curve: image counts (scout included, ascending, at most the budget): each episode
+            also reports the final figures of its first N images as ``<metric>@<N>``.
         workers, executor, ray_address: see ``ctgym.benchmark.executors.execute``.
 
     Everything is checked before anything is written (the output folder, every argument, each
@@ -204,7 +249,7 @@ def run_benchmark(
     if sweep is not None:
         policies = sweep_policies(sweep)
     samples = expand_samples(samples)
-    cfg, specs, chash, agents = _validate(config, list(policies), samples, seeds, budget, metrics)
+    cfg, specs, chash, agents, curve = _validate(config, list(policies), samples, seeds, budget, metrics, budget_curve)
     manifest = {
         "config": str(config),
         "config_hash": chash,
@@ -216,6 +261,8 @@ def run_benchmark(
     }
     if agents:  # only then: folders of benchmarks without agents keep their manifest
         manifest["agents"] = agents
+    if curve:  # as the agents: a folder without a curve keeps its manifest
+        manifest["budget_curve"] = curve
     with sigterm_as_exit():  # as Ctrl-C: the workers are stopped, finished episodes kept
         check_manifest(out_dir, manifest)
         if cfg.robot.pose_table:  # the arm's pose table, read or built once here rather than in every worker
@@ -228,6 +275,7 @@ def run_benchmark(
 def _run(out_dir, manifest, cfg, budget, metrics, workers, executor, ray_address, progress, t0) -> dict:
     config, specs, samples, seeds = manifest["config"], manifest["policies"], manifest["samples"], manifest["seeds"]
     agents = manifest.get("agents", {})
+    curve = tuple(manifest.get("budget_curve", ()))
     bar = _bar(progress)
     ran = skipped = 0
     rerun: list[str] = []
@@ -262,11 +310,11 @@ def _run(out_dir, manifest, cfg, budget, metrics, workers, executor, ray_address
     records: dict[EpisodeTask, dict] = {}
     if budget == WHOLE_SPHERE_BUDGET:
         tour = _tour_spec(specs)
-        tours = run([EpisodeTask(tour, s, k, TOUR, str(config)) for s in samples for k in range(seeds)])
+        tours = run([EpisodeTask(tour, s, k, TOUR, str(config), curve=curve) for s in samples for k in range(seeds)])
         records.update(tours)
         budgets = {(t.sample, t.seed): r["n_acquired"] for t, r in tours.items()}
         rest = [
-            EpisodeTask(p, s, k, budgets[(s, k)], str(config))
+            EpisodeTask(p, s, k, budgets[(s, k)], str(config), curve=curve)
             for p in specs
             if p != tour
             for s in samples
@@ -274,7 +322,7 @@ def _run(out_dir, manifest, cfg, budget, metrics, workers, executor, ray_address
         ]
         records.update(run(rest))
     else:
-        records.update(run(plan(config, specs, samples, seeds, budget, cfg)))
+        records.update(run(plan(config, specs, samples, seeds, budget, cfg, curve)))
     if bar is not None:
         bar.close()
 
@@ -294,7 +342,7 @@ def _run(out_dir, manifest, cfg, budget, metrics, workers, executor, ray_address
         rows,
         [tasks_by_record[id(r)] for r in rows],
         manifest,
-        list(metrics) if metrics else list(names),
+        list(metrics) if metrics else _report_metrics(names),
     )
     return {
         "episodes": len(rows),
@@ -303,6 +351,14 @@ def _run(out_dir, manifest, cfg, budget, metrics, workers, executor, ray_address
         "rerun": rerun,
         "wall_s": time.perf_counter() - t0,
     }
+
+
+def _report_metrics(names: Sequence[str]) -> list[str]:
+    """The report's default rows: every figure at the full budget, and at each budget of the curve
+    (``<metric>@<N>``) those against the reference (``*_ref``); the CSV has every figure at each."""
+    from ctgym.metrics import REFERENCE_METRIC_NAMES
+
+    return [n for n in names if "@" not in n or n.partition("@")[0] in REFERENCE_METRIC_NAMES]
 
 
 def _played_agent(record: dict) -> dict:

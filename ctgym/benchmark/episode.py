@@ -25,7 +25,8 @@ _ENVS: dict = {}
 @dataclass(frozen=True)
 class EpisodeTask:
     """One episode: the canonical policy spec, the sample name, the seed, the budget (images,
-    scout included, or ``TOUR``), the config (name or path) and extra dotted overrides."""
+    scout included, or ``TOUR``), the config (name or path), extra dotted overrides and the
+    budget curve (the image counts, ascending, at which the final figures are also computed)."""
 
     policy: str
     sample: str
@@ -33,9 +34,15 @@ class EpisodeTask:
     budget: int | str
     config: str
     overrides: tuple = ()  # ((dotted key, value), ...), besides the policy's and the budget's
+    curve: tuple = ()
 
     def as_dict(self) -> dict:
-        return asdict(self)
+        """The task as a JSON-able dict; an empty ``curve`` is left out, so the tasks (and the
+        episode files) of benchmarks without a budget curve keep their keys."""
+        out = asdict(self)
+        if not self.curve:
+            del out["curve"]
+        return out
 
 
 def _env(config, sample: str):
@@ -66,7 +73,13 @@ def run_task(task: EpisodeTask | dict) -> tuple[dict, np.ndarray]:
     import torch
 
     if isinstance(task, dict):
-        task = EpisodeTask(**{**task, "overrides": tuple(tuple(kv) for kv in task.get("overrides", ()))})
+        task = EpisodeTask(
+            **{
+                **task,
+                "overrides": tuple(tuple(kv) for kv in task.get("overrides", ())),
+                "curve": tuple(task.get("curve", ())),
+            }
+        )
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -104,15 +117,12 @@ def _play(task: EpisodeTask) -> tuple[dict, np.ndarray]:
         done = terminated or truncated or (tour and policy.tour_left(obs) == 0)
     loop_s = time.perf_counter() - t0
     evaluation = session.evaluate_final(with_ssim=True)
+    metrics, missing = {}, {}
+    _add_figures(metrics, missing, evaluation.metrics)
+    names = list(metrics)
+    for n in task.curve:
+        _add_curve_figures(metrics, missing, session, int(n), names)
     compute_s = time.perf_counter() - t0
-
-    metrics, missing = {}, dict(evaluation.metrics.get("missing") or {})
-    for name, value in evaluation.metrics.items():
-        if name == "missing":
-            continue
-        metrics[name] = _finite(value)
-        if metrics[name] is None and name not in missing:
-            missing[name] = "not finite" if value is not None else "not computed"
     records = session.records
     count = {o: sum(1 for r in records if r.outcome == o) for o in Outcome}
     dense = session.dense
@@ -136,6 +146,7 @@ def _play(task: EpisodeTask) -> tuple[dict, np.ndarray]:
         "metrics": metrics,
         "metrics_missing": missing,
         "played": describe_policy(policy, spec),
+        "anytime": anytime(session.updates, config.env.update_every),
         "config": config.name,
         "trajectory": {
             "nside": dense.nside,
@@ -147,3 +158,40 @@ def _play(task: EpisodeTask) -> tuple[dict, np.ndarray]:
     }
     volume = evaluation.volume.detach().cpu().numpy().astype(np.float32)
     return record, volume
+
+
+def _add_figures(metrics: dict, missing: dict, figures: dict, suffix: str = "") -> None:
+    """Put the final ``figures`` (``evaluate_final``'s metrics) into ``metrics`` as finite floats
+    or ``None``, each name with ``suffix``, and the reason of each ``None`` into ``missing``."""
+    missing.update({name + suffix: why for name, why in (figures.get("missing") or {}).items()})
+    for name, value in figures.items():
+        if name == "missing":
+            continue
+        key = name + suffix
+        metrics[key] = _finite(value)
+        if metrics[key] is None and key not in missing:
+            missing[key] = "not finite" if value is not None else "not computed"
+
+
+def _add_curve_figures(metrics: dict, missing: dict, session, n: int, names: list[str]) -> None:
+    """The final figures of the episode's first ``n`` images (scout included) as ``<name>@<n>``;
+    ``None`` each, with the reason, where the episode acquired fewer (it stopped or ran out of poses)."""
+    if n > session.n_acquired:
+        for name in names:
+            metrics[f"{name}@{n}"] = None
+            missing[f"{name}@{n}"] = f"the episode acquired {session.n_acquired} images, fewer than {n}"
+        return
+    _add_figures(metrics, missing, session.evaluate_final(with_ssim=True, n_images=n).metrics, f"@{n}")
+
+
+def anytime(updates, update_every: int) -> dict:
+    """The episode's anytime curve from its loop updates (``AcquisitionSession.updates``): per
+    update, the images it holds (scout included), the measurement time when its last image was
+    acquired (s) and its loop ``quality_ref`` (``None`` where not finite); ``update_every`` is the
+    config's ``env.update_every`` (with K > 1 there is one entry per K acquisitions, not per image)."""
+    return {
+        "images": [int(u.n_images) for u in updates],
+        "time_s": [float(u.time_s) for u in updates],
+        "quality_ref": [_finite(u.figures.get("quality_ref")) for u in updates],
+        "update_every": int(update_every),
+    }

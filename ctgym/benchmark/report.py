@@ -4,7 +4,9 @@ Per policy and sample: the mean over seeds and its 95 % interval (Student's t ov
 none with one seed). Per sample, the paper's table: rows the figures (the line profiles' gradient
 magnitude first), columns the trajectories, every column but the whole sphere's with its
 percentage over the whole sphere. Over several samples, each policy's change against the sampler,
-paired by sample, as a table and as a figure with its intervals.
+paired by sample, as a table and as a figure with its intervals. The anytime section: the loop
+reconstruction's ``quality_ref`` against measurement time per policy (``ctgym.benchmark.anytime``),
+its time-averaged value and its value at the sampler's mean measurement time, paired as above.
 
 The report is built once as blocks (``ctgym.document``) and written as Markdown and as one
 self-contained HTML page, so the two hold the same tables and figures.
@@ -130,6 +132,18 @@ def _samples_table(policies, by, samples, metrics, changes=None) -> list[Block]:
     interval over the samples (``changes``: :func:`_paired_changes`, computed if not given)."""
     reference = _sampler_reference(policies)
     changes = _paired_changes(policies, by, samples, metrics) if changes is None else changes
+    intro = Paragraph(
+        f"Each sample's mean over its seeds counts once; `[low, high]` is the 95 % interval over the "
+        f"{len(samples)} samples. The change (in parentheses) is against `{reference}`, paired by sample: "
+        "the mean of each sample's ratio minus 1, with its interval. `rmse_ref`'s ratio is that of the "
+        "headline's error `1 - quality_ref` (one RMS(x_ref) divides both on a sample)."
+    )
+    return [intro, _change_table(policies, by, samples, changes)]
+
+
+def _change_table(policies, by, samples, changes) -> Table:
+    """Rows the figures of ``changes`` (:func:`_paired_changes`), columns the policies: each
+    policy's mean over the samples with its interval and its paired change."""
     rows = []
     for m, by_policy in changes.items():
         cells = []
@@ -144,13 +158,7 @@ def _samples_table(policies, by, samples, metrics, changes=None) -> list[Block]:
                 )
             cells.append(cell)
         rows.append((m, *cells))
-    intro = Paragraph(
-        f"Each sample's mean over its seeds counts once; `[low, high]` is the 95 % interval over the "
-        f"{len(samples)} samples. The change (in parentheses) is against `{reference}`, paired by sample: "
-        "the mean of each sample's ratio minus 1, with its interval. `rmse_ref`'s ratio is that of the "
-        "headline's error `1 - quality_ref` (one RMS(x_ref) divides both on a sample)."
-    )
-    return [intro, Table(_header(policies), tuple(rows))]
+    return Table(_header(policies), tuple(rows))
 
 
 def _episodes_table(policies, samples, by) -> Table:
@@ -254,17 +262,105 @@ def write_report(out_dir: Path, records: list[dict], tasks, manifest: dict, metr
             name = f"profiles_{_slug(s)}.png"
             plots.profiles_figure(volumes, get_sample(s), vol_geom, figures / name)
             blocks.append(Figure(f"slices and line profiles on {s}", f"figures/{name}"))
+    blocks += _anytime_section(policies, by, samples, figures)
     if manifest.get("sweep"):
         blocks += _sweep_section(manifest["sweep"], policies, by, samples[0], metrics, figures, first)
     missing = [
-        f"`{r['policy']}`, {r['sample']}, seed {r['seed']}: {m}: {why}"
+        f"`{r['policy']}`, {r['sample']}, seed {r['seed']}: {', '.join(names)}: {why}"
         for r in records
-        for m, why in sorted(r.get("metrics_missing", {}).items())
+        for why, names in _by_reason(r.get("metrics_missing", {})).items()
     ]
     if missing:
         blocks += [Heading("Figures that could not be computed"), Bullets(tuple(missing))]
     write_atomic(out_dir / "report.md", to_markdown(blocks))
     write_atomic(out_dir / "report.html", to_html(blocks, out_dir, title=f"ctgym benchmark: {manifest['config']}"))
+
+
+def _by_reason(missing: dict) -> dict[str, list[str]]:
+    """``{reason: [figure, ...]}`` of a record's missing figures, in their order (a figure and the
+    same figure at each budget of the curve share one line)."""
+    out: dict[str, list[str]] = {}
+    for name, why in missing.items():
+        out.setdefault(why, []).append(name)
+    return out
+
+
+AUC = "quality_ref_auc"
+AT_TIME = "quality_ref_at_sampler_time"
+
+
+def _anytime_section(policies, by, samples, figures) -> list[Block]:
+    """The loop ``quality_ref`` against measurement time: the figure ``figures/anytime.png`` and a
+    table of the time-averaged figure and the figure at the sampler's mean measurement time,
+    paired against the sampler; episodes recorded without curve are left out, and said so."""
+    from ctgym import plots
+    from ctgym.benchmark import anytime
+
+    curves = {id(r): anytime.curve(r) for recs in by.values() for r in recs}
+    old = sum(1 for c in curves.values() if c is None)
+    note = (
+        [
+            Paragraph(
+                f"{old} episode record(s) hold no anytime curve (written before the benchmark recorded one, or "
+                "without a finite loop figure) and are left out here; run them again (delete their files in "
+                "`episodes/`) to include them."
+            )
+        ]
+        if old
+        else []
+    )
+    if old == len(curves):
+        return [Heading("Quality against measurement time"), *note] if old else []
+    reference = _sampler_reference(policies)
+    # each sample's time to compare at: the sampler's mean measurement time there
+    at = {
+        s: float(np.mean([r["measurement_time_s"] for r in by[(reference, s)]]))
+        for s in samples
+        if by.get((reference, s))
+    }
+    scored: dict[tuple[str, str], list[dict]] = {}
+    for key, recs in by.items():
+        for r in recs:
+            c = curves[id(r)]
+            if c is None:
+                continue
+            value = anytime.values_at(*c, at[r["sample"]]) if r["sample"] in at else np.nan
+            extra = {AUC: anytime.normalised_auc(*c), AT_TIME: float(value) if np.isfinite(value) else None}
+            scored.setdefault(key, []).append({**r, "metrics": {**r["metrics"], **extra}})
+    times = anytime.grid([c for c in curves.values() if c is not None])
+    lines = {}
+    for p in policies:
+        mine = [curves[id(r)] for s in samples for r in by.get((p, s), []) if curves[id(r)] is not None]
+        if mine:
+            lines[p] = anytime.mean_band(mine, times)
+    plots.anytime_figure(times, lines, figures / "anytime.png", title="loop quality_ref against measurement time")
+    changes = _paired_changes(policies, scored, samples, [AUC, AT_TIME])
+    sparse = any(r["anytime"].get("update_every", 1) > 1 for recs in scored.values() for r in recs)
+    text = (
+        "The loop reconstruction's `quality_ref` (against `x_ref` on the loop grid, the env's reward "
+        "figure) after each update, against the measurement time when the update's last image was acquired: "
+        "a step function, each update's figure held until the next and the last one's after the episode "
+        f"ends. The figure shows each policy's mean over its episodes, and the band from the lowest to the "
+        f"highest episode, on {len(times)} evenly spaced times from the latest scout scan's end to the "
+        f"longest episode's end. `{AUC}` is the area under an episode's curve from its scout scan's end "
+        "to its last update, divided by that span (the time-averaged loop `quality_ref`); "
+        f"`{AT_TIME}` is the curve at `{reference}`'s mean measurement time on the sample (the last "
+        "update's figure for an episode that ended sooner): policies compared at equal time, where the "
+        "tables above compare them at equal images. Each sample's mean over its seeds counts once; "
+        f"the change (in parentheses) is against `{reference}`, paired by sample."
+    )
+    if sparse:
+        text += (
+            " With `env.update_every` K > 1 the loop reconstruction exists only at its updates, one per K "
+            "images (and at the episode's end), so the curves have one point per update."
+        )
+    return [
+        Heading("Quality against measurement time"),
+        Paragraph(text),
+        *note,
+        Figure("loop quality_ref against measurement time", "figures/anytime.png"),
+        _change_table(policies, scored, samples, changes),
+    ]
 
 
 def _seed(first, sample) -> int:
