@@ -1,6 +1,6 @@
 """The anytime curves of a benchmark: the loop reconstruction's ``quality_ref`` against measurement time.
 
-An episode record's ``anytime`` (``ctgym.benchmark.episode.anytime``) holds one point per update
+An episode record's ``anytime`` (``ctgym.benchmark.episode.anytime_curve``) holds one point per update
 of the loop reconstruction: the scout scan's, then one per acquired loop image (per ``K`` images
 with ``env.update_every`` ``K``). Read as what an operator has at hand, the curve is a step
 function of the measurement time ``t``: ``q(t) = q_i`` for ``t_i <= t < t_{i+1}``, the last

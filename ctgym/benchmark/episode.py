@@ -146,7 +146,7 @@ def _play(task: EpisodeTask) -> tuple[dict, np.ndarray]:
         "metrics": metrics,
         "metrics_missing": missing,
         "played": describe_policy(policy, spec),
-        "anytime": anytime(session.updates, config.env.update_every),
+        "anytime": anytime_curve(session.updates, config.env.update_every),
         "config": config.name,
         "trajectory": {
             "nside": dense.nside,
@@ -184,7 +184,7 @@ def _add_curve_figures(metrics: dict, missing: dict, session, n: int, names: lis
     _add_figures(metrics, missing, session.evaluate_final(with_ssim=True, n_images=n).metrics, f"@{n}")
 
 
-def anytime(updates, update_every: int) -> dict:
+def anytime_curve(updates, update_every: int) -> dict:
     """The episode's anytime curve from its loop updates (``AcquisitionSession.updates``): per
     update, the images it holds (scout included), the measurement time when its last image was
     acquired (s) and its loop ``quality_ref`` (``None`` where not finite); ``update_every`` is the

@@ -79,13 +79,16 @@ def test_benchmark_writes_csv_report_and_figures(local_run, html_matches_markdow
     assert "## paper-1" in report and "`inverse-power`" in report and "`random`" in report
     assert "nan" not in report.lower()
     table = [line for line in report.splitlines() if line.startswith("| figure |")]
-    assert table == ["| figure | `inverse-power` | `random` |"]
+    assert table == ["| figure | `inverse-power` | `random` |"] * 2  # paper-1's and the anytime figures
     for path in local_run.rglob("*.json"):
         _strict(path.read_text())
-    assert {p.name for p in (local_run / "figures").iterdir()} == {"trajectories_paper-1.png", "profiles_paper-1.png"}
+    names = {"trajectories_paper-1.png", "profiles_paper-1.png", "anytime.png"}
+    assert {p.name for p in (local_run / "figures").iterdir()} == names
     page = html_matches_markdown(local_run / "report.md", local_run / "report.html")
-    assert [alt for alt, _ in page.images] == ["trajectories on paper-1", "slices and line profiles on paper-1"]
-    assert len(page.tables) == 2  # the episodes and paper-1's
+    alts = ["trajectories on paper-1", "slices and line profiles on paper-1"]
+    alts += ["loop quality_ref against measurement time"]
+    assert [alt for alt, _ in page.images] == alts
+    assert len(page.tables) == 3  # the episodes, paper-1's and the anytime figures
     assert not [p for p in local_run.rglob(".*")]  # no temporary left
     umask = os.umask(0)
     os.umask(umask)
