@@ -298,21 +298,47 @@ def _anytime_section(policies, by, samples, figures) -> list[Block]:
 
     curves = {id(r): anytime.curve(r) for recs in by.values() for r in recs}
     old = sum(1 for c in curves.values() if c is None)
+    if not curves:
+        return []
+    heading = Heading("Quality against measurement time")
     note = (
-        [
+        []
+        if not old
+        else [
             Paragraph(
                 f"{old} episode record(s) hold no anytime curve (written before the benchmark recorded one, or "
                 "without a finite loop figure) and are left out here; run them again (delete their files in "
                 "`episodes/`) to include them."
             )
         ]
-        if old
-        else []
     )
     if old == len(curves):
-        return [Heading("Quality against measurement time"), *note] if old else []
+        return [heading, *note]
     reference = _sampler_reference(policies)
-    # each sample's time to compare at: the sampler's mean measurement time there
+    times = anytime.grid([c for c in curves.values() if c is not None])
+    lines = {}
+    for p in policies:
+        mine = [curves[id(r)] for s in samples for r in by.get((p, s), []) if curves[id(r)] is not None]
+        if mine:
+            lines[p] = anytime.mean_band(mine, times)
+    plots.anytime_figure(times, lines, figures / "anytime.png", title="loop quality_ref against measurement time")
+    scored = _anytime_scored(by, curves, reference, samples)
+    sparse = any(r["anytime"].get("update_every", 1) > 1 for recs in scored.values() for r in recs)
+    return [
+        heading,
+        Paragraph(_anytime_text(reference, len(times), len(samples), sparse)),
+        *note,
+        Figure("loop quality_ref against measurement time", "figures/anytime.png"),
+        _change_table(policies, scored, samples, _paired_changes(policies, scored, samples, [AUC, AT_TIME])),
+    ]
+
+
+def _anytime_scored(by, curves, reference, samples) -> dict[tuple[str, str], list[dict]]:
+    """``by`` restricted to the records with a curve, each with ``AUC`` and ``AT_TIME`` among its
+    metrics (``AT_TIME`` at ``reference``'s mean measurement time on the sample, ``None`` where
+    ``reference`` has no episode there)."""
+    from ctgym.benchmark import anytime
+
     at = {
         s: float(np.mean([r["measurement_time_s"] for r in by[(reference, s)]]))
         for s in samples
@@ -327,40 +353,30 @@ def _anytime_section(policies, by, samples, figures) -> list[Block]:
             value = anytime.values_at(*c, at[r["sample"]]) if r["sample"] in at else np.nan
             extra = {AUC: anytime.normalised_auc(*c), AT_TIME: float(value) if np.isfinite(value) else None}
             scored.setdefault(key, []).append({**r, "metrics": {**r["metrics"], **extra}})
-    times = anytime.grid([c for c in curves.values() if c is not None])
-    lines = {}
-    for p in policies:
-        mine = [curves[id(r)] for s in samples for r in by.get((p, s), []) if curves[id(r)] is not None]
-        if mine:
-            lines[p] = anytime.mean_band(mine, times)
-    plots.anytime_figure(times, lines, figures / "anytime.png", title="loop quality_ref against measurement time")
-    changes = _paired_changes(policies, scored, samples, [AUC, AT_TIME])
-    sparse = any(r["anytime"].get("update_every", 1) > 1 for recs in scored.values() for r in recs)
+    return scored
+
+
+def _anytime_text(reference: str, n_times: int, n_samples: int, sparse: bool) -> str:
     text = (
         "The loop reconstruction's `quality_ref` (against `x_ref` on the loop grid, the env's reward "
         "figure) after each update, against the measurement time when the update's last image was acquired: "
         "a step function, each update's figure held until the next and the last one's after the episode "
-        f"ends. The figure shows each policy's mean over its episodes, and the band from the lowest to the "
-        f"highest episode, on {len(times)} evenly spaced times from the latest scout scan's end to the "
+        "ends. The figure shows each policy's mean over its episodes, and the band from the lowest to the "
+        f"highest episode, on {n_times} evenly spaced times from the latest scout scan's end to the "
         f"longest episode's end. `{AUC}` is the area under an episode's curve from its scout scan's end "
         "to its last update, divided by that span (the time-averaged loop `quality_ref`); "
         f"`{AT_TIME}` is the curve at `{reference}`'s mean measurement time on the sample (the last "
         "update's figure for an episode that ended sooner): policies compared at equal time, where the "
         "tables above compare them at equal images. Each sample's mean over its seeds counts once; "
-        f"the change (in parentheses) is against `{reference}`, paired by sample."
+        f"`[low, high]` is the 95 % interval over the {n_samples} samples; the change (in parentheses) is "
+        f"against `{reference}`, paired by sample."
     )
     if sparse:
         text += (
             " With `env.update_every` K > 1 the loop reconstruction exists only at its updates, one per K "
             "images (and at the episode's end), so the curves have one point per update."
         )
-    return [
-        Heading("Quality against measurement time"),
-        Paragraph(text),
-        *note,
-        Figure("loop quality_ref against measurement time", "figures/anytime.png"),
-        _change_table(policies, scored, samples, changes),
-    ]
+    return text
 
 
 def _seed(first, sample) -> int:
