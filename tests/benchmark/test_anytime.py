@@ -215,3 +215,16 @@ def counted_none(monkeypatch):
     real = executors.run_task
     monkeypatch.setattr(executors, "run_task", lambda task: (calls.append(task), real(task))[1])
     return calls
+
+
+def test_a_budget_of_the_curve_past_the_episodes_images_has_no_figure_and_says_why():
+    """An episode that acquired fewer images than a budget of the curve (it stopped, or the
+    whole sphere's tour was shorter) has no figure there, the reason given, and its record is
+    strict JSON."""
+    record, _ = run_task(EpisodeTask("greedy", "paper-1", 0, 11, "tiny", curve=(11, 30)))
+    assert record["n_acquired"] == 11
+    assert record["metrics"]["quality_ref@11"] == record["metrics"]["quality_ref"]
+    assert record["metrics"]["quality_ref@30"] is None
+    assert record["metrics_missing"]["quality_ref@30"] == "the episode acquired 11 images, fewer than 30"
+    assert {k for k in record["metrics"] if k.endswith("@30")} == {f"{k}@30" for k in record["metrics"] if "@" not in k}
+    _strict(json.dumps(record, allow_nan=False))
