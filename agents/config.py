@@ -28,6 +28,8 @@ __all__ = [
     "PolicySection",
     "TrainConfig",
     "builtin_train_config_names",
+    "changed_keys",
+    "flat_keys",
     "load_train_config",
 ]
 
@@ -213,6 +215,26 @@ def _check_env(cfg: TrainConfig, source: str) -> None:
             f"{source}: env.val_samples {cfg.env.val_samples!r} overlaps env.train_samples "
             f"{cfg.env.train_samples!r}; validate on samples never trained on (e.g. 'random:val')"
         )
+
+
+def flat_keys(data: dict) -> dict[str, Any]:
+    """``{dotted key: value}`` of the leaves of the nested mapping ``data`` (an empty mapping is a leaf)."""
+    items: dict[str, Any] = {}
+
+    def walk(prefix: str, value) -> None:
+        if isinstance(value, dict) and value:
+            for k, v in value.items():
+                walk(f"{prefix}.{k}" if prefix else str(k), v)
+        else:
+            items[prefix] = value
+
+    walk("", data)
+    return items
+
+
+def changed_keys(old: dict[str, Any], new: dict[str, Any]) -> dict[str, tuple[Any, Any]]:
+    """``{key: (old value, new value)}`` of every key two flat mappings (``flat_keys``) differ in, sorted."""
+    return {k: (old.get(k), new.get(k)) for k in sorted(old.keys() | new.keys()) if old.get(k) != new.get(k)}
 
 
 def builtin_train_config_names() -> list[str]:

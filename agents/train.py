@@ -43,7 +43,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import yaml
-from ctgym.agents.config import TrainConfig, load_train_config
+from ctgym.agents.config import TrainConfig, changed_keys, flat_keys, load_train_config
 from ctgym.agents.features import SphereConvExtractor
 from ctgym.agents.masked import MaskedModelProxy, algorithm_class, saved_algorithm
 from ctgym.agents.pixel_head import MaskablePixelPolicy, PixelPolicy, SpherePixelExtractor
@@ -53,7 +53,18 @@ from ctgym.dataset import check_store
 from ctgym.errors import ConfigError, CtGymError
 from ctgym.outdir import check_out_dir
 
-__all__ = ["RESUMABLE", "FixedSamples", "make_env_fn", "make_vec_env", "resume_changes", "train", "validation_env"]
+__all__ = [
+    "RESUMABLE",
+    "FixedSamples",
+    "latest_checkpoint",
+    "make_env_fn",
+    "make_vec_env",
+    "resume_changes",
+    "train",
+    "validation_env",
+    "validation_figures",
+    "validation_history",
+]
 
 
 def make_env_fn(
@@ -151,10 +162,44 @@ def validation_env(cfg: TrainConfig) -> FixedSamples:
     return FixedSamples(env_fn(), names, seed=cfg.seed)
 
 
-def _validation_callback(cfg: TrainConfig, out: Path, history: tuple[list, list, list]):
+def validation_figures(results: Sequence[Sequence[float]]) -> tuple[float | None, float | None]:
+    """``(best, last)`` mean validation return over ``results`` (one list of episode returns per
+    validation, as ``eval/evaluations.npz`` holds them); a non-finite mean counts as None, and the
+    best is over the finite ones (None where there are none)."""
+    means = [_finite(np.mean(r)) for r in results]
+    finite = [m for m in means if m is not None]
+    return (max(finite) if finite else None), (means[-1] if means else None)
+
+
+def _after_validation(on_validation: Callable[[dict], None]):
+    """An SB3 callback for ``MaskableEvalCallback(callback_after_eval=...)``: hands each
+    validation's figures to ``on_validation``."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class _After(BaseCallback):
+        def _on_step(self) -> bool:
+            best, last = validation_figures(self.parent.evaluations_results)
+            on_validation(
+                {
+                    "timesteps": int(self.parent.evaluations_timesteps[-1]),
+                    "validation_return": last,
+                    "best_validation_return": best,
+                }
+            )
+            return True
+
+    return _After()
+
+
+def _validation_callback(
+    cfg: TrainConfig,
+    out: Path,
+    history: tuple[list, list, list],
+    on_validation: Callable[[dict], None] | None = None,
+):
     """Validation every ``eval.freq`` steps, continuing ``history`` (a resumed run's earlier
     validations): they stay in ``evaluations.npz``, and a model is kept as ``best/`` only if it
-    beats them all."""
+    beats them all. ``on_validation``: called after each (see ``train``)."""
     from sb3_contrib.common.maskable.callbacks import MaskableEvalCallback
     from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
@@ -177,6 +222,7 @@ def _validation_callback(cfg: TrainConfig, out: Path, history: tuple[list, list,
         log_path=str(out / "eval"),
         deterministic=True,
         verbose=0,
+        callback_after_eval=None if on_validation is None else _after_validation(on_validation),
     )
     timesteps, results, lengths = history
     callback.evaluations_timesteps, callback.evaluations_results, callback.evaluations_length = (
@@ -290,20 +336,9 @@ def resume_changes(old: TrainConfig, new: TrainConfig) -> dict[str, tuple[Any, A
     def flat(cfg: TrainConfig) -> dict[str, Any]:
         data = cfg.model_dump(mode="json")
         data["hyperparameters"] = cfg.params()
-        items: dict[str, Any] = {}
+        return flat_keys(data)
 
-        def walk(prefix: str, value) -> None:
-            if isinstance(value, dict) and value:
-                for k, v in value.items():
-                    walk(f"{prefix}.{k}" if prefix else str(k), v)
-            else:
-                items[prefix] = value
-
-        walk("", data)
-        return items
-
-    a, b = flat(old), flat(new)
-    return {k: (a.get(k), b.get(k)) for k in sorted(a.keys() | b.keys()) if a.get(k) != b.get(k)}
+    return changed_keys(flat(old), flat(new))
 
 
 def _prepare_out(out: Path, cfg: TrainConfig, plan: str) -> None:
@@ -315,7 +350,7 @@ def _prepare_out(out: Path, cfg: TrainConfig, plan: str) -> None:
     _write_atomic(out / "train.yaml", yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
 
 
-def _validation_history(out: Path) -> tuple[list, list, list]:
+def validation_history(out: Path) -> tuple[list, list, list]:
     """``(timesteps, results, ep_lengths)`` of the validations recorded in ``out/eval/evaluations.npz``
     (empty lists where there are none), as ``MaskableEvalCallback`` keeps them."""
     path = out / "eval" / "evaluations.npz"
@@ -333,6 +368,17 @@ def _validation_history(out: Path) -> tuple[list, list, list]:
             f"the run's validations {str(path)!r} do not read ({exc}); resuming would lose them: move the file "
             "aside to resume without them"
         ) from None
+
+
+def latest_checkpoint(out: Path) -> Path | None:
+    """The checkpoint of the most steps in the run folder ``out`` (``checkpoints/model_<steps>_steps.zip``),
+    or None; one cut short (not a whole zip: the run was killed while saving it) is passed over."""
+    steps = {}
+    for path in (Path(out) / "checkpoints").glob("model_*_steps.zip"):
+        number = path.name.removeprefix("model_").removesuffix("_steps.zip")
+        if number.isdigit() and zipfile.is_zipfile(path):
+            steps[int(number)] = path
+    return steps[max(steps)] if steps else None
 
 
 def _write_atomic(path: Path, text: str) -> None:
@@ -389,6 +435,7 @@ def train(
     force: bool = False,
     progress: bool = True,
     callbacks: Sequence = (),
+    on_validation: Callable[[dict], None] | None = None,
 ):
     """Train as ``config`` says, writing the output folder ``out`` (see the module docstring).
 
@@ -399,6 +446,9 @@ def train(
         force: replace an existing ``out``.
         progress: show a progress bar.
         callbacks: extra SB3 callbacks.
+        on_validation: called after each validation with ``{"timesteps", "validation_return",
+            "best_validation_return"}`` (env steps; the mean return of this validation and the
+            best of all the run's, None where not finite), as ``summary.json`` gives them.
 
     Returns:
         The trained model.
@@ -426,7 +476,7 @@ def train(
         raise CtGymError(
             "ctgym train writes TensorBoard logs and needs the tensorboard package: pip install 'ctgym[train]'"
         )
-    history = _validation_history(out) if plan == "resume" else ([], [], [])
+    history = validation_history(out) if plan == "resume" else ([], [], [])
     _prepare_out(out, cfg, plan)
     _build_pose_table(cfg)
     vec = VecMonitor(
@@ -458,7 +508,7 @@ def train(
         if cfg.checkpoint.freq > 0:
             cbs.append(CheckpointCallback(max(1, cfg.checkpoint.freq // cfg.n_envs), str(out / "checkpoints"), "model"))
         if cfg.eval.freq > 0:
-            validation = _validation_callback(cfg, out, history)
+            validation = _validation_callback(cfg, out, history, on_validation)
             cbs.append(validation)
         if progress:
             cbs.append(_Progress.callback(cfg.total_timesteps))
@@ -475,9 +525,7 @@ def train(
         tmp = out / "model.tmp.zip"
         model.save(str(tmp))
         os.replace(tmp, out / "model.zip")
-        results = validation.evaluations_results if validation is not None else history[1]
-        means = [_finite(np.mean(r)) for r in results]
-        finite = [m for m in means if m is not None]
+        best, last = validation_figures(validation.evaluations_results if validation is not None else history[1])
         summary = {
             "algorithm": cfg.algorithm,
             "num_timesteps": int(model.num_timesteps),
@@ -486,8 +534,8 @@ def train(
             "wall_s": wall_s,
             "steps_per_s": (int(model.num_timesteps) - start_steps) / wall_s if wall_s > 0 else None,
             # over every validation in eval/evaluations.npz, a resumed run's earlier ones included
-            "best_val_mean_reward": max(finite) if finite else None,
-            "last_val_mean_reward": means[-1] if means else None,
+            "best_val_mean_reward": best,
+            "last_val_mean_reward": last,
         }
         _write_atomic(out / "summary.json", json.dumps(summary, indent=2, allow_nan=False))
     finally:
