@@ -17,7 +17,7 @@ import numpy as np
 from ctgym.benchmark.episode import EpisodeTask, run_task
 from ctgym.errors import ConfigError
 
-__all__ = ["EXECUTORS", "execute", "ray_available"]
+__all__ = ["EXECUTORS", "execute", "init_ray", "ray_available"]
 
 EXECUTORS = ("local", "ray")
 
@@ -84,15 +84,7 @@ def _ray(
 ) -> Generator[tuple[EpisodeTask, dict, np.ndarray], None, None]:
     import ray
 
-    started = False
-    if not ray.is_initialized():
-        sigterm = signal.getsignal(signal.SIGTERM)
-        if address:
-            ray.init(address=address, log_to_driver=False)
-        else:
-            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
-        started = True
-        _restore_sigterm(sigterm)
+    started = init_ray(address, workers)
     try:
         remote = ray.remote(num_cpus=1, max_retries=0)(run_task)
         refs = {remote.remote(task.as_dict()): task for task in tasks}
@@ -109,9 +101,27 @@ def _ray(
             ray.shutdown()
 
 
+def init_ray(address: str | None, cpus: int | None = None) -> bool:
+    """Connect to the Ray cluster at ``address``, or start a local instance with ``cpus`` CPUs
+    (None: the CPUs this process may use) where ``address`` is None, unless Ray is already
+    initialised; True where this call did it (the caller then shuts it down). SIGTERM keeps the
+    handler it had."""
+    import ray
+
+    if ray.is_initialized():
+        return False
+    sigterm = signal.getsignal(signal.SIGTERM)
+    if address:
+        ray.init(address=address, log_to_driver=False)
+    else:
+        ray.init(num_cpus=cpus or _cpus(), include_dashboard=False, log_to_driver=False)
+    _restore_sigterm(sigterm)
+    return True
+
+
 def _restore_sigterm(handler) -> None:
     """Put back the SIGTERM handler ``ray.init`` replaced with its own (``sys.exit(15)``, or an abort
-    in its C++ core), so that SIGTERM stops a Ray benchmark as it stops a local one."""
+    in its C++ core), so that SIGTERM stops a Ray command as it stops a local one."""
     if handler is not None and threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, handler)
 
