@@ -170,6 +170,28 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_tune(args: argparse.Namespace) -> int:
+    from ctgym.agents.tune import tune
+
+    document = tune(args.config, args.out, address=args.ray_address, verbose=0 if args.quiet else 1)
+    counts = {}
+    for row in document["trials"]:
+        counts[row["status"]] = counts.get(row["status"], 0) + 1
+    best = next((r for r in document["trials"] if r["trial"] == document["best_trial"]), None)
+    print(
+        f"{len(document['trials'])} trials ({', '.join(f'{n} {s}' for s, n in counts.items())})"
+        + (
+            f"; best validation return {best['best_validation_return']:.4g} by trial {best['trial']} "
+            f"({Path(args.out) / best['run_folder']})"
+            if best is not None
+            else ""
+        )
+        + f" -> {Path(args.out) / 'results.csv'}"
+        + ("; rerun the same command to continue the unfinished" if counts.get("unfinished") else "")
+    )
+    return 0
+
+
 def _cmd_dataset_build(args: argparse.Namespace) -> int:
     from ctgym.dataset_build import build_dataset
 
@@ -301,6 +323,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="replace an existing output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser("tune", help="a hyperparameter study on Ray Tune: each trial a ctgym train run, ASHA stopping")
+    p.add_argument("--config", required=True, help="tune YAML path or built-in name (configs/tune/*.yaml)")
+    p.add_argument(
+        "--out", required=True, help="study folder, e.g. runs/tune/NAME; rerun the same study on it to continue"
+    )
+    p.add_argument(
+        "--ray-address", default=None, help="address of a running Ray cluster (default: start a local instance here)"
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=_cmd_tune)
 
     p = sub.add_parser("dataset", help="measurement data sets: images simulated once, served to training")
     dsub = p.add_subparsers(dest="dataset_command", metavar="ACTION", required=True)
