@@ -15,11 +15,12 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from ctgym.config import Config, _parse_device, config_dir, load_config
+from ctgym.config import Config, _merge, _nest, _parse_device, config_dir, load_config
 from ctgym.errors import ConfigError, CtGymError
 
 __all__ = [
     "ALGORITHM_PARAMS",
+    "REWARD_KEYS",
     "CheckpointSection",
     "DQNParams",
     "EnvSection",
@@ -64,11 +65,38 @@ class PolicySection(_Section):
     )
 
 
+REWARD_KEYS = (
+    "env.reward",
+    "env.reward_reference",
+    "env.motion_cost_per_s",
+    "env.streak_weight",
+    "env.invalid_penalty",
+)
+"""The env config keys that change the reward alone (not the observation or action spaces): the
+keys ``eval.overrides`` may set."""
+
+
 class EvalSection(_Section):
     """Validation during training (masked, deterministic, on fixed validation samples)."""
 
     freq: int = Field(2048, ge=0, description="env steps (all envs together) between evaluations; 0: none")
     episodes: int = Field(4, ge=1, le=1000, description="validation episodes per evaluation")
+    overrides: dict[str, Any] = Field(
+        default_factory=dict,
+        description="dotted env config overrides of the validation env alone, on top of env.overrides: keys of "
+        "REWARD_KEYS, so that runs trained on other reward weights are validated on one reward",
+    )
+
+    @field_validator("overrides")
+    @classmethod
+    def _reward_keys_only(cls, value: dict[str, Any]) -> dict[str, Any]:
+        other = [k for k in value if k not in REWARD_KEYS]
+        if other:
+            raise ValueError(
+                f"eval.overrides sets {', '.join(map(repr, other))}; it may set only the reward's keys: "
+                f"{', '.join(REWARD_KEYS)}"
+            )
+        return value
 
 
 class CheckpointSection(_Section):
@@ -163,6 +191,10 @@ class TrainConfig(_Section):
     def env_config(self) -> Config:
         return load_config(self.env.config, self.env.overrides)
 
+    def validation_overrides(self) -> dict[str, Any]:
+        """The env config overrides of the validation env: ``env.overrides``, then ``eval.overrides``."""
+        return _merge(_nest(self.env.overrides), _nest(self.eval.overrides))
+
 
 def _format(exc: ValidationError, model: type[BaseModel], prefix: str = "") -> str:
     lines = []
@@ -193,6 +225,11 @@ def _check_env(cfg: TrainConfig, source: str) -> None:
         env_cfg = cfg.env_config()
     except ConfigError as exc:
         raise ConfigError(f"{source}: env.config {cfg.env.config!r}: {exc}") from None
+    if cfg.eval.overrides:
+        try:
+            load_config(cfg.env.config, cfg.validation_overrides())
+        except ConfigError as exc:
+            raise ConfigError(f"{source}: eval.overrides {cfg.eval.overrides!r}: {exc}") from None
     if cfg.algorithm != "maskable_ppo" and env_cfg.env.invalid_action != "penalty":
         raise ConfigError(
             f"{source}: algorithm {cfg.algorithm!r} learns from the invalid-action penalty; "

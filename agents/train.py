@@ -145,7 +145,8 @@ class FixedSamples(gym.Wrapper):
 
 def validation_env(cfg: TrainConfig) -> FixedSamples:
     """The env of a run's validation: its first ``eval.episodes`` validation samples in order,
-    episode ``k`` seeded ``seed + k`` (call ``restart()`` before each validation)."""
+    episode ``k`` seeded ``seed + k`` (call ``restart()`` before each validation), with
+    ``eval.overrides`` (the reward it is scored by) on top of the training env's config."""
     from ctgym.samples import sample_names
 
     names = sample_names(cfg.env.val_samples)[: cfg.eval.episodes]
@@ -156,7 +157,7 @@ def validation_env(cfg: TrainConfig) -> FixedSamples:
         cfg.env.config,
         names[0],
         cfg.seed,
-        overrides=cfg.env.overrides or None,
+        overrides=cfg.validation_overrides() or None,
         measurement_store=cfg.env.measurement_store,
     )
     return FixedSamples(env_fn(), names, seed=cfg.seed)

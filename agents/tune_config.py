@@ -19,7 +19,7 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from ctgym.agents.config import ALGORITHM_PARAMS, EnvSection, TrainConfig, _format, load_train_config
+from ctgym.agents.config import ALGORITHM_PARAMS, REWARD_KEYS, EnvSection, TrainConfig, _format, load_train_config
 from ctgym.config import Config, _merge, _nest, config_dir
 from ctgym.errors import ConfigError
 
@@ -244,9 +244,17 @@ def _type_name(annotation) -> str:
     return getattr(annotation, "__name__", None) or str(annotation)
 
 
+def _value_at(config: BaseModel, dotted: str) -> Any:
+    for part in dotted.split("."):
+        config = getattr(config, part)
+    return config
+
+
 def trial_config(base: TrainConfig, params: dict[str, Any]) -> TrainConfig:
     """``base`` with the dotted keys of ``params`` set (a key under ``env.overrides.`` is set as
-    that env config key), validated as a training YAML.
+    that env config key), validated as a training YAML. A reward key (``REWARD_KEYS``) changes the
+    training env's reward only: the validation keeps the base's (``eval.overrides``), so that every
+    trial's validation return is scored by one reward.
 
     Raises:
         ConfigError: a value the training YAML refuses.
@@ -257,6 +265,8 @@ def trial_config(base: TrainConfig, params: dict[str, Any]) -> TrainConfig:
         if key.startswith(OVERRIDES + "."):
             env_key = key.removeprefix(OVERRIDES + ".")
             data["env"]["overrides"] = _merge(_nest(data["env"]["overrides"]), _nest({env_key: value}))
+            if env_key in REWARD_KEYS and env_key not in base.eval.overrides:
+                data["eval"]["overrides"][env_key] = _value_at(base.env_config(), env_key)
             continue
         node = data
         *sections, leaf = key.split(".")

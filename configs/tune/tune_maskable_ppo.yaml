@@ -1,7 +1,6 @@
 # A study of maskable_ppo on the fast scale: the learning rate, the entropy coefficient, the
-# network's width and the reward's weights (env.streak_weight, env.motion_cost_per_s: each
-# trial validates with the reward it trains on, so trials of other weights score their returns on
-# another scale; compare those by a benchmark of their run folders). 16 trials of up to 100k
+# network's width and the training reward's weights (env.streak_weight, env.motion_cost_per_s;
+# every trial is validated on the base's reward, so the returns compare). 16 trials of up to 100k
 # steps, validations every 4096; ASHA keeps the best half at 8192, 16384, 32768 and 65536 steps.
 # ctgym tune --config configs/tune/tune_maskable_ppo.yaml --out runs/tune/maskable_ppo [--ray-address ADDRESS]
 base: maskable_ppo

@@ -5,6 +5,7 @@ base: tiny_smoke                   # a training YAML: built-in name or path
 space:                             # dotted training-YAML keys -> loguniform / uniform: [lo, hi], choice: [...]
   hyperparameters.learning_rate: {loguniform: [1.0e-4, 3.0e-3]}
   hyperparameters.ent_coef: {uniform: [0.0, 0.02]}
+  env.overrides.env.streak_weight: {uniform: [0.0, 1.0]}  # trained on; validated on the base's (0)
 num_samples: 2
 scheduler:                         # ASHA, in env steps (all envs together, as total_timesteps)
   type: asha

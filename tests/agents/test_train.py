@@ -27,6 +27,8 @@ from ctgym.robot.table import ROBOT_FOLDER
         ({"hyperparameters": {"n_steps": "x"}}, "hyperparameters.n_steps = 'x'"),
         ({"algorithm": "dqn", "hyperparameters": {"n_epochs": 3}}, "unknown key 'hyperparameters.n_epochs'"),
         ({"eval": {"frq": 1}}, "unknown key 'eval.frq'; allowed: freq, episodes"),
+        ({"eval": {"overrides": {"sphere.s": 1.0}}}, "eval.overrides sets 'sphere.s'; it may set only the reward's"),
+        ({"eval": {"overrides": {"env.streak_weight": -1}}}, "eval.overrides {'env.streak_weight': -1}"),
         ({"env": {"config": "nope"}}, "env.config 'nope'"),
         ({"env": {"overrides": {"sphere.s": "x"}}}, "sphere.s = 'x'"),
         ({"env": {"train_samples": "random:bad"}}, "env.train_samples = 'random:bad'"),

@@ -13,7 +13,8 @@ import pytest
 import yaml
 from ctgym.agents import load_train_config, train
 from ctgym.agents.tune import STATUSES, _study_record, tune
-from ctgym.agents.tune_config import load_tune_config
+from ctgym.agents.train import validation_env
+from ctgym.agents.tune_config import load_tune_config, trial_config
 
 from ctgym.benchmark import ray_available
 from ctgym.cli import main
@@ -144,6 +145,20 @@ def test_without_ray_tune_the_command_says_how_to_install(micro_study, tmp_path,
         tune(micro_study(), tmp_path / "s")
 
 
+def test_a_reward_key_changes_the_training_reward_not_the_validation_one(micro_train_config):
+    base = load_train_config(micro_train_config())
+    cfg = trial_config(base, {"env.overrides.env.streak_weight": 1.5, "hyperparameters.learning_rate": 2e-3})
+    assert cfg.env_config().env.streak_weight == 1.5 and cfg.params()["learning_rate"] == 2e-3
+    assert cfg.eval.overrides == {"env.streak_weight": base.env_config().env.streak_weight}
+    assert load_train_config(cfg.model_dump(mode="json")) == cfg  # what the trial's train.yaml holds
+    env = validation_env(cfg)
+    try:
+        assert env.unwrapped.config.env.streak_weight == base.env_config().env.streak_weight
+        assert env.unwrapped.config.recon.loop_shape == cfg.env_config().recon.loop_shape  # the rest: training's
+    finally:
+        env.close()
+
+
 def test_on_validation_gets_each_validation(micro_train_config, tmp_path):
     calls = []
     train(micro_train_config(), tmp_path / "run", progress=False, on_validation=calls.append)
@@ -163,8 +178,7 @@ def local_ray():
     ray.shutdown()
 
 
-@pytest.mark.ray
-@pytest.mark.slow  # about 3 min on 2 loaded cores (Ray's start, two MICRO trials, a restore)
+@pytest.mark.ray  # about 80 s on 2 shared cores (Ray's start, two MICRO trials, a restore); 150 s under load
 @pytest.mark.skipif(not ray_available(), reason="Ray is not installed (pip install 'ctgym[ray]')")
 def test_two_trial_sweep_reads_back_and_resumes(micro_study, tmp_path, local_ray):
     path = micro_study()
@@ -181,14 +195,15 @@ def test_two_trial_sweep_reads_back_and_resumes(micro_study, tmp_path, local_ray
         assert row["status"] in ("finished", "stopped") and row["status"] in STATUSES, row
         assert row["steps"] in (8, 16) and row["error"] is None
         assert math.isfinite(row["best_validation_return"]) and math.isfinite(row["last_validation_return"])
-        lo, hi = space["hyperparameters.learning_rate"].loguniform
-        assert lo <= row["hyperparameters.learning_rate"] <= hi
-        lo, hi = space["hyperparameters.ent_coef"].uniform
-        assert lo <= row["hyperparameters.ent_coef"] <= hi
+        for key, dist in space.items():  # tune_tiny's: loguniform, uniform, an env config key
+            lo, hi = getattr(dist, dist.kind)
+            assert lo <= row[key] <= hi, key
         folder = out / row["run_folder"]
         cfg = load_train_config(folder / "train.yaml")  # the trial's own config, its sampled values in it
         assert cfg.params()["learning_rate"] == row["hyperparameters.learning_rate"]
         assert cfg.params()["ent_coef"] == row["hyperparameters.ent_coef"]
+        assert cfg.env_config().env.streak_weight == row["env.overrides.env.streak_weight"]
+        assert cfg.eval.overrides == {"env.streak_weight": 0.0}  # validated on the base's reward
         assert (folder / "summary.json").is_file() == (row["status"] == "finished")
     assert rows[0]["hyperparameters.learning_rate"] != rows[1]["hyperparameters.learning_rate"]
     assert document["best_trial"] == max(rows, key=lambda r: r["best_validation_return"])["trial"]
