@@ -59,7 +59,10 @@ def test_builtin_training_yamls_load(tmp_path):
     assert not (tmp_path / "run").exists()
 
 
-@pytest.mark.parametrize("head", ["pooled", "pixel"])
+@pytest.mark.parametrize(
+    "head",
+    ["pooled", pytest.param("pixel", marks=pytest.mark.slow)],  # the pixel head: also tests/agents/test_pixel_head.py
+)
 def test_train_save_load_predict_and_resume(head, micro_train_config, micro, tmp_path):
     out = tmp_path / "run"
     cfg = micro_train_config(policy={"head": head})

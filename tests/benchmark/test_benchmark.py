@@ -238,6 +238,7 @@ def test_ray_executor_without_ray_says_how_to_install(tmp_path, monkeypatch, cap
 
 
 @pytest.mark.ray
+@pytest.mark.slow  # Ray's start and two fresh workers: minutes on 2 cores; CI runs Ray in tests/agents/test_tune.py
 @pytest.mark.skipif(not ray_available(), reason="Ray is not installed (pip install -e '.[ray]')")
 def test_ray_executor_matches_local(local_run, tmp_path):
     out = tmp_path / "ray"

@@ -42,6 +42,7 @@ def bound(sample, mono, pose):
     return pose_bound(sample, mono.scanner.setup(), *pose, mono)
 
 
+@pytest.mark.slow  # 40 calibrations of full-resolution images; the bound's own checks below stay in CI
 def test_calibration_cannot_beat_the_bound(sample, mono, pose, bound):
     """40 noisy images of one pose, calibrated from the image alone: along the best- and the
     worst-determined directions of the bound (a rotation about the beam; the translation

@@ -1,6 +1,7 @@
 """The point of calibrating: a reconstruction with the calibrated geometry beats the commanded one."""
 
 import numpy as np
+import pytest
 import torch
 
 from ctgym.calibration import calibrate
@@ -12,6 +13,7 @@ from ctgym.geometry import ConeBeamGeometry, rotation_from_direction, rotation_m
 from ctgym.samples import get_sample
 
 
+@pytest.mark.slow  # 24 full-resolution views simulated and calibrated: minutes on 2 cores
 def test_calibrated_reconstruction_beats_commanded():
     """Paper sample 1 from 24 well-spread views (Fibonacci directions), with an arm whose poses
     are off by 0.5 deg and 1 mm: simulated with the physics (noise, beam hardening, the finer
