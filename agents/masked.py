@@ -6,6 +6,9 @@ policy's logits (PPO, deterministic) or of the Q-values (DQN), or a draw from th
 distribution renormalised over the valid pixels (PPO, stochastic; in float64, so thousands of
 masked pixels lose no probability to rounding). DQN's stochastic ``predict`` is its greedy one
 (epsilon exploration belongs to training). No masked pixel is ever returned.
+
+An agent trained with the env's stop action (``env.stop_action``: ``Discrete(npix + 1)``) gets
+the observation's pixel mask with the stop action, always valid, appended.
 """
 
 from __future__ import annotations
@@ -30,11 +33,11 @@ __all__ = [
     "MaskedAgent",
     "algorithm_class",
     "check_agent_spaces",
-    "observation_overrides",
     "resolve_model_path",
     "run_folder",
     "saved_algorithm",
     "saved_spaces",
+    "space_overrides",
     "trained_env_config",
 ]
 
@@ -123,9 +126,11 @@ def saved_spaces(path: str | Path) -> tuple[spaces.Space, spaces.Space]:
     return obs, act
 
 
-def observation_overrides(path: str | Path) -> dict[str, bool]:
-    """The env config overrides that give a saved agent the observation it was trained on
-    (``{"env.coarse_recon_obs": ..., "env.distance_obs": ...}``), read from its saved space.
+def space_overrides(path: str | Path) -> dict[str, bool]:
+    """The env config overrides that give a saved agent the observation and actions it was
+    trained on (``{"env.coarse_recon_obs": ..., "env.distance_obs": ..., "env.stop_action": ...}``),
+    read from its saved spaces: the stop action where it acts in one more action than its
+    observation has pixels.
 
     Raises:
         ConfigError: not a file SB3 saved.
@@ -133,9 +138,17 @@ def observation_overrides(path: str | Path) -> dict[str, bool]:
     from ctgym.observation import OPTIONAL_KEYS
 
     saved_algorithm(resolve_model_path(path))  # a named error for a file SB3 did not save
-    obs, _ = saved_spaces(path)
+    obs, act = saved_spaces(path)
     keys = set(getattr(obs, "spaces", {}))
-    return {config_key: key in keys for key, config_key in OPTIONAL_KEYS.items()}
+    out = {config_key: key in keys for key, config_key in OPTIONAL_KEYS.items()}
+    out["env.stop_action"] = _has_stop(obs, act)
+    return out
+
+
+def _has_stop(obs, act) -> bool:
+    """Whether a Dict observation's ``action_mask`` and a Discrete action space say the stop action."""
+    mask = getattr(obs, "spaces", {}).get("action_mask")
+    return mask is not None and isinstance(act, spaces.Discrete) and int(act.n) == int(np.prod(mask.shape)) + 1
 
 
 def check_agent_spaces(path: str | Path, config, *, what: str = "agent") -> None:
@@ -158,7 +171,7 @@ def check_agent_spaces(path: str | Path, config, *, what: str = "agent") -> None
     if not isinstance(obs, spaces.Dict) or not isinstance(act, spaces.Discrete):
         problem = f"it observes {obs} and acts in {act}, not ctgym's Dict observation and Discrete pixels"
     elif act.n != want_act.n:
-        problem = f"it chooses among {_pixels(act.n)} where {here} has {_pixels(want_act.n)}"
+        problem = f"it chooses among {_actions(act.n)} where {here} has {_actions(want_act.n)}"
     else:
         added = sorted(set(want_obs.spaces) - set(obs.spaces))
         dropped = sorted(set(obs.spaces) - set(want_obs.spaces))
@@ -168,9 +181,13 @@ def check_agent_spaces(path: str | Path, config, *, what: str = "agent") -> None
     raise ConfigError(f"{what} {str(path)!r}{origin} does not fit the env: {problem}")
 
 
-def _pixels(npix: int) -> str:
-    nside = round((npix / 12) ** 0.5)
-    return f"{npix} pixels (loop_nside {nside})" if 12 * nside**2 == npix else f"{npix} actions"
+def _actions(n: int) -> str:
+    """``n`` actions in words: the pixels and their loop_nside, and whether the stop action is one."""
+    for npix, stop in ((n, ", no stop action"), (n - 1, " and the stop action (env.stop_action: true)")):
+        nside = round((npix / 12) ** 0.5)
+        if npix > 0 and 12 * nside**2 == npix:  # 12 divides npix, so only one of the two can match
+            return f"{npix} pixels (loop_nside {nside}){stop}"
+    return f"{n} actions"
 
 
 def run_folder(path: str | Path) -> Path | None:
@@ -241,6 +258,7 @@ class MaskedAgent:
         self.path = None if path is None else str(path)
         self.sha256: str | None = None  # of the file it was loaded from
         self._rng = np.random.default_rng(model.seed)
+        self.stop = _has_stop(model.observation_space, model.action_space)
 
     @classmethod
     def load(cls, path: str | Path, device: str = "cpu") -> MaskedAgent:
@@ -291,12 +309,18 @@ class MaskedAgent:
         deterministic: bool = False,
         action_masks: np.ndarray | None = None,
     ):
-        """``(action, state)``: an int pixel for one observation, an ``(n,)`` array for a batch.
+        """``(action, state)``: an int action for one observation, an ``(n,)`` array for a batch.
 
-        ``action_masks`` (``(npix,)`` or ``(n, npix)`` bool) defaults to the observation's
-        ``action_mask``.
+        ``action_masks`` (``(n_actions,)`` or ``(n, n_actions)`` bool, as the env's
+        ``action_masks()``) defaults to the observation's ``action_mask``, with the stop action
+        appended (always valid) for an agent trained with it.
         """
-        masks = np.asarray(observation["action_mask"] if action_masks is None else action_masks) > 0.5
+        if action_masks is None:
+            masks = np.asarray(observation["action_mask"]) > 0.5
+            if self.stop:
+                masks = np.concatenate([masks, np.ones((*masks.shape[:-1], 1), dtype=bool)], axis=-1)
+        else:
+            masks = np.asarray(action_masks) > 0.5
         if self.algorithm == "maskable_ppo":
             action, state = self.model.predict(
                 observation, state=state, episode_start=episode_start, deterministic=deterministic, action_masks=masks
@@ -308,6 +332,10 @@ class MaskedAgent:
             assert masks[int(action)], "a masked pixel was chosen"
             return int(action), state
         return np.asarray(action, dtype=np.int64).reshape(-1), state
+
+    def observe(self, info) -> None:
+        """Nothing: a trained agent sees only the observation (``ctgym.baselines.Policy.observe``
+        is what the drivers call after each step)."""
 
     def _masked_choice(self, observation, masks: np.ndarray, deterministic: bool) -> np.ndarray:
         policy = self.model.policy

@@ -7,7 +7,8 @@ score is low. This head keeps the sphere convolutions' features per pixel and co
 pixel's logit from its own features and the global ones with one MLP shared by all pixels
 (a 1x1 convolution over the sphere), so a rule like the paper's sampler ("the lower a pixel's
 score, the likelier") is one set of weights, whatever the pixel. The value is an MLP of the
-global features.
+global features. With the env's stop action (``Discrete(npix + 1)``) its logit, the last, is an
+MLP of the global features too: stopping is a decision about the whole scan, not about a pixel.
 
 Features (``SpherePixelExtractor``): ``(B, C * npix + G)``, the per-pixel features ``(B, C,
 npix)`` flattened, then the ``G = 2 C + scalars`` global ones; SB3's ``MlpExtractor`` is the
@@ -61,19 +62,32 @@ def _mlp(sizes: list[int], activation: type[nn.Module], out_gain: float) -> nn.S
 
 
 class PixelLogits(nn.Module):
-    """``(B, C * npix + G)`` features -> ``(B, npix)`` logits, one MLP over ``[own C, global G]`` per pixel."""
+    """``(B, C * npix + G)`` features -> ``(B, npix)`` logits, one MLP over ``[own C, global G]`` per
+    pixel; with ``stop``, ``(B, npix + 1)``, the stop action's logit last, an MLP of the global ``G``."""
 
-    def __init__(self, channels: int, npix: int, global_dim: int, hidden: list[int], activation: type[nn.Module]):
+    def __init__(
+        self,
+        channels: int,
+        npix: int,
+        global_dim: int,
+        hidden: list[int],
+        activation: type[nn.Module],
+        stop: bool = False,
+    ):
         super().__init__()
         self.channels, self.npix = channels, npix
         self.mlp = _mlp([channels + global_dim, *hidden, 1], activation, out_gain=0.01)
+        self.stop_mlp = _mlp([global_dim, *hidden, 1], activation, out_gain=0.01) if stop else None
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         b = features.shape[0]
         split = self.channels * self.npix
         own = features[:, :split].reshape(b, self.channels, self.npix).transpose(1, 2)  # (B, npix, C)
         shared = features[:, split:].unsqueeze(1).expand(b, self.npix, -1)  # (B, npix, G)
-        return self.mlp(torch.cat([own, shared], dim=2)).squeeze(2)
+        logits = self.mlp(torch.cat([own, shared], dim=2)).squeeze(2)
+        if self.stop_mlp is None:
+            return logits
+        return torch.cat([logits, self.stop_mlp(features[:, split:])], dim=1)
 
 
 class GlobalValue(nn.Module):
@@ -105,7 +119,14 @@ class _PixelHeads:
     def _build(self, lr_schedule) -> None:
         self._build_mlp_extractor()
         ext = self.features_extractor
-        self.action_net = PixelLogits(ext.channels, ext.npix, ext.global_dim, self.head_arch, self.activation_fn)
+        n = int(self.action_space.n)
+        if n not in (ext.npix, ext.npix + 1):
+            raise ConfigError(
+                f"the pixel head acts on {ext.npix} pixels (and the stop action: {ext.npix + 1}), not on {n} actions"
+            )
+        self.action_net = PixelLogits(
+            ext.channels, ext.npix, ext.global_dim, self.head_arch, self.activation_fn, stop=n == ext.npix + 1
+        )
         self.value_net = GlobalValue(ext.channels * ext.npix, ext.global_dim, self.head_arch, self.activation_fn)
         if self.ortho_init:  # the heads initialise themselves; the extractor as SB3 does
             self.features_extractor.apply(lambda m: self.init_weights(m, gain=np.sqrt(2)))

@@ -6,6 +6,11 @@ The observation is the environment's Dict of float32 arrays over the dense spher
 ``attempted``, ``acquired``, ``failed``, ``unreachable``, ``action_mask`` (1 = valid action), and
 scalars ``budget_used``, ``time_used``. A single observation has ``(npix,)`` arrays, a batch
 from an SB3 vec env ``(n_envs, npix)``. The dense Nside is derived from ``npix = 12 Nside^2``.
+
+The observation holds no reconstruction figure. What the environment reports besides it (its
+``info``: the loop figures ``quality_ref`` after each update, ``n_acquired``) reaches a policy
+through :meth:`Policy.observe`, which the episode's driver (``ctgym run``, the benchmark) calls
+after ``reset`` and after each ``step``; the stopping rule (:class:`StoppingRule`) reads it there.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ __all__ = [
     "MAX_NSIDE",
     "Param",
     "Policy",
+    "StoppingRule",
     "TourPolicy",
     "as_generator",
     "evenly_spaced",
@@ -158,12 +164,59 @@ def nearest_pixels(directions, nside: int) -> np.ndarray:
     return np.argmax(d @ pixel_directions(nside).T, axis=1).astype(np.int64)  # (N, npix) -> (N,)
 
 
+class StoppingRule:
+    """Stop when the loop's ``quality_ref`` gained less than ``eps`` over the last ``WINDOW``
+    acquired images.
+
+    It keeps, per environment, the ``(n_acquired, quality_ref)`` of every ``info`` that carries
+    the loop figures (the reset's, of the scout scan, and each update's). It fires once the newest
+    entry ``(n, q)`` has an earlier one ``(n0, q0)`` with ``n0 <= n - WINDOW`` and, for the
+    latest such ``n0``, ``q - q0 < eps``. With ``env.update_every`` 1 that is the gain over
+    exactly the last ``WINDOW`` images; with ``K > 1`` the figures exist only at updates, so
+    the gain is over the last ``WINDOW`` images rounded up to whole updates (exactly ``WINDOW``
+    where ``K`` divides it, 12 images for ``K = 3``) and the rule is decided only at updates.
+    An ``info`` with fewer images than the newest entry starts a new episode's history.
+    """
+
+    WINDOW = 10
+    EPS = Param(float, 0)
+    """The range of ``eps`` (a spec's ``stop``)."""
+
+    def __init__(self, eps: float):
+        self.eps = self.EPS.check("stop", eps)
+        self._history: dict[int, list[tuple[int, float]]] = {}
+
+    def observe(self, info: Mapping[str, Any], row: int = 0) -> None:
+        """Take one environment's ``info`` (``row``: its index in a batch)."""
+        if "quality_ref" not in info:
+            return
+        n, q = int(info["n_acquired"]), float(info["quality_ref"])
+        history = self._history.setdefault(row, [])
+        if history and n < history[-1][0]:  # a new episode
+            history.clear()
+        history.append((n, q))
+
+    def fires(self, row: int = 0) -> bool:
+        """Whether environment ``row`` should stop now."""
+        history = self._history.get(row, [])
+        if not history:
+            return False
+        n, q = history[-1]
+        earlier = [q0 for n0, q0 in history if n0 <= n - self.WINDOW]
+        return bool(earlier) and q - earlier[-1] < self.eps
+
+
 class Policy:
     """A policy answering Stable-Baselines3's ``predict``; subclasses implement :meth:`_act`.
 
     ``_act`` gets one environment's observation (a dict of ``(npix,)`` float64 arrays) and the
-    boolean mask of valid actions, and returns a valid pixel index.
+    boolean mask of valid actions, and returns a valid pixel index. A policy with a
+    ``stop_rule`` plays the environment's stop action (index ``npix``, ``env.stop_action``)
+    once the rule fires on what :meth:`observe` was given.
     """
+
+    stop_rule: StoppingRule | None = None
+    """The rule that ends the scan (``None``: the policy never stops; the budget ends it)."""
 
     keys: tuple[str, ...] = ()
     """Per-pixel observation keys the policy reads besides ``action_mask``."""
@@ -178,9 +231,18 @@ class Policy:
     def _act(self, obs: dict[str, np.ndarray], valid: np.ndarray, deterministic: bool) -> int:
         raise NotImplementedError
 
+    def observe(self, info) -> None:
+        """Take the environment's ``info`` after ``reset`` or ``step``: a dict, or for a batch a
+        sequence of them, one per environment. Only a ``stop_rule`` reads it."""
+        if self.stop_rule is None:
+            return
+        for row, one in enumerate([info] if isinstance(info, Mapping) else info):
+            self.stop_rule.observe(one, row)
+
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = False):
         """The next dense pixel(s): an ``int`` for a single observation, an ``(n_envs,)`` int64
-        array for a batch; ``state`` is passed through unchanged. Never a masked pixel.
+        array for a batch; ``state`` is passed through unchanged. Never a masked pixel; ``npix``
+        (the stop action) where the ``stop_rule`` fires.
 
         Raises:
             ValueError: an environment has no valid action left.
@@ -191,6 +253,9 @@ class Policy:
             valid = obs["action_mask"] > 0.5
             if not valid.any():
                 raise ValueError(f"environment {i}: every action is masked; nothing to choose")
+            if self.stop_rule is not None and self.stop_rule.fires(i):
+                actions.append(valid.size)
+                continue
             self._row = i
             a = int(self._act(obs, valid, deterministic))
             assert valid[a], f"{type(self).__name__} chose masked pixel {a}"

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import ClassVar
 
 import numpy as np
-from ctgym.baselines.base import Param, Policy, as_generator
+from ctgym.baselines.base import Param, Policy, StoppingRule, as_generator
 
 from ctgym.sphere import inverse_power_probabilities
 
@@ -27,24 +27,41 @@ class InversePowerSampler(Policy):
             (kept as an attribute; the policy itself does not use it).
         s: penalty exponent, ``>= 0`` (paper: 20).
         rng: ``numpy.random.Generator``, int seed, or ``None`` (fresh entropy).
+        stop: the stopping rule's ``eps`` (:class:`ctgym.baselines.base.StoppingRule`): play the
+            stop action once the loop's ``quality_ref`` gained less than ``stop`` over the last 10
+            images; ``None`` (default): never stop. Needs ``env.stop_action``.
     """
 
     keys = ("score", "score_known")
 
-    PARAMS: ClassVar[dict[str, Param]] = {"r_deg": Param(float, 0, 180), "s": Param(float, 0)}
+    PARAMS: ClassVar[dict[str, Param]] = {"r_deg": Param(float, 0, 180), "s": Param(float, 0), "stop": StoppingRule.EPS}
     """The constructor's parameters and their ranges (a spec's ``r`` and ``s`` become the
-    config's ``sphere.r_deg`` and ``sphere.s``, whose ranges are narrower)."""
+    config's ``sphere.r_deg`` and ``sphere.s``, whose ranges are narrower; ``stop`` is the
+    stopping rule's ``eps``)."""
 
-    def __init__(self, r_deg: float = 5.0, s: float = 20.0, rng: np.random.Generator | int | None = None):
+    def __init__(
+        self,
+        r_deg: float = 5.0,
+        s: float = 20.0,
+        rng: np.random.Generator | int | None = None,
+        stop: float | None = None,
+    ):
         self.r_deg = self.PARAMS["r_deg"].check("r_deg", r_deg)
         self.s = self.PARAMS["s"].check("s", s)
         self.rng = as_generator(rng)
+        self.stop_rule = None if stop is None else StoppingRule(stop)
+
+    @property
+    def stop(self) -> float | None:
+        """The stopping rule's ``eps``, or ``None`` (never stops)."""
+        return None if self.stop_rule is None else self.stop_rule.eps
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(r_deg={self.r_deg!r}, s={self.s!r})"
+        stop = "" if self.stop is None else f", stop={self.stop!r}"
+        return f"{type(self).__name__}(r_deg={self.r_deg!r}, s={self.s!r}{stop})"
 
     def params(self) -> dict:
-        return {"r_deg": self.r_deg, "s": self.s}
+        return {"r_deg": self.r_deg, "s": self.s, **({} if self.stop is None else {"stop": self.stop})}
 
     def reset(self, rng: np.random.Generator | int | None = None) -> None:
         """Restart the random stream (e.g. at an episode's reset with its seed)."""

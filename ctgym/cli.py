@@ -90,7 +90,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     )
     totals = report["totals"]
     print(
-        f"acquired {totals['acquired']} images ({totals['attempted']} poses attempted) in "
+        f"acquired {totals['acquired']} images ({totals['attempted']} poses attempted"
+        f"{'; the policy stopped the scan' if totals['stopped'] else ''}) in "
         f"{totals['measurement_time_s'] / 60:.1f} min of measurement time; "
         f"quality_ref {figure_text(report['quality']['quality_ref'])} (against the ideal-data reference), "
         f"RMSE {figure_text(report['quality']['rmse'])} 1/mm, "

@@ -243,6 +243,18 @@ class EnvConfig(_Section):
         "data (ideal, ctgym.reference) or the ground truth (truth)",
     )
     motion_cost_per_s: float = Field(0.0, ge=0, le=1e6, description="reward cost per second of robot motion")
+    image_cost: float = Field(
+        0.0,
+        ge=0,
+        le=1e6,
+        description="reward cost per image the loop takes (acquired, or imaged and refused by the calibration): "
+        "its exposure's share of the measurement time",
+    )
+    stop_action: bool = Field(
+        False,
+        description="add a stop action (index npix, after the loop sphere's pixels, always valid) that ends the "
+        "scan with what was acquired",
+    )
     streak_weight: float = Field(
         0.0, ge=0, le=1e6, description="weight of the reward's streak term (the loop streak figure's fall)"
     )

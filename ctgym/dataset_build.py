@@ -66,7 +66,8 @@ def build_dataset(
             rng = np.random.default_rng(seed + e)
             done = False
             while not done:
-                action = int(rng.choice(np.flatnonzero(env.action_masks())))
+                pixels = env.action_masks()[: env.session.dense.npix]  # a pose, never the stop action
+                action = int(rng.choice(np.flatnonzero(pixels)))
                 _, _, term, trunc, _ = env.step(action)
                 steps += 1
                 done = term or trunc

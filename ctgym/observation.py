@@ -61,10 +61,11 @@ def observation_space(npix: int, with_recon: bool = False, with_distance: bool =
 
 def env_spaces(config) -> tuple[spaces.Dict, spaces.Discrete]:
     """``(observation_space, action_space)`` of ``ctgym/RoboticCT-v0`` under a ``Config``: the
-    observation of its dense sphere (``12 loop_nside^2`` pixels) and its optional keys, one action a pixel."""
+    observation of its dense sphere (``12 loop_nside^2`` pixels) and its optional keys, one action a
+    pixel, and with ``env.stop_action`` one more, ``npix``, the stop action."""
     npix = 12 * config.sphere.loop_nside**2
     env = config.env
-    return observation_space(npix, env.coarse_recon_obs, env.distance_obs), spaces.Discrete(npix)
+    return observation_space(npix, env.coarse_recon_obs, env.distance_obs), spaces.Discrete(npix + env.stop_action)
 
 
 def build_observation(

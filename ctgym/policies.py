@@ -7,6 +7,7 @@ agent:
 | --- | --- |
 | ``inverse-power`` | the paper's sampler, disc radius ``r`` and exponent ``s`` from the config's ``sphere`` section |
 | ``inverse-power:r=5:s=20`` | the same with ``r`` (deg) and ``s`` given; ``r`` becomes the episode's ``sphere.r_deg`` |
+| ``inverse-power:stop=0.001`` | the sampler with its stopping rule: the stop action once the loop's ``quality_ref`` gained less than 0.001 over the last 10 images (``ctgym.baselines.base.StoppingRule``); the episode gets ``env.stop_action`` |
 | ``max-absorption`` (``:r=5:s=20``) | the sampler with its weights inverted (``x^s``): the highest scores first |
 | ``whole-sphere`` (``:nside=N``) | the whole-sphere tour; Nside by default :func:`tour_nside` of the config |
 | ``random`` | uniform draws without replacement |
@@ -46,7 +47,7 @@ __all__ = [
 ]
 
 PARAMETERS: dict[str, dict[str, str]] = {
-    "inverse-power": {"r": "r_deg", "s": "s"},
+    "inverse-power": {"r": "r_deg", "s": "s", "stop": "stop"},
     "max-absorption": {"r": "r_deg", "s": "s"},
     "whole-sphere": {"nside": "nside"},
     "random": {},
@@ -58,6 +59,8 @@ constructor argument (or, for the samplers, the ``sphere`` config key) each one 
 
 SAMPLERS = ("inverse-power", "max-absorption")
 """The baselines built from the config's ``sphere.r_deg`` and ``sphere.s``, which ``r`` and ``s`` override."""
+SPHERE_PARAMETERS = ("r", "s")
+"""The samplers' parameters that are ``sphere`` config keys (their ranges are the config's)."""
 
 AGENT_PREFIX = "ppo:"
 
@@ -91,13 +94,16 @@ class PolicySpec:
         return self.name == "ppo"
 
     def overrides(self) -> dict:
-        """Config overrides the policy implies: a sampler's ``r`` is the session's disc radius;
-        a trained agent gets the optional observation keys it was trained with."""
+        """Config overrides the policy implies: a sampler's ``r`` is the session's disc radius; a
+        stopping rule needs the stop action; a trained agent gets the optional observation keys and
+        the stop action it was trained with."""
         out = {}
         if self.name == "ppo":
-            from ctgym.agents.masked import observation_overrides
+            from ctgym.agents.masked import space_overrides
 
-            out.update(observation_overrides(self.path))
+            out.update(space_overrides(self.path))
+        if "stop" in self.params:
+            out["env.stop_action"] = True
         if self.name in SAMPLERS:
             if "r" in self.params:
                 out["sphere.r_deg"] = self.params["r"]
@@ -117,14 +123,14 @@ def _fmt(v) -> str:
 
 def parameter_range(name: str, key: str):
     """The ``ctgym.baselines.Param`` (type and range) of parameter ``key`` of baseline ``name``:
-    for the samplers that of the config key it sets (``sphere.r_deg``, ``sphere.s``), for the
-    others that of the constructor argument."""
+    for the samplers' ``r`` and ``s`` that of the config key it sets (``sphere.r_deg``,
+    ``sphere.s``), for the others (the sampler's ``stop`` too) that of the constructor argument."""
     from ctgym.baselines import POLICIES
     from ctgym.baselines.base import Param
     from ctgym.config import SphereConfig
 
     arg = PARAMETERS[name][key]
-    if name in SAMPLERS:
+    if name in SAMPLERS and key in SPHERE_PARAMETERS:
         return Param.of_field(float, SphereConfig, arg)
     return POLICIES[name].PARAMS[arg]
 
@@ -211,8 +217,16 @@ def build_policy(spec: PolicySpec | str, *, config, seed: int, budget: int | Non
     budget = config.acquisition.budget if budget is None else (budget or None)
     rng = np.random.default_rng([seed, 1])
     p = spec.params
+    if "stop" in p and not config.env.stop_action:
+        raise ConfigError(
+            f"policy {spec.text!r} stops the scan, which needs the env's stop action: set env.stop_action: true "
+            "(ctgym run and the benchmark set it for such a policy)"
+        )
     if spec.name in SAMPLERS:
-        return make_policy(spec.name, r_deg=p.get("r", config.sphere.r_deg), s=p.get("s", config.sphere.s), rng=rng)
+        sampler = {"r_deg": p.get("r", config.sphere.r_deg), "s": p.get("s", config.sphere.s), "rng": rng}
+        if "stop" in p:
+            sampler["stop"] = p["stop"]
+        return make_policy(spec.name, **sampler)
     if spec.name == "whole-sphere":
         return make_policy(spec.name, nside=p.get("nside", tour_nside(config)), budget=budget)
     if spec.name == "circular":

@@ -8,7 +8,7 @@ and an existing ``out_dir`` is replaced only with ``force`` and only if it is a 
 
 | file | content |
 | --- | --- |
-| ``report.json`` | every pose (phase, pixel, direction, outcome, score, move and exposure s), totals, quality of the final reconstruction |
+| ``report.json`` | every pose (phase, pixel, direction, outcome, score, move and exposure s), totals (images acquired against the budget, and whether the policy stopped the scan with the stop action before it), quality of the final reconstruction |
 | ``trajectory.png`` | Mollweide map of the dense sphere coloured by score, acquired poses marked |
 | ``slices.png`` | three orthogonal slices of the final reconstruction |
 | ``recon.npy`` | the final reconstruction, float32 ``(nz, ny, nx)``, 1/mm |
@@ -75,7 +75,8 @@ def run_episode(
     env = RoboticCTEnv(config=config, sample=sample, overrides=overrides, reward="quality")
     agent = build_policy(spec, config=env.config, seed=seed)
     played = describe_policy(agent, spec)
-    obs, _ = env.reset(seed=seed)
+    obs, info = env.reset(seed=seed)
+    agent.observe(info)
     session = env.session
     cfg = env.config
     bar = _progress_bar(progress, cfg.acquisition.budget)
@@ -85,7 +86,8 @@ def run_episode(
     while not (terminated or truncated):
         action, _ = agent.predict(obs, deterministic=spec.deterministic)
         before = session.n_acquired
-        obs, _, terminated, truncated, _ = env.step(int(action))
+        obs, _, terminated, truncated, info = env.step(int(action))
+        agent.observe(info)
         if bar is not None:
             bar.update(session.n_acquired - before)
     if bar is not None:
@@ -93,7 +95,7 @@ def run_episode(
     loop_s = time.perf_counter() - t0
 
     volume, quality = session.evaluate_final(with_ssim=True)
-    report = _report(session, cfg, played, seed, quality, loop_s, time.perf_counter() - t0)
+    report = _report(session, cfg, played, seed, quality, loop_s, time.perf_counter() - t0, stopped=info["stopped"])
     arm_view = None
     if render:
         arm_view, why = _arm_view(session)
@@ -182,7 +184,9 @@ def _write_outputs(out_dir: Path, force: bool, session, report: dict, volume, po
         raise
 
 
-def _report(session, cfg, policy: dict, seed: int, quality: dict, loop_s: float, total_s: float) -> dict:
+def _report(
+    session, cfg, policy: dict, seed: int, quality: dict, loop_s: float, total_s: float, *, stopped: bool
+) -> dict:
     poses = []
     for r in session.records:
         poses.append(
@@ -208,6 +212,8 @@ def _report(session, cfg, policy: dict, seed: int, quality: dict, loop_s: float,
         "totals": {
             "attempted": len(session.records),
             "acquired": session.n_acquired,
+            "budget": cfg.acquisition.budget,
+            "stopped": bool(stopped),  # the policy played the stop action (env.stop_action) before the budget
             "outcomes": counts,
             "measurement_time_s": session.measurement_time_s,
             "move_time_s": float(sum(r.move_s for r in session.records)),
@@ -253,7 +259,8 @@ def _episode_blocks(report: dict) -> list[Block]:
             ("quantity", "value"),
             (
                 ("poses attempted", str(totals["attempted"])),
-                ("images acquired", str(totals["acquired"])),
+                ("images acquired", f"{totals['acquired']} of a budget of {totals['budget']}"),
+                ("stopped by the policy", "yes" if totals["stopped"] else "no"),
                 *((f"outcome: {name}", str(n)) for name, n in outcomes.items() if name != "acquired"),
                 ("measurement time, min", figure_text(totals["measurement_time_s"] / 60)),
                 ("move time, s", figure_text(totals["move_time_s"])),

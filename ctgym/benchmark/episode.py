@@ -93,13 +93,17 @@ def _play(task: EpisodeTask) -> tuple[dict, np.ndarray]:
     config = load_config(task.config, overrides)
     env = _env(config, task.sample)
     policy = build_policy(spec, config=config, seed=task.seed, budget=0 if tour else None)
-    obs, _ = env.reset(seed=task.seed)
+    obs, info = env.reset(seed=task.seed)
+    policy.observe(info)
     session = env.session
     done = policy.tour_left(obs) == 0 if tour else session.n_acquired >= config.acquisition.budget
     episode_return = 0.0  # the env's reward (the config's env section), summed: what an agent is trained on
+    stopped = False
     while not done:
         action, _ = policy.predict(obs, deterministic=spec.deterministic)
-        obs, reward, terminated, truncated, _ = env.step(int(action))
+        obs, reward, terminated, truncated, info = env.step(int(action))
+        policy.observe(info)
+        stopped = info["stopped"]
         episode_return += float(reward)
         done = terminated or truncated or (tour and policy.tour_left(obs) == 0)
     loop_s = time.perf_counter() - t0
@@ -123,6 +127,7 @@ def _play(task: EpisodeTask) -> tuple[dict, np.ndarray]:
         "seed": task.seed,
         "budget": session.n_acquired if tour else int(task.budget),
         "n_acquired": session.n_acquired,
+        "stopped": bool(stopped),  # the policy played the stop action, before the budget
         "n_attempted": len(records),
         "n_scout": sum(1 for r in records if r.phase == "scout" and r.outcome == Outcome.ACQUIRED),
         "failures_unreachable": count[Outcome.UNREACHABLE],

@@ -47,6 +47,7 @@ CSV_COLUMNS = (
     "seed",
     "budget",
     "n_acquired",
+    "stopped",
     "n_attempted",
     "n_scout",
     "failures_unreachable",
@@ -222,7 +223,8 @@ def csv_columns(metric_names) -> list[str]:
 
 
 def csv_row(record: dict, metric_names) -> dict:
-    row = {k: record[k] for k in CSV_COLUMNS}
+    # a record written before the stop action existed has no "stopped": its policy could not stop
+    row = {k: record.get(k, False) if k == "stopped" else record[k] for k in CSV_COLUMNS}
     row.update({m: record["metrics"].get(m) for m in metric_names})
     row["policy_class"] = record["played"]["class"]
     row["policy_params"] = json.dumps(record["played"]["params"], sort_keys=True, allow_nan=False)

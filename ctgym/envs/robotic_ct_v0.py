@@ -29,6 +29,8 @@ _KEYWORD_OVERRIDES = {
     "reward": "env.reward",
     "reward_reference": "env.reward_reference",
     "motion_cost_per_s": "env.motion_cost_per_s",
+    "image_cost": "env.image_cost",
+    "stop_action": "env.stop_action",
     "streak_weight": "env.streak_weight",
     "invalid_action": "env.invalid_action",
     "invalid_penalty": "env.invalid_penalty",
@@ -58,6 +60,13 @@ class RoboticCTEnv(gym.Env):
     ``Discrete(npix)``: a pixel of the dense sphere (HEALPix RING, ``npix = 12 loop_nside^2``),
     the beam direction seen from the sample. ``action_masks()`` gives the valid pixels (not
     attempted, not known unreachable); it is never all False, the episode ends first.
+
+    With ``stop_action=True`` (config ``env.stop_action``) the space is ``Discrete(npix + 1)``:
+    action ``npix`` stops the scan. It is always valid (the last entry of ``action_masks()`` is
+    always True; the observation's ``action_mask`` stays the pixels'), and it ends the episode
+    (``terminated``, ``info["stopped"]``) as the budget does: pending images are updated, the
+    loop figures and the reward's terms are those of the images acquired, ``reward="final"``
+    pays the final reconstruction of the pool. Stopping before any loop image keeps the scout.
 
     | invalid action (masked pixel) | ``invalid_action="penalty"`` (default) | ``"raise"`` |
     | --- | --- | --- |
@@ -92,7 +101,11 @@ class RoboticCTEnv(gym.Env):
     | ``"absorption"`` | ``-score / loop-image pixels`` of the new pose (its L0 absorption score) | the paper's objective; never positive |
     | ``"final"`` | 0, then at episode end the same ``quality`` of the final reconstruction on the final grid | sparse |
     Every reward adds the term ``"motion"``: ``-motion_cost_per_s`` times the seconds of robot
-    motion of the step. With ``streak_weight`` > 0 every reward adds the term ``"streak"``:
+    motion of the step. With ``image_cost`` > 0 every reward adds the term ``"exposure"``:
+    ``-image_cost`` for each image the step took (acquired, or imaged and refused by the
+    calibration; an unreachable pose or a hardware failure takes none), so the two terms charge
+    the measurement time of moves and exposures (the stop action takes no image and no motion).
+    With ``streak_weight`` > 0 every reward adds the term ``"streak"``:
     ``-streak_weight (sigma_t - sigma_{t-1}) / RMS(x_ref)``, ``sigma`` the streak figure
     ``streak_ref`` of ``ctgym.metrics`` (RMS difference from ``x_ref`` in the interior and the shell
     around the absorbers, 1/mm) of the loop reconstruction, ``RMS(x_ref)`` the scale of
@@ -113,7 +126,7 @@ class RoboticCTEnv(gym.Env):
 
     ## Episode end
     Terminated when the image pool reaches ``budget`` (scout included; the paper acquired
-    about 760) or no valid pixel remains. Truncated after the config's ``env.max_episode_steps``
+    about 760), no valid pixel remains or the stop action is played. Truncated after the config's ``env.max_episode_steps``
     steps (invalid ones included) or after ``max_invalid_in_row`` invalid actions in a row.
 
     ## Arguments
@@ -124,11 +137,14 @@ class RoboticCTEnv(gym.Env):
     | ``render_mode`` | ``None`` | ``"rgb_array"``: score map with acquired poses beside a slice of the reconstruction and, where MuJoCo has OpenGL (``MUJOCO_GL=egl`` or ``osmesa``), the robot at its current configuration |
     | ``overrides`` | ``None`` | dotted config overrides, e.g. ``{"physics.noise": False}`` |
     | ``measurement_store`` | ``None`` | a measurement data set folder (``ctgym dataset build``, ``ctgym.dataset``): stored images are served, others simulated and stored; episodes are unchanged. A file, a folder of another data-set format or one nothing can be written in is refused here (``ConfigError``) |
-    | ``budget``, ``reward``, ``reward_reference``, ``motion_cost_per_s``, ``streak_weight``, ``invalid_action``, ``invalid_penalty``, ``max_invalid_in_row``, ``coarse_recon_obs``, ``distance_obs``, ``update_every``, ``scout_nside``, ``loop_nside``, ``r_deg``, ``s``, ``device`` | config | shorthands for those config keys |
+    | ``budget``, ``reward``, ``reward_reference``, ``motion_cost_per_s``, ``image_cost``, ``stop_action``, ``streak_weight``, ``invalid_action``, ``invalid_penalty``, ``max_invalid_in_row``, ``coarse_recon_obs``, ``distance_obs``, ``update_every``, ``scout_nside``, ``loop_nside``, ``r_deg``, ``s``, ``device`` | config | shorthands for those config keys |
 
     ## Info
-    ``outcome`` (name), ``pixel``, ``n_acquired``, ``measurement_time_s``, ``invalid_action``,
-    ``reward_terms``, ``quality`` and ``quality_ref`` (after an update), ``action_mask``.
+    ``outcome`` (name) and ``pixel`` (after a pose), ``n_acquired``, ``measurement_time_s``,
+    ``invalid_action``, ``stopped`` (the stop action ended the episode), ``reward_terms``,
+    ``quality`` and ``quality_ref`` (the loop figures: at reset those of the scout scan, then after
+    each update and at the stop), ``action_mask`` (as ``action_masks()``). A policy sees the loop
+    figures only here (``ctgym.baselines.Policy.observe``), never in the observation.
 
     Pickling keeps the configuration and measurement caches; an unpickled environment must be
     ``reset`` before ``step``.
@@ -217,7 +233,7 @@ class RoboticCTEnv(gym.Env):
             self.config, sample, self.np_random, robot=self._robot, measurement_cache=cache, noise_seed=noise_seed
         )
         self.session.scout()
-        if not self.action_masks().any():
+        if not self._valid_pixels().any():
             raise CtGymError(
                 f"no valid pose remains after the scout scan of sample {sample.name!r}: the arm reached none of "
                 f"the {self.session.coarse.npix} scout directions"
@@ -226,7 +242,7 @@ class RoboticCTEnv(gym.Env):
         self._streak = 0.0
         self._invalid_in_row = 0
         self._steps = 0
-        obs, info = self._obs(), self._info(None, invalid=False, terms={})
+        obs, info = self._obs(), self._info(None, self.session.loop_figures(), invalid=False, terms={})
         _check_finite({"observation": obs, "info": info})
         return obs, info
 
@@ -236,8 +252,10 @@ class RoboticCTEnv(gym.Env):
         pixel = _as_pixel(action, self.action_space.n)
         cfg = self.config.env
         self._steps += 1
+        if cfg.stop_action and pixel == self.session.dense.npix:
+            return self._stop()
         out_of_steps = self._steps >= cfg.max_episode_steps
-        mask = self.action_masks()
+        mask = self._valid_pixels()
         if not mask[pixel]:
             if cfg.invalid_action == "raise":
                 reason = "already attempted" if self.session.dense.attempted[pixel] else "known unreachable"
@@ -254,10 +272,12 @@ class RoboticCTEnv(gym.Env):
         self._invalid_in_row = 0
         result = self.session.step(pixel, update=cfg.update_every == 1)
         terms: dict[str, float] = {"motion": -cfg.motion_cost_per_s * result.record.move_s}
+        if cfg.image_cost > 0:
+            terms["exposure"] = -cfg.image_cost if result.record.exposure_s > 0 else 0.0
         if cfg.reward == "absorption" and result.record.score is not None:
             rows, cols = self.session.pool.items[-1].loop_image.shape
             terms["absorption"] = -result.record.score / (rows * cols)
-        terminated = self.session.n_acquired >= self.config.acquisition.budget or not self.action_masks().any()
+        terminated = self.session.n_acquired >= self.config.acquisition.budget or not self._valid_pixels().any()
         truncated = out_of_steps and not terminated
         figures = result.figures()
         if self.session.n_pending >= cfg.update_every or (self.session.n_pending and (terminated or truncated)):
@@ -268,6 +288,19 @@ class RoboticCTEnv(gym.Env):
         reward = float(sum(terms.values()))
         info = self._info(result, figures, invalid=False, terms=terms)
         return self._checked(self._obs(), reward, terminated, truncated, info)
+
+    def _stop(self):
+        """``step``'s return for the stop action: the episode ends on what was acquired, as at the
+        budget (pending images updated; otherwise the figures of the last update, whose gains the
+        terms have paid already, or the scout's when no loop image came)."""
+        self._invalid_in_row = 0
+        figures = self.session.update() if self.session.n_pending else self.session.loop_figures()
+        terms = self._figure_terms(figures)
+        if self.config.env.reward == "final":
+            terms["final"] = self.final_quality()
+        reward = float(sum(terms.values()))
+        info = self._info(None, figures, invalid=False, terms=terms, stopped=True)
+        return self._checked(self._obs(), reward, True, False, info)
 
     def _figure_terms(self, figures: dict) -> dict[str, float]:
         """The quality and streak terms of an update's loop ``figures`` (``{}`` between updates):
@@ -287,9 +320,16 @@ class RoboticCTEnv(gym.Env):
         return terms
 
     def action_masks(self) -> np.ndarray:
-        """``(npix,)`` bool, True where the pixel is a valid action (sb3-contrib's MaskablePPO reads this)."""
+        """``(n,)`` bool over ``action_space``, True where the action is valid (sb3-contrib's
+        MaskablePPO reads this): the pixels' validity, then with the stop action a True."""
         if self.session is None or self.session.dense is None:
             return np.ones(self.action_space.n, dtype=bool)
+        if self.config.env.stop_action:
+            return np.append(self._valid_pixels(), True)
+        return self._valid_pixels()
+
+    def _valid_pixels(self) -> np.ndarray:
+        """``(npix,)`` bool, True where a pixel is a valid action (not attempted, not unreachable)."""
         return self.session.dense.valid
 
     def render(self):
@@ -335,21 +375,22 @@ class RoboticCTEnv(gym.Env):
             self.session, self.config.acquisition.budget, env_cfg.coarse_recon_obs, env_cfg.distance_obs
         )
 
-    def _info(self, result, figures: dict | None = None, *, invalid: bool, terms: dict) -> dict:
+    def _info(self, result, figures: dict | None = None, *, invalid: bool, terms: dict, stopped=False) -> dict:
         s = self.session
         info = {
             "n_acquired": s.n_acquired,
             "measurement_time_s": s.measurement_time_s,
             "invalid_action": invalid,
+            "stopped": stopped,
             "reward_terms": dict(terms),
             "action_mask": self.action_masks(),
         }
         if result is not None:
             info["outcome"] = Outcome(result.outcome).name.lower()
             info["pixel"] = result.record.pixel
-            for name in ("quality", "quality_ref"):
-                if (figures or {}).get(name) is not None:
-                    info[name] = figures[name]
+        for name in ("quality", "quality_ref"):
+            if (figures or {}).get(name) is not None:
+                info[name] = figures[name]
         return info
 
     def __getstate__(self):
@@ -386,7 +427,7 @@ def _resolve_sample(spec) -> Sample:
 def _as_pixel(action, n: int) -> int:
     arr = np.asarray(action)
     if arr.size != 1 or not np.issubdtype(arr.dtype, np.integer):
-        raise ValueError(f"action must be one integer pixel in [0, {n}), got {action!r}")
+        raise ValueError(f"action must be one integer in [0, {n}), got {action!r}")
     pixel = int(arr.reshape(()))
     if not 0 <= pixel < n:
         raise ValueError(f"action {pixel} is outside the action space Discrete({n})")

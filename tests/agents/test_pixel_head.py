@@ -122,7 +122,7 @@ def test_an_agent_is_run_with_the_observation_it_was_trained_on(distance, tmp_pa
     cfg = load_train_config({"policy": {"channels": 4, "layers": 1, "net_arch": [8], "head": "pixel"}})
     build_model(cfg, DummyVecEnv([lambda: env]), None).save(tmp_path / "agent.zip")
     spec = parse_policy(f"ppo:{tmp_path / 'agent.zip'}")
-    assert spec.overrides() == {"env.coarse_recon_obs": False, "env.distance_obs": distance}
+    assert spec.overrides() == {"env.coarse_recon_obs": False, "env.distance_obs": distance, "env.stop_action": False}
     assert ("distance" in MaskedAgent.load(tmp_path / "agent.zip").model.observation_space.spaces) == distance
 
 
@@ -139,7 +139,8 @@ def test_the_shipped_pixel_agent_loads_with_its_distance_map_and_chooses_valid_p
     agent = load(path)
     assert agent.description["algorithm"] == "MaskablePPO" and agent.description["num_timesteps"] == 8192
     assert isinstance(agent.model.policy, MaskablePixelPolicy)
-    assert parse_policy(f"ppo:{path}").overrides() == {"env.coarse_recon_obs": False, "env.distance_obs": True}
+    overrides = {"env.coarse_recon_obs": False, "env.distance_obs": True, "env.stop_action": False}
+    assert parse_policy(f"ppo:{path}").overrides() == overrides
     space = observation_space(768, with_distance=True)
     rng = np.random.default_rng(0)
     for _ in range(10):
