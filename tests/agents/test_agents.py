@@ -38,12 +38,12 @@ def test_extractor_is_rotation_aware_not_constant():
 class _Spaces(gym.Env):
     """Only the env's spaces, to build models without simulating (never stepped)."""
 
-    def __init__(self, npix: int):
+    def __init__(self, npix: int, stop: bool = False):
         self.observation_space = observation_space(npix)
-        self.action_space = gym.spaces.Discrete(npix)
+        self.action_space = gym.spaces.Discrete(npix + stop)
 
 
-def _model(algorithm: str, npix: int):
+def _model(algorithm: str, npix: int, stop: bool = False):
     from ctgym.agents.config import load_train_config
     from ctgym.agents.train import build_model
     from stable_baselines3.common.vec_env import DummyVecEnv
@@ -52,7 +52,7 @@ def _model(algorithm: str, npix: int):
     cfg = load_train_config(
         {"algorithm": algorithm, "policy": {"channels": 4, "layers": 1, "net_arch": [8]}, "hyperparameters": hyper}
     )
-    return build_model(cfg, DummyVecEnv([lambda: _Spaces(npix)]), None)
+    return build_model(cfg, DummyVecEnv([lambda: _Spaces(npix, stop)]), None)
 
 
 def _obs(space, rng, mask):
@@ -142,3 +142,45 @@ def test_the_shipped_agent_loads_and_chooses_valid_pixels_of_fast():
         action, _ = agent.predict(obs, deterministic=True)
         again, _ = agent.predict(obs, deterministic=True)
         assert mask[action] and action == again
+
+
+@pytest.mark.parametrize("algorithm", ["maskable_ppo", "ppo", "dqn"])
+def test_an_agent_plays_the_actions_it_was_trained_with_and_a_stop_mismatch_is_refused(algorithm, tmp_path):
+    """Saved without the stop action: fits an env without it, never stops. Saved with it: the
+    observation's pixel mask gets the stop appended, it can play it, and an env without it (or,
+    the other way round, with it) is refused by the space check, which names the difference."""
+    from ctgym.agents import load
+    from ctgym.agents.masked import check_agent_spaces, space_overrides
+    from ctgym.config import load_config
+    from ctgym.errors import ConfigError
+
+    plain_cfg = load_config("tiny")  # 48 pixels
+    stop_cfg = load_config("tiny", {"env.stop_action": True})
+    rng = np.random.default_rng(0)
+    mask = rng.uniform(size=48) < 0.5
+    obs = _obs(observation_space(48), rng, mask)
+    for stop in (False, True):
+        path = tmp_path / f"agent-{stop}.zip"
+        model = _model(algorithm, 48, stop=stop)
+        model.save(path)
+        assert space_overrides(path)["env.stop_action"] is stop
+        check_agent_spaces(path, stop_cfg if stop else plain_cfg)  # fits the env it was trained for
+        wrong = plain_cfg if stop else stop_cfg
+        with_stop, without = (
+            "48 pixels (loop_nside 2) and the stop action (env.stop_action: true)",
+            "48 pixels (loop_nside 2), no stop action",
+        )
+        mine, theirs = (with_stop, without) if stop else (without, with_stop)
+        with pytest.raises(ConfigError, match="does not fit the env") as err:
+            check_agent_spaces(path, wrong)
+        assert f"it chooses among {mine} where config 'tiny' has {theirs}" in str(err.value)
+        agent = load(path)
+        assert agent.stop is stop
+        for deterministic in (False, True):
+            action, _ = agent.predict(obs, deterministic=deterministic)
+            assert action < 48 and mask[action] or (stop and action == 48)
+        if stop:  # make the stop the agent's best action: it plays it
+            net = agent.model.q_net.q_net[-1] if algorithm == "dqn" else agent.model.policy.action_net
+            with torch.no_grad():
+                net.bias[48] = 1e3
+            assert agent.predict(obs, deterministic=True)[0] == 48

@@ -18,12 +18,12 @@ NPIX = 48  # Nside 2
 class _Spaces(gym.Env):
     """Only the env's spaces, to build models without simulating (never stepped)."""
 
-    def __init__(self, npix: int):
+    def __init__(self, npix: int, stop: bool = False):
         self.observation_space = observation_space(npix)
-        self.action_space = gym.spaces.Discrete(npix)
+        self.action_space = gym.spaces.Discrete(npix + stop)
 
 
-def _model(algorithm: str, head: str, npix: int = NPIX, seed: int = 0):
+def _model(algorithm: str, head: str, npix: int = NPIX, seed: int = 0, stop: bool = False):
     cfg = load_train_config(
         {
             "algorithm": algorithm,
@@ -32,7 +32,7 @@ def _model(algorithm: str, head: str, npix: int = NPIX, seed: int = 0):
             "hyperparameters": {"n_steps": 8, "batch_size": 8},
         }
     )
-    return build_model(cfg, DummyVecEnv([lambda: _Spaces(npix)]), None)
+    return build_model(cfg, DummyVecEnv([lambda: _Spaces(npix, stop)]), None)
 
 
 def _greedy_batch(rng, n: int, npix: int = NPIX):
@@ -149,3 +149,31 @@ def test_the_shipped_pixel_agent_loads_with_its_distance_map_and_chooses_valid_p
         obs["action_mask"] = mask.astype(np.float32)
         action, _ = agent.predict(obs, deterministic=True)
         assert mask[action]
+
+
+@pytest.mark.parametrize("algorithm", ["maskable_ppo", "ppo"])
+def test_the_pixel_head_gives_the_stop_action_a_logit_of_the_pooled_features(algorithm, tmp_path):
+    """With the stop action the head has ``npix + 1`` logits: the pixels' as without it, the
+    stop's last, from the global features only (a pixel's own features do not move it)."""
+    from ctgym.agents import load
+
+    model = _model(algorithm, "pixel", stop=True)
+    policy = model.policy
+    assert policy.action_net.stop_mlp is not None and _model(algorithm, "pixel").policy.action_net.stop_mlp is None
+    obs, _, masks = _greedy_batch(np.random.default_rng(0), 4)
+    with torch.no_grad():
+        features = policy.extract_features(obs)
+        logits = policy.action_net(features)
+        split = policy.features_extractor.channels * NPIX
+        own = features.clone()
+        own[:, :split] += 1.0  # every pixel's own features changed, the global ones kept
+        moved = policy.action_net(own)
+    assert logits.shape == (4, NPIX + 1)
+    assert torch.equal(moved[:, NPIX], logits[:, NPIX]) and not torch.allclose(moved[:, :NPIX], logits[:, :NPIX])
+    model.save(tmp_path / "agent.zip")
+    agent = load(tmp_path / "agent.zip")
+    with torch.no_grad():
+        assert torch.equal(agent.model.policy.action_net(features), logits)  # the stop's weights saved and loaded
+    one = {k: v[0].numpy() for k, v in obs.items()}
+    action, _ = agent.predict(one, deterministic=True)
+    assert action == NPIX or masks[0][action]

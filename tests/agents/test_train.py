@@ -121,3 +121,29 @@ def test_training_and_validation_envs_read_the_measurement_store(micro_train_con
     samples = sorted(p.name for p in config_folder.iterdir() if p.is_dir() and p.name != ROBOT_FOLDER)
     assert len(samples) == 2, samples  # paper-1 (training) and random:val member 0 (validation)
     assert (config_folder / ROBOT_FOLDER).is_dir()  # and the arm's pose table, built before the workers
+
+
+def test_training_with_the_stop_action_trains_an_agent_that_plays_in_such_an_env(micro_train_config, micro, tmp_path):
+    """``env.overrides: {env.stop_action: true}``: training runs (the pixel head, its stop logit
+    included; no validation, to keep it short), the agent acts in npix + 1 actions, and
+    ``ppo:PATH`` plays it in an env with the stop action, every choice valid."""
+    from ctgym.policies import build_policy, parse_policy
+
+    out = tmp_path / "run"
+    cfg = micro_train_config(
+        env={"overrides": {**micro, "env.stop_action": True}}, policy={"head": "pixel"}, eval={"freq": 0}
+    )
+    model = train(cfg, out, progress=False)
+    assert model.num_timesteps == 16 and model.action_space.n == 49
+    spec = parse_policy(f"ppo:{out}")
+    assert spec.overrides()["env.stop_action"] is True
+    env = RoboticCTEnv(config="tiny", sample="paper-1", overrides={**micro, **spec.overrides()}, invalid_action="raise")
+    agent = build_policy(spec, config=env.config, seed=0)  # the space check passes
+    obs, _ = env.reset(seed=3)
+    done = False
+    while not done:
+        action, _ = agent.predict(obs, deterministic=False)
+        assert env.action_masks()[action]
+        obs, _, term, trunc, info = env.step(action)
+        done = term or trunc
+    assert info["stopped"] == (action == 48)
