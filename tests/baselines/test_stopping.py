@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -121,3 +123,46 @@ def test_in_the_env_it_stops_where_the_recorded_quality_history_says(micro):
     where = _where_it_stops(history, 0.001)
     assert where == len(history) - 1  # the last update before the stop, and no earlier one
     assert env.session.n_acquired == history[where][0] < env.config.acquisition.budget
+
+
+def test_run_and_the_benchmark_record_an_episode_the_policy_stopped(micro, tmp_path):
+    """``ctgym run`` and a benchmark episode of ``inverse-power:stop=0.001`` on MICRO: the env gets
+    the stop action from the spec, the episode ends before the budget, the records say so."""
+    from ctgym.benchmark.episode import EpisodeTask, run_task
+    from ctgym.benchmark.store import csv_row
+    from ctgym.run import run_episode
+
+    config = load_config("tiny", {**micro, "acquisition.budget": 40})
+    report = run_episode(
+        config=config, policy="inverse-power:stop=0.001", sample="paper-1", out_dir=tmp_path / "run", progress=False
+    )
+    totals = report["totals"]
+    assert totals["stopped"] is True and totals["budget"] == 40 and totals["acquired"] < 40
+    assert json.loads((tmp_path / "run" / "report.json").read_text())["totals"] == totals
+    assert (
+        "| images acquired | " + f"{totals['acquired']} of a budget of 40 |"
+        in (tmp_path / "run" / "episode.md").read_text()
+    )
+    task = EpisodeTask("inverse-power:stop=0.001", "paper-1", 0, 40, "tiny", tuple(micro.items()))
+    record, _ = run_task(task)
+    assert record["stopped"] is True and record["n_acquired"] == totals["acquired"] < record["budget"] == 40
+    assert csv_row(record, [])["stopped"] is True
+    plain, _ = run_task(EpisodeTask("inverse-power", "paper-1", 0, 12, "tiny", tuple(micro.items())))
+    assert plain["stopped"] is False and plain["n_acquired"] == 12
+
+
+def test_the_cli_runs_the_stopping_sampler_on_tiny_and_records_that_it_stopped(tmp_path, capsys):
+    """``ctgym run --config tiny --policy inverse-power:stop=0.001`` (budget 40: on paper-1, seed 0,
+    the loop's quality_ref levels off at about 32 images)."""
+    from ctgym.cli import main
+
+    out = tmp_path / "run"
+    argv = ["run", "--config", "tiny", "--policy", "inverse-power:stop=0.001", "--budget", "40", "--out", str(out)]
+    assert main([*argv, "--quiet"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["policy"]["name"] == "inverse-power:stop=0.001" and report["policy"]["params"]["stop"] == 0.001
+    assert report["totals"]["stopped"] is True and report["totals"]["acquired"] < 40
+    assert "the policy stopped the scan" in capsys.readouterr().out
+    assert main(["run", "--config", "tiny", "--policy", "inverse-power:stop=-1", "--out", str(tmp_path / "b")]) == 2
+    assert "stop must be a finite number >= 0, got -1" in capsys.readouterr().err
+    assert not (tmp_path / "b").exists()
