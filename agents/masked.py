@@ -334,8 +334,8 @@ class MaskedAgent:
         return np.asarray(action, dtype=np.int64).reshape(-1), state
 
     def observe(self, info) -> None:
-        """Nothing: a trained agent sees only the observation (``ctgym.baselines.Policy.observe``
-        is what the drivers call after each step)."""
+        """Nothing: a trained agent acts on the observation alone (the drivers call this as they
+        call ``ctgym.baselines.Policy.observe``, after ``reset`` and each ``step``)."""
 
     def _masked_choice(self, observation, masks: np.ndarray, deterministic: bool) -> np.ndarray:
         policy = self.model.policy

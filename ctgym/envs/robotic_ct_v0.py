@@ -126,8 +126,9 @@ class RoboticCTEnv(gym.Env):
 
     ## Episode end
     Terminated when the image pool reaches ``budget`` (scout included; the paper acquired
-    about 760), no valid pixel remains or the stop action is played. Truncated after the config's ``env.max_episode_steps``
-    steps (invalid ones included) or after ``max_invalid_in_row`` invalid actions in a row.
+    about 760), no valid pixel remains or the stop action is played. Truncated after the
+    config's ``env.max_episode_steps`` steps (invalid ones included) or after
+    ``max_invalid_in_row`` invalid actions in a row.
 
     ## Arguments
     | argument | default | meaning |
