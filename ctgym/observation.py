@@ -8,7 +8,7 @@
 | ``acquired`` | (npix,) | 1 where an image was acquired and calibrated |
 | ``failed`` | (npix,) | 1 after a hardware or calibration failure |
 | ``unreachable`` | (npix,) | 1 where the arm could not reach, or under an unreachable scout pixel |
-| ``action_mask`` | (npix,) | 1 where a pixel is a valid action (not attempted, not unreachable); the stop action (``env.stop_action``), always valid, is not in it |
+| ``action_mask`` | (npix,) | 1 where a pixel is a valid action (not attempted, not unreachable); no stop action |
 | ``budget_used`` | (1,) | images in the pool / budget, in [0, 1] |
 | ``time_used`` | (1,) | measurement time so far, hours (clipped at ``MAX_HOURS``) |
 | ``recon`` (optional) | (8, 8, 8) | the loop reconstruction average-pooled, / its maximum, clipped to [0, 1] |

@@ -7,7 +7,7 @@ agent:
 | --- | --- |
 | ``inverse-power`` | the paper's sampler, disc radius ``r`` and exponent ``s`` from the config's ``sphere`` section |
 | ``inverse-power:r=5:s=20`` | the same with ``r`` (deg) and ``s`` given; ``r`` becomes the episode's ``sphere.r_deg`` |
-| ``inverse-power:stop=0.001`` | the sampler with its stopping rule: the stop action once the loop's ``quality_ref`` gained less than 0.001 over the last 10 images (``ctgym.baselines.base.StoppingRule``); the episode gets ``env.stop_action`` |
+| ``inverse-power:stop=0.001`` | the sampler, stopping once 10 images gain under 0.001 (``StoppingRule``) |
 | ``max-absorption`` (``:r=5:s=20``) | the sampler with its weights inverted (``x^s``): the highest scores first |
 | ``whole-sphere`` (``:nside=N``) | the whole-sphere tour; Nside by default :func:`tour_nside` of the config |
 | ``random`` | uniform draws without replacement |
@@ -17,7 +17,10 @@ agent:
 
 Parameters come in any order, each at most once, within the range :func:`parameter_range` gives;
 the canonical spec (:attr:`PolicySpec.text`, which the CSV and reports name) lists them in the
-order of ``PARAMETERS``. An agent's record holds its file's SHA-256 and trained steps.
+order of ``PARAMETERS``. An agent's record holds its file's SHA-256 and trained steps. A spec
+with ``stop`` gives its episode the env's stop action (:meth:`PolicySpec.overrides`); the rule
+reads the loop's ``quality_ref`` from the env's ``info``, which the drivers hand to
+``policy.observe`` after ``reset`` and each ``step``.
 
 ``ctgym run``, ``ctgym benchmark`` and the tests build every policy through :func:`build_policy`
 and record :func:`describe_policy` of the object that actually plays. A trained agent's spaces

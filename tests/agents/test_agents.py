@@ -178,7 +178,7 @@ def test_an_agent_plays_the_actions_it_was_trained_with_and_a_stop_mismatch_is_r
         assert agent.stop is stop
         for deterministic in (False, True):
             action, _ = agent.predict(obs, deterministic=deterministic)
-            assert action < 48 and mask[action] or (stop and action == 48)
+            assert (action < 48 and mask[action]) or (stop and action == 48)
         if stop:  # make the stop the agent's best action: it plays it
             net = agent.model.q_net.q_net[-1] if algorithm == "dqn" else agent.model.policy.action_net
             with torch.no_grad():
