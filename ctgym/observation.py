@@ -8,7 +8,7 @@
 | ``acquired`` | (npix,) | 1 where an image was acquired and calibrated |
 | ``failed`` | (npix,) | 1 after a hardware or calibration failure |
 | ``unreachable`` | (npix,) | 1 where the arm could not reach, or under an unreachable scout pixel |
-| ``action_mask`` | (npix,) | 1 where an action is valid (not attempted, not unreachable) |
+| ``action_mask`` | (npix,) | 1 where a pixel is a valid action (not attempted, not unreachable); no stop action |
 | ``budget_used`` | (1,) | images in the pool / budget, in [0, 1] |
 | ``time_used`` | (1,) | measurement time so far, hours (clipped at ``MAX_HOURS``) |
 | ``recon`` (optional) | (8, 8, 8) | the loop reconstruction average-pooled, / its maximum, clipped to [0, 1] |
@@ -61,10 +61,11 @@ def observation_space(npix: int, with_recon: bool = False, with_distance: bool =
 
 def env_spaces(config) -> tuple[spaces.Dict, spaces.Discrete]:
     """``(observation_space, action_space)`` of ``ctgym/RoboticCT-v0`` under a ``Config``: the
-    observation of its dense sphere (``12 loop_nside^2`` pixels) and its optional keys, one action a pixel."""
+    observation of its dense sphere (``12 loop_nside^2`` pixels) and its optional keys, one action a
+    pixel, and with ``env.stop_action`` one more, ``npix``, the stop action."""
     npix = 12 * config.sphere.loop_nside**2
     env = config.env
-    return observation_space(npix, env.coarse_recon_obs, env.distance_obs), spaces.Discrete(npix)
+    return observation_space(npix, env.coarse_recon_obs, env.distance_obs), spaces.Discrete(npix + env.stop_action)
 
 
 def build_observation(
