@@ -243,7 +243,10 @@ class RoboticCTEnv(gym.Env):
         self._streak = 0.0
         self._invalid_in_row = 0
         self._steps = 0
-        obs, info = self._obs(), self._info(None, self.session.loop_figures(), invalid=False, terms={})
+        obs, info = (
+            self._obs(),
+            self._info(None, self.session.updates[-1].figures, invalid=False, terms={}),
+        )  # the scout's
         _check_finite({"observation": obs, "info": info})
         return obs, info
 
@@ -295,7 +298,7 @@ class RoboticCTEnv(gym.Env):
         budget (pending images updated; otherwise the figures of the last update, whose gains the
         terms have paid already, or the scout's when no loop image came)."""
         self._invalid_in_row = 0
-        figures = self.session.update() if self.session.n_pending else self.session.loop_figures()
+        figures = self.session.update() if self.session.n_pending else self.session.updates[-1].figures
         terms = self._figure_terms(figures)
         if self.config.env.reward == "final":
             terms["final"] = self.final_quality()
