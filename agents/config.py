@@ -279,6 +279,31 @@ def builtin_train_config_names() -> list[str]:
     return sorted(p.stem for p in folder.glob("*.yaml")) if folder.is_dir() else []
 
 
+def read_yaml_source(config: Any, model: type[BaseModel], kind: str, names: list[str]) -> tuple[dict, str]:
+    """The mapping of a ``kind`` config (``"train"``, ``"tune"``) and the name errors give its source:
+    from a ``model`` instance, a mapping, a built-in name (one of ``names``, a YAML in the
+    configs' ``kind`` folder) or a YAML path.
+
+    Raises:
+        ConfigError: neither a built-in nor a file, not valid YAML, or not a mapping.
+    """
+    if isinstance(config, model):
+        return config.model_dump(), f"{kind} config"
+    if isinstance(config, dict):
+        return dict(config), f"{kind} config"
+    source = str(config)
+    path = config_dir() / kind / f"{source}.yaml" if source in names else Path(source)
+    if not path.is_file():
+        raise ConfigError(f"{kind} config {source!r} is neither a built-in ({', '.join(names)}) nor a file")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{source}: not valid YAML ({exc})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: a {kind} config is a mapping of keys, got {type(data).__name__}")
+    return data, source
+
+
 def load_train_config(config: str | Path | TrainConfig | dict, overrides: dict[str, Any] | None = None) -> TrainConfig:
     """A validated ``TrainConfig`` from a built-in name, a YAML path, a mapping or a ``TrainConfig``.
 
@@ -287,23 +312,7 @@ def load_train_config(config: str | Path | TrainConfig | dict, overrides: dict[s
     Raises:
         ConfigError: naming the key, the value and what is allowed.
     """
-    if isinstance(config, TrainConfig):
-        data, source = config.model_dump(), "train config"
-    elif isinstance(config, dict):
-        data, source = dict(config), "train config"
-    else:
-        text_path = str(config)
-        names = builtin_train_config_names()
-        path = config_dir() / "train" / f"{text_path}.yaml" if text_path in names else Path(text_path)
-        if not path.is_file():
-            raise ConfigError(f"train config {text_path!r} is neither a built-in ({', '.join(names)}) nor a file")
-        source = str(config)
-        try:
-            data = yaml.safe_load(path.read_text()) or {}
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{source}: not valid YAML ({exc})") from None
-        if not isinstance(data, dict):
-            raise ConfigError(f"{source}: a train config is a mapping of keys, got {type(data).__name__}")
+    data, source = read_yaml_source(config, TrainConfig, "train", builtin_train_config_names())
     for key, value in (overrides or {}).items():
         if isinstance(value, dict) and isinstance(data.get(key), dict):
             data[key] = {**data[key], **value}

@@ -29,10 +29,10 @@ from pathlib import Path
 from typing import Any
 
 import yaml
-
 from ctgym.agents.config import TrainConfig, changed_keys, flat_keys
 from ctgym.agents.train import latest_checkpoint, train, validation_figures, validation_history
 from ctgym.agents.tune_config import TuneStudy, load_tune_config, trial_config
+
 from ctgym.errors import ConfigError, CtGymError
 from ctgym.outdir import check_out_dir, write_atomic
 

@@ -16,10 +16,17 @@ import typing
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
+from ctgym.agents.config import (
+    ALGORITHM_PARAMS,
+    REWARD_KEYS,
+    EnvSection,
+    TrainConfig,
+    _format,
+    load_train_config,
+    read_yaml_source,
+)
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from ctgym.agents.config import ALGORITHM_PARAMS, REWARD_KEYS, EnvSection, TrainConfig, _format, load_train_config
 from ctgym.config import Config, _merge, _nest, config_dir
 from ctgym.errors import ConfigError
 
@@ -128,23 +135,7 @@ def load_tune_config(config: str | Path | TuneStudy | dict) -> TuneStudy:
     Raises:
         ConfigError: naming the key, the value and what is allowed.
     """
-    if isinstance(config, TuneStudy):
-        data, source = config.model_dump(), "tune config"
-    elif isinstance(config, dict):
-        data, source = dict(config), "tune config"
-    else:
-        text = str(config)
-        names = builtin_tune_config_names()
-        path = config_dir() / "tune" / f"{text}.yaml" if text in names else Path(text)
-        if not path.is_file():
-            raise ConfigError(f"tune config {text!r} is neither a built-in ({', '.join(names)}) nor a file")
-        source = text
-        try:
-            data = yaml.safe_load(path.read_text()) or {}
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{source}: not valid YAML ({exc})") from None
-        if not isinstance(data, dict):
-            raise ConfigError(f"{source}: a tune config is a mapping of keys, got {type(data).__name__}")
+    data, source = read_yaml_source(config, TuneStudy, "tune", builtin_tune_config_names())
     try:
         study = TuneStudy.model_validate(data)
     except ValidationError as exc:

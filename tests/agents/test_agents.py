@@ -151,6 +151,7 @@ def test_an_agent_plays_the_actions_it_was_trained_with_and_a_stop_mismatch_is_r
     the other way round, with it) is refused by the space check, which names the difference."""
     from ctgym.agents import load
     from ctgym.agents.masked import check_agent_spaces, space_overrides
+
     from ctgym.config import load_config
     from ctgym.errors import ConfigError
 

@@ -12,8 +12,8 @@ import time
 import pytest
 import yaml
 from ctgym.agents import load_train_config, train
-from ctgym.agents.tune import STATUSES, _study_record, tune
 from ctgym.agents.train import validation_env
+from ctgym.agents.tune import STATUSES, _study_record, tune
 from ctgym.agents.tune_config import load_tune_config, trial_config
 
 from ctgym.benchmark import ray_available

@@ -7,8 +7,8 @@ import json
 
 import numpy as np
 import pytest
-
 from ctgym.baselines import InversePowerSampler
+
 from ctgym.config import load_config
 from ctgym.envs.robotic_ct_v0 import RoboticCTEnv
 from ctgym.errors import ConfigError
