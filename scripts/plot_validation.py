@@ -40,12 +40,14 @@ def baseline_returns(env, seed: int, spec: str) -> list[float]:
     env.restart()
     returns = []
     for k in range(len(env.names)):
-        obs, _ = env.reset()
+        obs, info = env.reset()
         policy = build_policy(spec, config=env.unwrapped.config, seed=seed + k)
+        policy.observe(info)  # a stopping rule (inverse-power:stop=EPS) reads the loop's figures
         total, done = 0.0, False
         while not done:
             action, _ = policy.predict(obs, deterministic=False)
-            obs, reward, terminated, truncated, _ = env.step(int(action))
+            obs, reward, terminated, truncated, info = env.step(int(action))
+            policy.observe(info)
             total += float(reward)
             done = terminated or truncated
         returns.append(total)
