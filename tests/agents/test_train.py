@@ -152,3 +152,19 @@ def test_training_with_the_stop_action_trains_an_agent_that_plays_in_such_an_env
         obs, _, term, trunc, info = env.step(action)
         done = term or trunc
     assert info["stopped"] == (action == 48)
+
+
+def test_the_run_carried_between_sessions_resumes_with_its_yaml():
+    """``agents/training/maskable_ppo_scout2_stop`` holds the 10^5-step run's latest checkpoint, carried
+    from one session to the next: ``--resume`` with the shipped YAML must accept it (its algorithm,
+    spaces and every key outside ``RESUMABLE`` unchanged), and its step count is its file name's."""
+    from ctgym.agents.train import _check_resume, latest_checkpoint
+    from sb3_contrib import MaskablePPO
+
+    folder = Path(__file__).parents[2] / "agents" / "training" / "maskable_ppo_scout2_stop"
+    checkpoint = latest_checkpoint(folder)
+    assert checkpoint is not None, f"no checkpoint in {folder / 'checkpoints'}"
+    cfg = load_train_config("configs/train/maskable_ppo_scout2_stop.yaml")
+    _check_resume(cfg, checkpoint, folder, "resume")
+    steps = int(checkpoint.stem.split("_")[1])
+    assert MaskablePPO.load(checkpoint, device="cpu").num_timesteps == steps <= cfg.total_timesteps
