@@ -76,14 +76,10 @@ def _plan_out(out, record: dict[str, Any]) -> tuple[Path, str]:
             )
         return out, "create"
     try:
-        old = yaml.safe_load(path.read_text())
-        old_flat = {**flat_keys(old["study"]), **{f"base.{k}": v for k, v in flat_keys(old["base"]).items()}}
+        old_flat = _flat_record(yaml.safe_load(path.read_text()))
     except (OSError, yaml.YAMLError, KeyError, TypeError, AttributeError) as exc:
         raise ConfigError(f"--out {str(out)!r}: its {STUDY_FILE} does not read ({exc}); use another --out") from None
-    new_flat = {**flat_keys(record["study"]), **{f"base.{k}": v for k, v in flat_keys(record["base"]).items()}}
-    for flat in (old_flat, new_flat):  # the base's name or path: the config it names is compared
-        flat.pop("base", None)
-    changed = changed_keys(old_flat, new_flat)
+    changed = changed_keys(old_flat, _flat_record(record))
     if changed:
         shown = ", ".join(f"{k} ({a!r} -> {b!r})" for k, (a, b) in list(changed.items())[:8])
         more = f" and {len(changed) - 8} more" if len(changed) > 8 else ""
@@ -92,6 +88,14 @@ def _plan_out(out, record: dict[str, Any]) -> tuple[Path, str]:
             "to continue it, or give this one another --out"
         )
     return out, "continue"
+
+
+def _flat_record(record: dict[str, Any]) -> dict[str, Any]:
+    """A ``tune.yaml`` record as flat keys, the base training config's under ``base.``; the
+    study's own ``base`` (the name or path of that YAML) is left out: the config it names is compared."""
+    flat = {**flat_keys(record["study"]), **{f"base.{k}": v for k, v in flat_keys(record["base"]).items()}}
+    flat.pop("base", None)
+    return flat
 
 
 def _param_space(study: TuneStudy) -> dict[str, Any]:
