@@ -51,7 +51,7 @@ from ctgym.agents.pixel_head import MaskablePixelPolicy, PixelPolicy, SpherePixe
 from ctgym.config import check_device
 from ctgym.dataset import check_store
 from ctgym.errors import ConfigError, CtGymError
-from ctgym.outdir import check_out_dir
+from ctgym.outdir import check_out_dir, write_atomic
 
 __all__ = [
     "RESUMABLE",
@@ -348,7 +348,7 @@ def _prepare_out(out: Path, cfg: TrainConfig, plan: str) -> None:
         shutil.rmtree(out)
     if plan != "resume":
         out.mkdir(parents=True)
-    _write_atomic(out / "train.yaml", yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
+    write_atomic(out / "train.yaml", yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
 
 
 def validation_history(out: Path) -> tuple[list, list, list]:
@@ -380,12 +380,6 @@ def latest_checkpoint(out: Path) -> Path | None:
         if number.isdigit() and zipfile.is_zipfile(path):
             steps[int(number)] = path
     return steps[max(steps)] if steps else None
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def build_model(cfg: TrainConfig, vec, tensorboard_log: str | None):
@@ -538,7 +532,7 @@ def train(
             "best_val_mean_reward": best,
             "last_val_mean_reward": last,
         }
-        _write_atomic(out / "summary.json", json.dumps(summary, indent=2, allow_nan=False))
+        write_atomic(out / "summary.json", json.dumps(summary, indent=2, allow_nan=False))
     finally:
         if validation is not None:
             validation.eval_env.close()
