@@ -12,7 +12,11 @@ comparison) with the sphere-convolution features extractor, and learns, with:
   ``total_timesteps``. The config may differ from the run's ``train.yaml`` only in the keys of
   ``RESUMABLE`` (applied to the model, and written to ``train.yaml``); the run's earlier
   validations are kept, so ``best/`` and the summary's best are over all of them;
-* TensorBoard logs and a progress bar.
+* TensorBoard logs and a progress bar;
+* SIGTERM or SIGINT (a scheduler's pre-emption, Ctrl-C) ends learning at the next env step,
+  drops a validation under way, saves ``checkpoints/model_<steps>_steps.zip`` and raises
+  ``TrainingStopped`` (``ctgym train`` exits 143 or 130); ``resume`` continues from it. A second
+  signal ends at once. Subprocess workers ignore both signals and end with the main process.
 
 Everything is checked before the output folder is touched (the config, the device on this
 machine, the output path, ``env.measurement_store``, a checkpoint's algorithm, spaces and
@@ -34,6 +38,7 @@ import importlib.util
 import json
 import os
 import shutil
+import signal
 import time
 import zipfile
 from collections.abc import Callable, Sequence
@@ -52,10 +57,12 @@ from ctgym.config import check_device
 from ctgym.dataset import check_store
 from ctgym.errors import ConfigError, CtGymError
 from ctgym.outdir import check_out_dir, write_atomic
+from ctgym.process import StopRequest, exit_with_parent, ignore_stop_signals, stop_on_signal
 
 __all__ = [
     "RESUMABLE",
     "FixedSamples",
+    "TrainingStopped",
     "latest_checkpoint",
     "make_env_fn",
     "make_vec_env",
@@ -68,18 +75,30 @@ __all__ = [
 
 
 def make_env_fn(
-    config="fast", sample="random", seed: int = 0, torch_threads: int | None = None, **env_kwargs: Any
+    config="fast",
+    sample="random",
+    seed: int = 0,
+    torch_threads: int | None = None,
+    *,
+    subprocess_worker: bool = False,
+    **env_kwargs: Any,
 ) -> Callable[[], gym.Env]:
     """A picklable factory of one ``ctgym/RoboticCT-v0`` (for ``SubprocVecEnv``).
 
     ``seed`` seeds the env's action space; its episodes are seeded by the first ``reset``
     (``make_vec_env`` gives env ``i`` the seed ``seed + i``). ``torch_threads``: set the torch
     CPU threads of the process that builds the env (a subprocess worker); None leaves them.
+    ``subprocess_worker``: the factory runs in a worker process of ``SubprocVecEnv``, which then
+    ignores SIGTERM and SIGINT (its parent ends the step in hand and closes it, see ``train``)
+    and ends with its parent.
     """
 
     def _make() -> gym.Env:
         import ctgym  # noqa: F401  (registers the id in the subprocess)
 
+        if subprocess_worker:
+            ignore_stop_signals()
+            exit_with_parent(os.getppid())
         if torch_threads is not None:
             import torch
 
@@ -114,7 +133,9 @@ def make_vec_env(
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
         torch_threads = max(1, cores // n_envs)
     fns = [
-        make_env_fn(config, sample, seed + i, torch_threads if subprocess else None, **env_kwargs)
+        make_env_fn(
+            config, sample, seed + i, torch_threads if subprocess else None, subprocess_worker=subprocess, **env_kwargs
+        )
         for i in range(n_envs)
     ]
     vec = SubprocVecEnv(fns, start_method="spawn") if subprocess else DummyVecEnv(fns)
@@ -197,10 +218,13 @@ def _validation_callback(
     out: Path,
     history: tuple[list, list, list],
     on_validation: Callable[[dict], None] | None = None,
+    stop: StopRequest | None = None,
 ):
     """Validation every ``eval.freq`` steps, continuing ``history`` (a resumed run's earlier
     validations): they stay in ``evaluations.npz``, and a model is kept as ``best/`` only if it
-    beats them all. ``on_validation``: called after each (see ``train``)."""
+    beats them all. ``on_validation``: called after each (see ``train``). Once ``stop`` is
+    requested no validation starts, and one under way is dropped at its next env step (nothing
+    of it is recorded)."""
     from sb3_contrib.common.maskable.callbacks import MaskableEvalCallback
     from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
@@ -211,9 +235,19 @@ def _validation_callback(
             super().init_callback(model if cfg.algorithm == "maskable_ppo" else MaskedModelProxy(model))
 
         def _on_step(self) -> bool:
+            if stop is not None and stop.requested:
+                return False
             if self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
                 self.eval_env.env_method("restart")
-            return super()._on_step()
+            try:
+                return super()._on_step()
+            except _ValidationDropped:
+                return False
+
+        def _log_success_callback(self, locals_, globals_) -> None:  # called on every validation step
+            if stop is not None and stop.requested:
+                raise _ValidationDropped
+            super()._log_success_callback(locals_, globals_)
 
     callback = _Validation(
         eval_env,
@@ -235,6 +269,47 @@ def _validation_callback(
     if means:
         callback.best_mean_reward = max(means)
     return callback
+
+
+class _ValidationDropped(Exception):
+    """A stop was requested during a validation: it ends without a record."""
+
+
+def _stop_callback(stop: StopRequest):
+    """An SB3 callback that ends ``learn`` at the first env step after ``stop`` is requested."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class _Stop(BaseCallback):
+        def _on_step(self) -> bool:
+            return not stop.requested
+
+    return _Stop()
+
+
+class TrainingStopped(CtGymError):
+    """``train`` was stopped by SIGTERM or SIGINT; the model was saved to ``checkpoint`` first.
+
+    ``exit_status`` is the shell's for the signal (143, 130), which ``ctgym train`` exits with.
+    """
+
+    def __init__(self, signum: int, checkpoint: Path, steps: int):
+        self.signum, self.checkpoint, self.steps, self.exit_status = signum, checkpoint, steps, 128 + signum
+        name = signal.Signals(signum).name
+        super().__init__(
+            f"stopped by {name} at {steps} steps; the model is saved to {checkpoint}: continue with "
+            f"--resume {checkpoint}"
+        )
+
+
+def _save_stop_checkpoint(model, out: Path) -> Path:
+    """The model saved where ``CheckpointCallback`` and ``latest_checkpoint`` put a checkpoint of its
+    step count, atomically (a kill during the save leaves no partial zip under that name)."""
+    path = out / "checkpoints" / f"model_{int(model.num_timesteps)}_steps.zip"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".tmp.zip")
+    model.save(str(tmp))
+    os.replace(tmp, path)
+    return path
 
 
 class _Progress:
@@ -452,6 +527,7 @@ def train(
         ConfigError: a bad config, a device this machine lacks, an unusable or existing ``out``
             or ``env.measurement_store``, a checkpoint of another algorithm, of other spaces, or
             whose run's config differs outside ``RESUMABLE``; all before ``out`` is touched.
+        TrainingStopped: SIGTERM or SIGINT before ``total_timesteps``, after saving a checkpoint.
     """
     from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
     from stable_baselines3.common.vec_env import VecMonitor
@@ -486,57 +562,64 @@ def train(
         )
     )
     tb = str(out / "tb")
-    validation = None
-    try:
-        if resume is None:
-            model = build_model(cfg, vec, tb)
-        else:  # the resumable keys that live in the model are set before SB3 rebuilds its schedules
-            model = algorithm_class(cfg.algorithm).load(
-                str(resume),
-                env=vec,
-                device=cfg.device,
-                tensorboard_log=tb,
-                learning_rate=cfg.params()["learning_rate"],
-            )
-        start_steps = int(model.num_timesteps)
-        cbs = list(callbacks)
-        if cfg.checkpoint.freq > 0:
-            cbs.append(CheckpointCallback(max(1, cfg.checkpoint.freq // cfg.n_envs), str(out / "checkpoints"), "model"))
-        if cfg.eval.freq > 0:
-            validation = _validation_callback(cfg, out, history, on_validation)
-            cbs.append(validation)
-        if progress:
-            cbs.append(_Progress.callback(cfg.total_timesteps))
-        t0 = time.perf_counter()
-        remaining = max(0, cfg.total_timesteps - start_steps)
-        if remaining:
-            model.learn(
-                total_timesteps=remaining,
-                callback=CallbackList(cbs),
-                reset_num_timesteps=resume is None,
-                tb_log_name=cfg.name,
-            )
-        wall_s = time.perf_counter() - t0
-        tmp = out / "model.tmp.zip"
-        model.save(str(tmp))
-        os.replace(tmp, out / "model.zip")
-        best, last = validation_figures(validation.evaluations_results if validation is not None else history[1])
-        summary = {
-            "algorithm": cfg.algorithm,
-            "num_timesteps": int(model.num_timesteps),
-            "resumed_from": None if resume is None else str(resume),
-            "resumed_at_timesteps": start_steps if resume is not None else None,
-            "wall_s": wall_s,
-            "steps_per_s": (int(model.num_timesteps) - start_steps) / wall_s if wall_s > 0 else None,
-            # over every validation in eval/evaluations.npz, a resumed run's earlier ones included
-            "best_val_mean_reward": best,
-            "last_val_mean_reward": last,
-        }
-        write_atomic(out / "summary.json", json.dumps(summary, indent=2, allow_nan=False))
-    finally:
-        if validation is not None:
-            validation.eval_env.close()
-        vec.close()
+    # a SIGTERM or SIGINT ends learning at the next env step and saves a checkpoint (TrainingStopped)
+    with stop_on_signal() as stop:
+        validation = None
+        try:
+            if resume is None:
+                model = build_model(cfg, vec, tb)
+            else:  # the resumable keys that live in the model are set before SB3 rebuilds its schedules
+                model = algorithm_class(cfg.algorithm).load(
+                    str(resume),
+                    env=vec,
+                    device=cfg.device,
+                    tensorboard_log=tb,
+                    learning_rate=cfg.params()["learning_rate"],
+                )
+            start_steps = int(model.num_timesteps)
+            cbs = [_stop_callback(stop), *callbacks]
+            if cfg.checkpoint.freq > 0:
+                cbs.append(
+                    CheckpointCallback(max(1, cfg.checkpoint.freq // cfg.n_envs), str(out / "checkpoints"), "model")
+                )
+            if cfg.eval.freq > 0:
+                validation = _validation_callback(cfg, out, history, on_validation, stop)
+                cbs.append(validation)
+            if progress:
+                cbs.append(_Progress.callback(cfg.total_timesteps))
+            t0 = time.perf_counter()
+            remaining = max(0, cfg.total_timesteps - start_steps)
+            if remaining:
+                model.learn(
+                    total_timesteps=remaining,
+                    callback=CallbackList(cbs),
+                    reset_num_timesteps=resume is None,
+                    tb_log_name=cfg.name,
+                )
+            wall_s = time.perf_counter() - t0
+            if stop.requested and model.num_timesteps < cfg.total_timesteps:
+                checkpoint = _save_stop_checkpoint(model, out)
+                raise TrainingStopped(stop.signum, checkpoint, int(model.num_timesteps))
+            tmp = out / "model.tmp.zip"
+            model.save(str(tmp))
+            os.replace(tmp, out / "model.zip")
+            best, last = validation_figures(validation.evaluations_results if validation is not None else history[1])
+            summary = {
+                "algorithm": cfg.algorithm,
+                "num_timesteps": int(model.num_timesteps),
+                "resumed_from": None if resume is None else str(resume),
+                "resumed_at_timesteps": start_steps if resume is not None else None,
+                "wall_s": wall_s,
+                "steps_per_s": (int(model.num_timesteps) - start_steps) / wall_s if wall_s > 0 else None,
+                # over every validation in eval/evaluations.npz, a resumed run's earlier ones included
+                "best_val_mean_reward": best,
+                "last_val_mean_reward": last,
+            }
+            write_atomic(out / "summary.json", json.dumps(summary, indent=2, allow_nan=False))
+        finally:
+            if validation is not None:
+                validation.eval_env.close()
+            vec.close()
     return model
 
 

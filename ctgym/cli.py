@@ -159,9 +159,13 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from ctgym.agents.train import train
+    from ctgym.agents.train import TrainingStopped, train
 
-    model = train(args.config, args.out, resume=args.resume, force=args.force, progress=not args.quiet)
+    try:
+        model = train(args.config, args.out, resume=args.resume, force=args.force, progress=not args.quiet)
+    except TrainingStopped as exc:
+        print(f"ctgym: {exc}", file=sys.stderr)
+        return exc.exit_status
     out = Path(args.out)
     summary = json.loads((out / "summary.json").read_text())
     best = summary["best_val_mean_reward"]

@@ -1,9 +1,11 @@
 """Process lifetime: SIGTERM ends a command as Ctrl-C does, and worker processes end with their parent.
 
 ``sigterm_as_exit`` turns SIGTERM into ``SystemExit(143)`` in the main thread, so ``finally``
-blocks run (temporary files removed, worker processes stopped). ``exit_with_parent`` is a
-worker pool's initializer: the worker ends as soon as the process that started it is gone,
-however it went (SIGKILL and crashes included), instead of waiting on a pipe forever.
+blocks run (temporary files removed, worker processes stopped). ``stop_on_signal`` instead
+records the first SIGTERM or SIGINT, for a long loop to end at its next safe point (training
+saves a checkpoint there). ``exit_with_parent`` is a worker pool's initializer: the worker ends
+as soon as the process that started it is gone, however it went (SIGKILL and crashes included),
+instead of waiting on a pipe forever.
 """
 
 from __future__ import annotations
@@ -16,7 +18,14 @@ import threading
 import time
 from contextlib import contextmanager
 
-__all__ = ["PARENT_POLL_S", "exit_with_parent", "sigterm_as_exit"]
+__all__ = [
+    "PARENT_POLL_S",
+    "StopRequest",
+    "exit_with_parent",
+    "ignore_stop_signals",
+    "sigterm_as_exit",
+    "stop_on_signal",
+]
 
 PARENT_POLL_S = 0.5
 """How often a worker checks that its parent is alive, s (where the OS does not signal it at once)."""
@@ -39,6 +48,60 @@ def sigterm_as_exit():
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+class StopRequest:
+    """What ``stop_on_signal`` recorded: ``signum`` is the first SIGTERM or SIGINT received, or None."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+
+    @property
+    def requested(self) -> bool:
+        return self.signum is not None
+
+    @property
+    def exit_status(self) -> int:
+        """The shell's status for the signal (143 for SIGTERM, 130 for SIGINT)."""
+        if self.signum is None:
+            raise ValueError("no stop was requested")
+        return 128 + self.signum
+
+
+@contextmanager
+def stop_on_signal():
+    """Inside the block the first SIGTERM or SIGINT is recorded, not raised (main thread only).
+
+    Yields a ``StopRequest`` for the loop to poll. A second signal ends at once, as without the
+    block: SIGINT raises ``KeyboardInterrupt``, SIGTERM ``SystemExit(143)``. Outside the main
+    thread (where Python delivers no signal) the request stays empty.
+    """
+    stop = StopRequest()
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+
+    def handler(signum, frame):
+        if stop.signum is None:
+            stop.signum = signum
+        elif signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        else:
+            raise SystemExit(128 + signum)
+
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield stop
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+def ignore_stop_signals() -> None:
+    """Ignore SIGTERM and SIGINT in this (worker) process: its parent, which ``stop_on_signal``
+    lets finish its step, stops it; a Ctrl-C sent to the whole process group does not."""
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def exit_with_parent(parent_pid: int) -> None:

@@ -2,8 +2,10 @@
 
 import base64
 import re
+import time
 from html.parser import HTMLParser
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -133,3 +135,41 @@ def refused_cleanly(capsys):
         assert sorted(str(p.relative_to(folder)) for p in folder.rglob("*")) == before
 
     return check
+
+
+def _descendants(pid: int) -> list[int]:
+    """The processes ``pid`` started, and theirs (from ``/proc``)."""
+    children = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                children.append(int(entry.name))
+    return children + [d for c in children for d in _descendants(c)]
+
+
+def _running(pid: int) -> bool:
+    try:
+        return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def _wait_for_exit(pids: list[int], seconds: float) -> list[int]:
+    """The processes of ``pids`` still running after up to ``seconds``."""
+    deadline = time.monotonic() + seconds
+    while any(_running(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return [p for p in pids if _running(p)]
+
+
+@pytest.fixture
+def processes():
+    """``descendants(pid)``, ``running(pid)`` and ``wait_for_exit(pids, seconds)`` (the pids still
+    running after it), read from ``/proc``; the test is skipped where there is none."""
+    if not Path("/proc/self/stat").exists():
+        pytest.skip("finds worker processes through /proc")
+    return SimpleNamespace(descendants=_descendants, running=_running, wait_for_exit=_wait_for_exit)

@@ -287,35 +287,6 @@ def test_a_replaced_agent_file_is_refused_on_resume(agents, tmp_path, monkeypatc
     assert len(list(out.glob("episodes/*.json"))) == 1
 
 
-def _descendants(pid: int) -> list[int]:
-    """The processes ``pid`` started, and theirs (from ``/proc``)."""
-    children = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                stat = (entry / "stat").read_text()
-            except OSError:
-                continue
-            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-                children.append(int(entry.name))
-    return children + [d for c in children for d in _descendants(c)]
-
-
-def _running(pid: int) -> bool:
-    try:
-        return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
-
-
-def _wait_for_exit(pids: list[int], seconds: float) -> list[int]:
-    """The processes of ``pids`` still running after up to ``seconds``."""
-    deadline = time.monotonic() + seconds
-    while any(_running(p) for p in pids) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    return [p for p in pids if _running(p)]
-
-
 # The local executor on two workers whose "episodes" sleep (the first 0.1 s, the others 10 min):
 # stopped once the first has come back, as the benchmark is stopped after its first episode.
 POOL_SCRIPT = """
@@ -334,38 +305,33 @@ def _start(argv: list[str]) -> subprocess.Popen:
     return subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def _kill(proc: subprocess.Popen, started: list[int]) -> None:
+def _kill(proc: subprocess.Popen, started: list[int], processes) -> None:
     """After a test: kill what it started and still runs (a failed test leaves no process)."""
     for pid in [proc.pid, *started]:
-        if _running(pid):
+        if processes.running(pid):
             os.kill(pid, signal.SIGKILL)
     proc.communicate(timeout=30)
 
 
-needs_proc = pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="finds the workers through /proc")
-
-
-@needs_proc
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGKILL], ids=["SIGTERM", "SIGKILL"])
-def test_no_pool_worker_outlives_its_parent(signum):
+def test_no_pool_worker_outlives_its_parent(signum, processes):
     """Workers busy with an episode end within seconds of SIGTERM (the parent stops them) or
     SIGKILL (they notice the parent is gone), and multiprocessing's resource tracker with them."""
     proc, started = _start([sys.executable, "-c", POOL_SCRIPT]), []
     try:
         assert proc.stdout.readline().strip() == "first", proc.stderr.read()
-        started = _descendants(proc.pid)
+        started = processes.descendants(proc.pid)
         assert len(started) >= 2  # the workers (and the resource tracker)
         proc.send_signal(signum)
         assert proc.wait(timeout=30) == (143 if signum == signal.SIGTERM else -signal.SIGKILL)
-        assert _wait_for_exit(started, 5) == []
+        assert processes.wait_for_exit(started, 5) == []
     finally:
-        _kill(proc, started)
+        _kill(proc, started, processes)
 
 
-@needs_proc
 @pytest.mark.slow
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGKILL], ids=["SIGTERM", "SIGKILL"])
-def test_no_worker_outlives_a_stopped_benchmark(signum, tmp_path):
+def test_no_worker_outlives_a_stopped_benchmark(signum, tmp_path, processes):
     """A two-worker benchmark stopped after its first episode: every process it started (the
     workers, multiprocessing's resource tracker) is gone within seconds, and the finished
     episode is kept (a minute or two: the workers build their environments)."""
@@ -378,11 +344,11 @@ def test_no_worker_outlives_a_stopped_benchmark(signum, tmp_path):
             assert proc.poll() is None, proc.stderr.read()
             assert time.monotonic() < deadline, "no episode finished in 300 s"
             time.sleep(0.2)
-        started = _descendants(proc.pid)
+        started = processes.descendants(proc.pid)
         assert len(started) >= 2
         proc.send_signal(signum)
         assert proc.wait(timeout=30) == (143 if signum == signal.SIGTERM else -signal.SIGKILL)
-        assert _wait_for_exit(started, 5) == []
+        assert processes.wait_for_exit(started, 5) == []
     finally:
-        _kill(proc, started)
+        _kill(proc, started, processes)
     assert list(out.glob("episodes/*.json"))
