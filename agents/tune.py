@@ -282,19 +282,20 @@ def tune(
 
     Raises:
         CtGymError: Ray Tune is not installed.
-        ConfigError: a bad tune YAML, an unusable ``out``, or one that holds another study; all
-            before Ray starts and ``out`` is touched.
+        ConfigError: a bad tune YAML, an unusable ``out``, one that holds another study, or an
+            ``address`` where no Ray head answers; all before Ray starts and ``out`` is touched.
     """
+    from ctgym.benchmark.executors import check_ray_address, init_ray
+
     _require_ray_tune()
     study = load_tune_config(config)
     base = study.base_config()
     record = _study_record(study, base)
     out, plan = _plan_out(out, record)
+    check_ray_address(address)
     if plan == "create":
         write_atomic(out / STUDY_FILE, yaml.safe_dump(record, sort_keys=False))
     from ray.tune import ExperimentAnalysis
-
-    from ctgym.benchmark.executors import init_ray
 
     started = init_ray(address, num_cpus)
     try:

@@ -2,6 +2,7 @@
 
 import base64
 import re
+import socket
 import time
 from html.parser import HTMLParser
 from pathlib import Path
@@ -173,3 +174,11 @@ def processes():
     if not Path("/proc/self/stat").exists():
         pytest.skip("finds worker processes through /proc")
     return SimpleNamespace(descendants=_descendants, running=_running, wait_for_exit=_wait_for_exit)
+
+
+@pytest.fixture
+def closed_port() -> int:
+    """A TCP port of 127.0.0.1 nothing listens on (bound once by the OS, then released)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

@@ -10,7 +10,7 @@ from contextlib import closing
 from pathlib import Path
 
 from ctgym.benchmark.episode import TOUR, EpisodeTask
-from ctgym.benchmark.executors import execute
+from ctgym.benchmark.executors import check_ray_address, execute
 from ctgym.benchmark.store import (
     DamagedEpisode,
     check_manifest,
@@ -246,6 +246,10 @@ def run_benchmark(
     """
     t0 = time.perf_counter()
     out_dir = check_out_dir(out_dir)
+    if ray_address is not None and executor != "ray":
+        raise ConfigError(f"--ray-address {ray_address!r} is for --executor ray; this run's executor is {executor!r}")
+    if executor == "ray":
+        check_ray_address(ray_address)
     if sweep is not None:
         policies = sweep_policies(sweep)
     samples = expand_samples(samples)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import threading
 from collections.abc import Generator, Sequence
 
@@ -17,11 +18,42 @@ import numpy as np
 from ctgym.benchmark.episode import EpisodeTask, run_task
 from ctgym.errors import ConfigError
 
-__all__ = ["EXECUTORS", "execute", "init_ray", "ray_available"]
+__all__ = ["EXECUTORS", "RAY_CONNECT_TIMEOUT_S", "check_ray_address", "execute", "init_ray", "ray_available"]
 
 EXECUTORS = ("local", "ray")
 
 RAY_INSTALL = 'pip install -e ".[ray]"  (or: pip install "ray>=2.9")'
+
+
+RAY_CONNECT_TIMEOUT_S = 5.0
+"""How long ``check_ray_address`` waits for a cluster's head to accept a connection, s."""
+
+
+def check_ray_address(address: str | None) -> None:
+    """Refuse a Ray address whose head does not accept a TCP connection within
+    ``RAY_CONNECT_TIMEOUT_S`` (``ray.init`` would wait minutes on it, printing retries).
+
+    ``HOST:PORT`` (the GCS of ``ray start --head``, port 6379 by default) and
+    ``ray://HOST:PORT`` (Ray Client, 10001) are checked; ``None`` (a local instance), ``auto`` and
+    ``local`` are left to Ray. Raises ``ConfigError`` naming the address, what failed and the forms
+    allowed.
+    """
+    if address is None or address in ("auto", "local"):
+        return
+    forms = "HOST:PORT of a running head (ray start --head; 6379 by default), ray://HOST:PORT (Ray Client), or auto"
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ConfigError(f"--ray-address {address!r} is not an address; allowed: {forms}")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=RAY_CONNECT_TIMEOUT_S):
+            pass
+    except OSError as exc:
+        if isinstance(exc, TimeoutError):
+            reason = f"no answer within {RAY_CONNECT_TIMEOUT_S:g} s"
+        else:
+            reason = exc.strerror or type(exc).__name__
+        message = f"--ray-address {address!r}: no Ray head answers there ({reason}); allowed: {forms}"
+        raise ConfigError(message) from None
 
 
 def _cpus() -> int:
@@ -110,6 +142,7 @@ def init_ray(address: str | None, cpus: int | None = None) -> bool:
 
     if ray.is_initialized():
         return False
+    check_ray_address(address)
     sigterm = signal.getsignal(signal.SIGTERM)
     if address:
         ray.init(address=address, log_to_driver=False)

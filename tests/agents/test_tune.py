@@ -117,6 +117,17 @@ def test_bad_input_is_refused_before_ray_starts(micro_study, tmp_path, no_ray_st
     assert sorted(p.name for p in (tmp_path / "other").iterdir()) == ["notes.txt"]
 
 
+def test_a_ray_address_where_no_head_answers_is_refused_before_the_study_is_written(
+    micro_study, closed_port, tmp_path, no_ray_start, capsys
+):
+    out = tmp_path / "a"
+    argv = ["tune", "--config", str(micro_study()), "--out", str(out), "--ray-address", f"127.0.0.1:{closed_port}"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert f"--ray-address '127.0.0.1:{closed_port}': no Ray head answers there" in err and "HOST:PORT" in err
+    assert len(err.splitlines()) == 1 and not out.exists()
+
+
 def test_another_study_on_the_same_folder_is_refused(micro_study, tmp_path, no_ray_start):
     study = load_tune_config(micro_study())
     out = tmp_path / "study"

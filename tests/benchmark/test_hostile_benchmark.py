@@ -108,6 +108,16 @@ REFUSED = {
     "empty samples list": ("random", ["--samples", ","], ["no samples given"]),
     "negative member": ("random", ["--samples", "random:test:-3"], ["'-3'", "non-negative", "0-99", "100 samples"]),
     "empty metrics": ("random", ["--metrics", ""], ["no metrics given", "quality_ref"]),
+    "a Ray address, no Ray executor": (
+        "random",
+        ["--ray-address", "10.0.0.5:6379"],
+        ["--ray-address '10.0.0.5:6379' is for --executor ray", "'local'"],
+    ),
+    "a Ray address without a port": (
+        "random",
+        ["--executor", "ray", "--ray-address", "head-node"],
+        ["--ray-address 'head-node' is not an address", "HOST:PORT", "ray://HOST:PORT"],
+    ),
 }
 
 
@@ -123,6 +133,18 @@ def test_bad_arguments_are_refused_before_anything_is_written(policies, extra, w
     for w in words:
         assert w in err, (w, err)
     assert "Traceback" not in err and not out.exists()
+
+
+def test_a_ray_address_where_no_head_answers_is_refused_at_once(closed_port, tmp_path, capsys):
+    """``ray.init`` would retry for minutes; the benchmark names the address within seconds."""
+    out = tmp_path / "b"
+    t0 = time.monotonic()
+    argv = [*BASE, "--policies", "random", "--executor", "ray", "--ray-address", f"127.0.0.1:{closed_port}"]
+    assert _code([*argv, "--out", str(out)]) == 2
+    assert time.monotonic() - t0 < 30
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert f"--ray-address '127.0.0.1:{closed_port}': no Ray head answers there" in err, err
+    assert "ray start --head" in err and not out.exists()
 
 
 def test_specs_have_one_canonical_form():
