@@ -154,17 +154,25 @@ def test_training_with_the_stop_action_trains_an_agent_that_plays_in_such_an_env
     assert info["stopped"] == (action == 48)
 
 
-def test_the_run_carried_between_sessions_resumes_with_its_yaml():
-    """``agents/training/maskable_ppo_scout2_stop`` holds the 10^5-step run's latest checkpoint, carried
-    from one session to the next: ``--resume`` with the shipped YAML must accept it (its algorithm,
-    spaces and every key outside ``RESUMABLE`` unchanged), and its step count is its file name's."""
-    from ctgym.agents.train import _check_resume, latest_checkpoint
+def test_the_finished_10e5_run_holds_its_models_and_resumes_with_its_yaml():
+    """``agents/training/maskable_ppo_scout2_stop`` holds the finished 10^5-step run (carried over
+    several sessions): its final model of ``summary.json``'s steps, its best validated model, and
+    a ``--resume`` of the final model with the shipped YAML (a longer ``total_timesteps``) is
+    accepted: algorithm, spaces and every key outside ``RESUMABLE`` unchanged."""
+
+    from ctgym.agents.train import _check_resume
     from sb3_contrib import MaskablePPO
 
     folder = Path(__file__).parents[2] / "agents" / "training" / "maskable_ppo_scout2_stop"
-    checkpoint = latest_checkpoint(folder)
-    assert checkpoint is not None, f"no checkpoint in {folder / 'checkpoints'}"
+    summary = json.loads((folder / "summary.json").read_text())
     cfg = load_train_config("configs/train/maskable_ppo_scout2_stop.yaml")
-    _check_resume(cfg, checkpoint, folder, "resume")
-    steps = int(checkpoint.stem.split("_")[1])
-    assert MaskablePPO.load(checkpoint, device="cpu").num_timesteps == steps <= cfg.total_timesteps
+    final = MaskablePPO.load(folder / "model.zip", device="cpu")
+    assert final.num_timesteps == summary["num_timesteps"] >= cfg.total_timesteps
+    evals = np.load(folder / "eval" / "evaluations.npz")
+    best_at = evals["timesteps"][int(np.argmax(evals["results"].mean(axis=1)))]
+    assert summary["best_val_mean_reward"] == pytest.approx(evals["results"].mean(axis=1).max())
+    assert MaskablePPO.load(folder / "best" / "best_model.zip", device="cpu").num_timesteps == best_at
+    longer = load_train_config(
+        "configs/train/maskable_ppo_scout2_stop.yaml", overrides={"total_timesteps": 2 * cfg.total_timesteps}
+    )
+    _check_resume(longer, folder / "model.zip", folder, "resume")
