@@ -292,19 +292,18 @@ class TrainingStopped(CtGymError):
     ``exit_status`` is the shell's for the signal (143, 130), which ``ctgym train`` exits with.
     """
 
-    def __init__(self, signum: int, checkpoint: Path, steps: int):
-        self.signum, self.checkpoint, self.steps, self.exit_status = signum, checkpoint, steps, 128 + signum
-        name = signal.Signals(signum).name
+    def __init__(self, stop: StopRequest, checkpoint: Path, steps: int):
+        self.signum, self.exit_status = stop.signum, stop.exit_status
+        self.checkpoint, self.steps = checkpoint, steps
+        name = signal.Signals(stop.signum).name
         super().__init__(
             f"stopped by {name} at {steps} steps; the model is saved to {checkpoint}: continue with "
             f"--resume {checkpoint}"
         )
 
 
-def _save_stop_checkpoint(model, out: Path) -> Path:
-    """The model saved where ``CheckpointCallback`` and ``latest_checkpoint`` put a checkpoint of its
-    step count, atomically (a kill during the save leaves no partial zip under that name)."""
-    path = out / "checkpoints" / f"model_{int(model.num_timesteps)}_steps.zip"
+def _save_model(model, path: Path) -> Path:
+    """``model`` saved to ``path`` atomically: a kill during the save leaves no partial zip there."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".tmp.zip")
     model.save(str(tmp))
@@ -598,11 +597,11 @@ def train(
                 )
             wall_s = time.perf_counter() - t0
             if stop.requested and model.num_timesteps < cfg.total_timesteps:
-                checkpoint = _save_stop_checkpoint(model, out)
-                raise TrainingStopped(stop.signum, checkpoint, int(model.num_timesteps))
-            tmp = out / "model.tmp.zip"
-            model.save(str(tmp))
-            os.replace(tmp, out / "model.zip")
+                # where CheckpointCallback and latest_checkpoint put a checkpoint of its step count
+                steps = int(model.num_timesteps)
+                checkpoint = _save_model(model, out / "checkpoints" / f"model_{steps}_steps.zip")
+                raise TrainingStopped(stop, checkpoint, steps)
+            _save_model(model, out / "model.zip")
             best, last = validation_figures(validation.evaluations_results if validation is not None else history[1])
             summary = {
                 "algorithm": cfg.algorithm,
