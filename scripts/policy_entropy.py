@@ -22,21 +22,17 @@ import math
 import numpy as np
 
 
-def _entropy(p: np.ndarray) -> float:
-    q = p[p > 0]
-    return float(-(q * np.log(q)).sum())
-
-
 def _tv(p: np.ndarray, q: np.ndarray) -> float:
     return float(0.5 * np.abs(p - q).sum())
 
 
 def _rank_correlation(a: np.ndarray, b: np.ndarray) -> float:
-    """Spearman's rank correlation of two 1-D arrays (ties broken by order; NaN if one is constant)."""
-    ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
+    """Spearman's rank correlation (ties ranked by their mean; NaN where one side is constant)."""
+    from scipy import stats
+
     if np.all(a == a[0]) or np.all(b == b[0]):
         return float("nan")
-    return float(np.corrcoef(ra, rb)[0, 1])
+    return float(stats.spearmanr(a, b).statistic)
 
 
 def agent_probabilities(model, obs, mask: np.ndarray) -> np.ndarray:
@@ -51,6 +47,8 @@ def agent_probabilities(model, obs, mask: np.ndarray) -> np.ndarray:
 
 def episode_figures(env, model, s: float, sample: str, seed: int, rng: np.random.Generator) -> dict:
     """One stochastic episode of the agent on ``sample``; the per-step figures' means."""
+    from scipy import stats
+
     from ctgym.sphere import inverse_power_probabilities
 
     obs, _ = env.reset(seed=seed, options={"sample": sample})
@@ -61,19 +59,19 @@ def episode_figures(env, model, s: float, sample: str, seed: int, rng: np.random
         valid = mask[:npix]
         p_agent = agent_probabilities(model, obs, mask)
         uniform = np.where(valid, 1.0 / valid.sum(), 0.0)
-        scores = np.where(obs["score_known"] > 0.5, obs["score"], np.nan)
-        p_sampler = inverse_power_probabilities(scores, valid, s)
+        score_known = obs["score_known"] > 0.5
+        p_sampler = inverse_power_probabilities(np.where(score_known, obs["score"], np.nan), valid, s)
         stop = float(p_agent[npix:].sum())  # the stop action's probability, where the env has one
         pix = p_agent[:npix] / max(1e-300, 1.0 - stop)
-        known = valid & (obs["score_known"] > 0.5)
+        known = valid & score_known
         # what the agent prefers: low scores (as the sampler) and, with the distance map, near poses
         by_score = _rank_correlation(pix[known], -obs["score"][known]) if known.sum() > 2 else float("nan")
         near = _rank_correlation(pix[valid], -obs["distance"][valid]) if "distance" in obs else float("nan")
         rows.append(
             [
                 math.log(valid.sum()),
-                _entropy(p_sampler),
-                _entropy(pix),
+                float(stats.entropy(p_sampler)),
+                float(stats.entropy(pix)),
                 _tv(pix, uniform),
                 _tv(pix, p_sampler),
                 stop,
@@ -119,7 +117,8 @@ def main(argv=None) -> int:
 
     overrides = {}
     if args.overrides_from:
-        overrides = yaml.safe_load(open(args.overrides_from))["env"].get("overrides") or {}
+        with open(args.overrides_from) as fh:
+            overrides = yaml.safe_load(fh)["env"].get("overrides") or {}
     model = algorithm_class(saved_algorithm(args.agent)).load(args.agent, device="cpu")
     names = sample_names(args.samples)
     env = gym.make(
